@@ -1,17 +1,86 @@
-"""`python -m vehjax.bench --quick --json` runs and prints the documented schema (speeds are not tested)."""
+"""The benchmark: ``python -m vehjax.bench --quick --json`` runs and prints the documented schema
+(speeds are not tested: the machine is shared and noisy), and its references are right."""
 
 import json
+import math
 import subprocess
 import sys
 
+import jax
+import numpy as np
+import pytest
 
-def test_quick_benchmark_schema():
+import vehjax
+from vehjax import bench
+from vehjax.assembly import assemble
+
+GROUPS = ("assembly/", "sim/", "limit/", "env/", "grad/", "compile/")
+
+
+@pytest.fixture(scope="module")
+def quick():
     proc = subprocess.run([sys.executable, "-m", "vehjax.bench", "--quick", "--json"], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout)
-    assert "machine" in out and out["rows"]
-    for row in out["rows"]:
-        assert {"name", "n", "seconds", "steps_per_s", "ratio", "vs"} <= set(row)
-        assert row["seconds"] > 0
-    names = {row["name"] for row in out["rows"]}
-    assert {"sim/jax", "limit/bare-product", "env/make_vec"} <= names
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.slow
+def test_quick_benchmark_schema(quick):
+    assert set(quick) >= {"machine", "rows"}
+    m = quick["machine"]
+    for key in ("cpu", "cores", "devices", "versions", "mode", "date"):
+        assert key in m
+    assert m["mode"] == "quick" and m["versions"]["jax"] == jax.__version__
+    rows = quick["rows"]
+    assert rows and all(set(bench.SCHEMA_KEYS) <= set(r) for r in rows)
+    keys = {f"{r['name']}@{r['n']}" for r in rows}
+    assert len(keys) == len(rows), "row names are unique per n"
+    for r in rows:
+        assert isinstance(r["name"], str) and isinstance(r["n"], int) and r["n"] >= 1
+        assert isinstance(r["seconds"], float) and r["seconds"] > 0 and math.isfinite(r["seconds"])
+        assert r["steps_per_s"] is None or (isinstance(r["steps_per_s"], float) and r["steps_per_s"] > 0)
+        if r["vs"] is None:
+            assert r["ratio"] is None
+        else:
+            assert r["vs"] in keys and isinstance(r["ratio"], float) and r["ratio"] > 0
+    for g in GROUPS:
+        assert any(r["name"].startswith(g) for r in rows), g
+
+
+@pytest.mark.slow
+def test_quick_ratios_are_consistent(quick):
+    """ratio = work rate of the `vs` row over this row's (compile rows: seconds over seconds)."""
+    by_key = {f"{r['name']}@{r['n']}": r for r in quick["rows"]}
+    for r in quick["rows"]:
+        if r["vs"] is None:
+            continue
+        other = by_key[r["vs"]]
+        expected = other["steps_per_s"] / r["steps_per_s"] if r["steps_per_s"] is not None else r["seconds"] / other["seconds"]
+        assert np.isclose(r["ratio"], expected, rtol=1e-9)
+    names = {r["name"] for r in quick["rows"]}
+    assert {"sim/jax", "sim/jax-state-only", "sim/numpy-loop", "sim/solve_ivp", "limit/bare-product", "env/make_vec", "env/sb3",
+            "env/SyncVectorEnv", "grad/forward", "grad/reverse", "assembly/jax-vmap", "assembly/numpy-loop"} <= names
+    md = bench.markdown(quick)
+    assert md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in md
+
+
+def test_numpy_assembly_matches_jax():
+    model = vehjax.load_model("truck48")
+    for got, want in zip(bench.numpy_matrices(model.topology, model.params), assemble(model)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9 * np.abs(want).max())
+
+
+def test_numpy_reference_matches_the_jax_rollout():
+    bench._check_numpy_reference(steps=50)  # raises if the NumPy step differs from vehjax.simulate.step
+
+
+def test_measure_interleaves_and_takes_the_best():
+    calls = []
+    best = bench.measure({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, min_sample_s=0.0)
+    assert set(best) == {"a", "b"} and all(t >= 0 for t in best.values())
+    assert calls[2:] == ["a", "b"] * 3  # after one warm-up call each, interleaved rounds
+
+
+def test_unknown_group_is_an_error():
+    proc = subprocess.run([sys.executable, "-m", "vehjax.bench", "--only", "nope"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "unknown benchmark group" in proc.stderr

@@ -44,6 +44,8 @@ def test_gd0_table_and_bad_class():
             road.iso8608_gd0(bad)
     with pytest.raises(ValueError, match="valid classes"):
         road.iso8608_channels(jax.random.key(0), "Z", 10.0, 0.01, 10, X_TYRE, Y_TYRE)
+    with pytest.raises(ValueError, match="no road channels"):
+        road.iso8608_channels(jax.random.key(0), "C", 10.0, 0.01, 10, [], [])
 
 
 def test_psd_matches_iso8608_in_every_octave_band(profiles):

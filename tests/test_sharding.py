@@ -49,7 +49,8 @@ COMMON = textwrap.dedent(
     """
 )
 
-TWO_DEVICES = COMMON + textwrap.dedent(
+TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+TWO_DEVICES = f"TESTS_DIR = {TESTS_DIR!r}\n" + COMMON + textwrap.dedent(
     """
     out = {"devices": len(jax.devices())}
     one = sharding.default_mesh(jax.devices()[:1])
@@ -97,6 +98,18 @@ TWO_DEVICES = COMMON + textwrap.dedent(
         res = step(placed)
         out["fit_pattern_devices"] = len(res["z"].sharding.device_set)
         out["fit_pattern"] = max(rel(a, b) for a, b in zip(jax.tree_util.tree_leaves(sharding.gather(res, n)), jax.tree_util.tree_leaves(step(tree))))
+        # fit_batch: a fleet of 3 records (padded to 4) split over the devices, against one device
+        sys.path.insert(0, TESTS_DIR)
+        from conftest import model_from
+        from test_sysid import FACTORS, FREE, guesses, make_time_data, mini_doc
+        from vehjax import sysid
+        mini = model_from(mini_doc(), name="mini.toml")
+        records = [make_time_data(mini, s, duration=3.0) for s in (7, 8, 9)]
+        start, _ = guesses(mini, sysid.select(mini, FREE), FACTORS)
+        fs = sysid.fit_batch(start, records, FREE)
+        fu = sysid.fit_batch(start, records, FREE, mesh=one)
+        out["fit"] = max(max(rel(a.value, b.value), rel(a.stderr, b.stderr)) for a, b in zip(fs, fu))
+        out["fit_iterations"] = [[a.iterations for a in fs], [b.iterations for b in fu]]
     print("RESULT " + json.dumps(out))
     """
 )
@@ -176,6 +189,7 @@ def test_two_cpu_devices_equal_unsharded():
     assert out["shared_params"] <= 1e-12 and out["batched_gains"] <= 1e-12
     assert out["sharded_vmap"] <= 1e-12 and out["fit_pattern"] <= 1e-12
     assert out["fit_pattern_devices"] == 2
+    assert out["fit"] <= 1e-12 and out["fit_iterations"][0] == out["fit_iterations"][1], out  # fit_batch(mesh=...)
 
 
 def _free_port() -> int:
@@ -185,7 +199,6 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="work in progress: the two-process jax.distributed run fails on this machine (issue 7 note)")
 def test_two_processes_with_jax_distributed_equal_unsharded(x64, tmp_path):
     """Two hosts' worth of processes (``jax.distributed``, one CPU device each, gloo): each
     simulates its half of the batch; the gathered result equals one unsharded process."""

@@ -45,7 +45,7 @@ import platform
 import subprocess
 import sys
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -651,14 +651,24 @@ def _fill_ratios(rows: list[Row]) -> None:
             r.ratio = other.steps_per_s / r.steps_per_s
 
 
-def run(settings: Settings, progress=None) -> dict:
-    """Run every benchmark; returns ``{"machine": ..., "rows": [...]}``."""
+GROUP_NAMES = ("assembly", "sim", "grad", "env", "f64")
+
+
+def run(settings: Settings, progress=None, only: Sequence[str] | None = None) -> dict:
+    """Run the benchmarks (``only``: a subset of :data:`GROUP_NAMES`); returns
+    ``{"machine": ..., "rows": [...]}``."""
     say = progress or (lambda msg: None)
+    only = set(GROUP_NAMES if only is None else only)
+    unknown = only - set(GROUP_NAMES)
+    if unknown:
+        raise ValueError(f"unknown benchmark group(s) {', '.join(sorted(unknown))} (valid: {', '.join(GROUP_NAMES)})")
     info = machine_info(settings)
     rows: list[Row] = []
     t_start = time.perf_counter()
     _check_numpy_reference()
-    for label, fn in (("assembly", bench_assembly), ("simulation", bench_sim), ("gradient", bench_grad), ("environments", bench_env)):
+    for label, fn in (("assembly", bench_assembly), ("sim", bench_sim), ("grad", bench_grad), ("env", bench_env)):
+        if label not in only:
+            continue
         say(f"{label} ...")
         t0 = time.perf_counter()
         try:
@@ -667,8 +677,8 @@ def run(settings: Settings, progress=None) -> dict:
             say(f"  skipped: {e}")
             continue
         say(f"  {time.perf_counter() - t0:.0f} s")
-    if settings.f64_size is not None:
-        say("simulation, float64 ...")
+    if settings.f64_size is not None and "f64" in only:
+        say("sim, float64 ...")
         rows += bench_sim(settings, np.float64, sizes=(settings.f64_size,), baselines=False)
     _fill_ratios(rows)
     info["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -705,9 +715,14 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a markdown table")
     parser.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
+    parser.add_argument("--only", metavar="GROUPS", help=f"comma-separated subset of {','.join(GROUP_NAMES)} (default: all)")
     args = parser.parse_args(argv)
     settings = Settings.make(args.quick)
-    result = run(settings, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    only = None if args.only is None else [g.strip() for g in args.only.split(",") if g.strip()]
+    try:
+        result = run(settings, progress=lambda msg: print(msg, file=sys.stderr, flush=True), only=only)
+    except ValueError as e:
+        parser.error(str(e))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

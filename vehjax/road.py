@@ -256,6 +256,8 @@ def iso8608_channels(
     """
     if fade_length <= 0:
         raise ValueError(f"fade_length must be > 0 m, got {fade_length}")
+    if np.size(x_tyre) == 0:
+        raise ValueError("no road channels: the model has no mount with `road = ...` (nothing for a road to drive)")
     span = float(np.ptp(np.asarray(x_tyre, dtype=float)))
     v_max = float(np.max(np.asarray(speed))) if max_speed is None else float(max_speed)
     n_samples = _n_samples(span + v_max * n_steps * dt + 2 * ds, ds)

@@ -192,8 +192,13 @@ def sharded_vmap(fn: Callable, in_axes: int | None | Sequence[int | None] = 0, m
             placed.append(shard_batch(a, m)[0] if ax == 0 else replicate(a, m))
         key = (m, axes)
         if key not in cache:
-            in_shardings = tuple(batch_spec(m) if ax == 0 else replicated_spec(m) for ax in axes)
-            cache[key] = jax.jit(vfn, in_shardings=in_shardings, out_shardings=batch_spec(m))
+            # shard_map, not jit's automatic partitioning: each device maps fn over its own piece
+            # and nothing is communicated (automatic partitioning gathers the whole batch around
+            # operations it cannot split, e.g. LAPACK calls, and deadlocked the 2-CPU-device fit)
+            split, whole = batch_spec(m).spec, P()
+            local = jax.shard_map(vfn, mesh=m, in_specs=tuple(split if ax == 0 else whole for ax in axes), out_specs=split,
+                                  check_vma=False)
+            cache[key] = jax.jit(local)
         out = cache[key](*placed)
         if not cut:
             return out, n
@@ -234,7 +239,7 @@ def simulate_batch(topology, params, roads, controller=None, ctrl_params=None, c
 
     ``params``: one parameter pytree of ``topology`` (every run the same vehicle: one
     discretisation) or a batch (leading axis N on every leaf: one vehicle per run; each is
-    discretised, a 6n × 6n matrix exponential per run). ``roads``: (N, n_steps + 1, n_road).
+    discretised, its own Φ, Γ0, Γ1 per run). ``roads``: (N, n_steps + 1, n_road).
     ``controller``/``ctrl_params``: default passive at each parameter set's own setting;
     ``ctrl_batched``: ``ctrl_params`` has a leading axis N (else shared). ``config``: a
     :class:`vehjax.simulate.SimConfig` (default ``SimConfig()``). Computes in the dtype of the

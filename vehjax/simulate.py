@@ -209,14 +209,17 @@ class Observation(NamedTuple):
 
 class SimState(NamedTuple):
     """Carry of the scan: state x = [q, qdot], actual damper coefficients c, the DOF
-    accelerations q̈ at t_k⁻, the velocity estimates of each damper's two ends (rows: body, to)
-    and the last road slope."""
+    accelerations q̈ at t_k⁻, the velocity estimates of each damper's two ends (rows: body, to),
+    the last road slope and ``vx = V x`` (each semi-active damper's ``b q̇``; carried because the
+    step's solve yields it, which saves a product with the state per step; a hand-made state must
+    set it to ``disc.V @ x``)."""
 
     x: jnp.ndarray
     c: jnp.ndarray
     qdd: jnp.ndarray
     v_est: jnp.ndarray
     udot: jnp.ndarray
+    vx: jnp.ndarray
 
 
 def initial_state(sys: LinearSystem, c0=None) -> SimState:
@@ -224,7 +227,7 @@ def initial_state(sys: LinearSystem, c0=None) -> SimState:
     n, ns, nr = sys.M.shape[0], sys.b.shape[0], sys.Kr.shape[1]
     dtype = sys.M.dtype
     c = sys.c_nom if c0 is None else jnp.asarray(c0, dtype)
-    return SimState(jnp.zeros(2 * n, dtype), c, jnp.zeros(n, dtype), jnp.zeros((2, ns), dtype), jnp.zeros(nr, dtype))
+    return SimState(jnp.zeros(2 * n, dtype), c, jnp.zeros(n, dtype), jnp.zeros((2, ns), dtype), jnp.zeros(nr, dtype), jnp.zeros(ns, dtype))
 
 
 def damper_end_accelerations(sys: LinearSystem, qdd):
@@ -262,10 +265,62 @@ def observe(sys: LinearSystem, config: SimConfig, state: SimState, u) -> Observa
     )
 
 
-def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, u0, u1, command) -> SimState:
+class StepMatrices(NamedTuple):
+    """The maps of one step, stacked so that a step is one product with ``[x, u0, u1, u̇, g0, dc1 l u̇]``
+    (row-vector form, ``v @ M``: under ``vmap`` a batch of states is one GEMM, no transposes)."""
+
+    big: jnp.ndarray  # (2n + 3 n_road + 2 ns, 2n + ns) -> [y, V y]
+    E1T: jnp.ndarray  # (ns, 2n)
+    accT: jnp.ndarray  # (2n + 2 n_road + ns, n): [x1, u1, u̇, g1] -> q̈
+    lT: jnp.ndarray  # (n_road, ns)
+
+
+def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
+    """Pure: the stacked maps of :func:`step` (computed once per rollout, outside its scan)."""
+    Minv = sys.Minv
+    R = jnp.concatenate([disc.Gu0, disc.Gu1, disc.Gv, disc.E0, -disc.E1], axis=1)  # [u0, u1, u̇, g0, dc1 l u̇] -> y
+    W = jnp.concatenate([jnp.concatenate([disc.Phi, R], axis=1), disc.V @ jnp.concatenate([disc.Phi, R], axis=1)])
+    acc = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C, Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T], axis=1)
+    return StepMatrices(big=W.T, E1T=disc.E1.T, accT=acc.T, lT=sys.l.T)
+
+
+def _small_solve(A, b):
+    """``solve(A, b)`` for a small (ns, ns) A: Gauss-Jordan elimination with partial pivoting,
+    unrolled over the entries, so every operation is elementwise and a batch under ``vmap`` is a
+    few fused loops (LAPACK's per-matrix calls dominate a batched step otherwise). Derivatives
+    by implicit differentiation (``lax.custom_linear_solve``: one more solve, with Aᵀ, instead of
+    differentiating through the elimination), forward and reverse mode alike."""
+    if A.shape[0] > 8:
+        return jnp.linalg.solve(A, b)
+    return jax.lax.custom_linear_solve(
+        lambda x: A @ x, b, solve=lambda _, r: _gauss_jordan(A, r), transpose_solve=lambda _, r: _gauss_jordan(A.T, r))
+
+
+def _gauss_jordan(A, b):
+    n = A.shape[0]
+    M = [[A[i, j] for j in range(n)] + [b[i]] for i in range(n)]
+    for k in range(n):
+        for i in range(k + 1, n):  # bring the largest |pivot| of column k to row k
+            swap = jnp.abs(M[i][k]) > jnp.abs(M[k][k])
+            for j in range(k, n + 1):
+                a, c = M[k][j], M[i][j]
+                M[k][j], M[i][j] = jnp.where(swap, c, a), jnp.where(swap, a, c)
+        inv = 1.0 / M[k][k]
+        for i in range(n):
+            if i != k:
+                f = M[i][k] * inv
+                for j in range(k + 1, n + 1):
+                    M[i][j] = M[i][j] - f * M[k][j]
+    return jnp.stack([M[i][n] / M[i][i] for i in range(n)])
+
+
+def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, u0, u1, command, mats: StepMatrices | None = None) -> SimState:
     """One step of dt from t_k to t_{k+1}: road samples u0 = u_k, u1 = u_{k+1}, damper ``command``
-    (N s/m, clipped to each damper's [min, max]). Pure; returns the state at t_{k+1}."""
+    (N s/m, clipped to each damper's [min, max]). Pure; returns the state at t_{k+1}. ``mats``:
+    :func:`step_matrices` of (sys, disc), if already at hand."""
     dt = config.dt
+    m = disc.Phi.shape[0]
+    mats = step_matrices(sys, disc) if mats is None else mats
     command = jnp.clip(command, sys.c_min, sys.c_max)
     udot = (u1 - u0) / dt
     c0 = state.c
@@ -274,19 +329,21 @@ def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, 
     else:
         c0 = c1 = command
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
-    road_v = sys.l @ udot
-    g0 = dc0 * (disc.V @ state.x - road_v)
-    y = disc.Phi @ state.x + disc.Gu0 @ u0 + disc.Gu1 @ u1 + disc.Gv @ udot + disc.E0 @ g0 - disc.E1 @ (dc1 * road_v)
+    road_v = udot @ mats.lT
+    g0 = dc0 * (state.vx - road_v)
+    yy = jnp.concatenate([state.x, u0, u1, udot, g0, dc1 * road_v]) @ mats.big
+    y, vy = yy[:m], yy[m:]
     ns = dc1.shape[0]
-    z = jnp.linalg.solve(jnp.eye(ns, dtype=y.dtype) - disc.S * dc1[None, :], disc.V @ y)
-    x1 = y + disc.E1 @ (dc1 * z)
-    qdd = accelerations(sys, x1, u1, udot, c1)
+    z = _small_solve(jnp.eye(ns, dtype=y.dtype) - disc.S * dc1[None, :], vy)  # = V x1
+    x1 = y + (dc1 * z) @ mats.E1T
+    g1 = dc1 * (z - road_v)
+    qdd = jnp.concatenate([x1, u1, udot, g1]) @ mats.accT  # = accelerations(sys, x1, u1, udot, c1)
     v_est = state.v_est
     if config.velocity_tau > 0:
         alpha = jnp.exp(-dt / config.velocity_tau)
         a_mean = 0.5 * damper_end_accelerations(sys, state.qdd + qdd)
         v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * a_mean
-    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot)
+    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z)
 
 
 class Trajectory(NamedTuple):
@@ -312,13 +369,15 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
     """:func:`rollout` from a given simulator and controller state; also returns the final ones
     (so a long run can go in chunks)."""
 
+    mats = step_matrices(sys, disc)
+
     def body(carry, u_pair):
         state, cstate = carry
         u0, u1 = u_pair
         obs = observe(sys, config, state, u0)
         command, cstate = controller.apply(ctrl_params, obs, cstate)
         command = jnp.clip(command, sys.c_min, sys.c_max)
-        new = step(sys, disc, config, state, u0, u1, command)
+        new = step(sys, disc, config, state, u0, u1, command, mats)
         c_start = state.c if config.damper_lag > 0 else command
         return (new, cstate), (state.x, c_start, new.udot)
 

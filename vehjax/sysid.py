@@ -60,6 +60,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import fnmatch
+import functools
 import json
 import math
 import re
@@ -74,6 +75,7 @@ from . import control
 from .assembly import as_jax
 from .data import FrfMeasurements, Measurements, frf_measurements, read_table, time_measurements
 from .model import AXES, Model, ModelError, parse_model
+from . import sharding
 from .simulate import SimConfig, discretize, linear_system, output_names, outputs, rollout
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
@@ -548,9 +550,13 @@ def _lm_step(spec: _Spec, tol, base, data, s: _LM) -> _LM:
     sens = norms / jnp.maximum(jnp.abs(dlog), 1e-300)
     alive = sens > _DEAD_SENSITIVITY * jnp.max(sens)
     inv = jnp.where(alive, 1.0 / jnp.where(alive, norms, 1.0), 0.0)
-    U, S, Vt = jnp.linalg.svd(J * inv[None, :], full_matrices=False)
+    # SVD of the tall Jₙ as QR, then the SVD of the small R (Jₙ = Q U_R S Vᵀ; what LAPACK does for
+    # a tall matrix anyway). Written out because a tall gesdd inside this program deadlocked XLA's
+    # CPU runtime when two devices ran it at once (2-CPU-device sharded fit_batch, jax 0.10.2)
+    Q, R = jnp.linalg.qr(J * inv[None, :])
+    UR, S, Vt = jnp.linalg.svd(R, full_matrices=False)
     coef = jnp.where(S > _RCOND * S[0], S / (S**2 + lam), 0.0)
-    delta = -(Vt.T @ (coef * (U.T @ r))) * inv
+    delta = -(Vt.T @ (coef * (UR.T @ (Q.T @ r)))) * inv
     pred = -(g @ delta + 0.5 * delta @ H @ delta)
     cosine = jnp.max(jnp.abs(g) / (jnp.sqrt(dg) * jnp.sqrt(2 * cost) + 1e-300))
     small_step = accept & ~first & (jnp.max(jnp.abs(s.z_try - s.z)) < xtol)
@@ -562,11 +568,13 @@ def _lm_step(spec: _Spec, tol, base, data, s: _LM) -> _LM:
     return jax.tree.map(lambda old, n: jnp.where(s.done, old, n), s, new)
 
 
-def _batched_step(spec, tol, base, data, state):
-    return jax.vmap(lambda b, d, s: _lm_step(spec, tol, b, d, s))(base, data, state)
+@functools.lru_cache(maxsize=16)
+def _sharded_step(spec, tol, mesh):
+    """The batched LM step split over the devices of ``mesh`` (None: every device; one device: a
+    plain jitted vmap). Takes and returns batches padded to the device count."""
+    return sharding.sharded_vmap(functools.partial(_lm_step, spec, tol), mesh=mesh, cut=False)
 
 
-_step_jit = jax.jit(_batched_step, static_argnums=(0, 1))
 _single_step_jit = jax.jit(_lm_step, static_argnums=(0, 1))  # a batch of one: no vmap (compiles faster)
 
 
@@ -785,11 +793,14 @@ def fit(model: Model, data, free: Sequence[str], *, bounds: dict | None = None, 
 
 def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence[str], *, bounds: dict | None = None,
               n_starts: int = 1, spread: float = 2.0, seed: int = 0, max_iter: int = 100, xtol: float = 1e-8,
-              ftol: float = 1e-10, gtol: float = 1e-10, max_rse: float = 0.5, progress: Callable | None = None) -> list[FitResult]:
+              ftol: float = 1e-10, gtol: float = 1e-10, max_rse: float = 0.5, progress: Callable | None = None,
+              mesh=None) -> list[FitResult]:
     """:func:`fit` for many datasets at once (a fleet of trucks), in one vmapped computation:
     every dataset of the same kind and shape (channels, samples, time step or frequencies).
-    ``model`` is one model (the common start) or one per dataset (same topology). Returns one
-    :class:`FitResult` per dataset."""
+    ``model`` is one model (the common start) or one per dataset (same topology). ``mesh``: a
+    ``jax.sharding.Mesh`` to split the batch (datasets × starts) over (default: every device,
+    :mod:`vehjax.sharding`; results equal the unsharded fit). Returns one :class:`FitResult` per
+    dataset."""
     datasets = list(datasets)
     if not datasets:
         raise ValueError("no datasets to fit")
@@ -834,16 +845,19 @@ def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence
             base = _stack([problems[b][1] for b, _ in starts])
             data_b = _stack([problems[b][2] for b, _ in starts])
             state = _lm_init(jnp.asarray(np.stack([z for _, z in starts])), m)
+            # split the batch over the devices (no-op on one device); padded members repeat the last
+            (base, data_b, state), _ = sharding.shard_batch((base, data_b, state), mesh)
+        n_members = len(starts)
         it = 0
         while it <= max_iter:  # the first call evaluates the starts
-            state = (_single_step_jit if single else _step_jit)(spec, tol, base, data_b, state)
-            done = np.asarray(state.done).reshape(-1)
+            state = _single_step_jit(spec, tol, base, data_b, state) if single else _sharded_step(spec, tol, mesh)(base, data_b, state)[0]
+            done = sharding.gather(state.done).reshape(-1)[:n_members]
             if progress is not None and it > 0:
-                progress(it, float(np.min(np.asarray(state.cost))), int(done.sum()), len(done))
+                progress(it, float(np.min(sharding.gather(state.cost).reshape(-1)[:n_members])), int(done.sum()), len(done))
             if done.all():
                 break
             it += 1
-        st = jax.tree.map(lambda x: np.asarray(x)[None] if single else np.asarray(x), state)
+        st = jax.tree.map(lambda x: np.asarray(x)[None], state) if single else sharding.gather(state, n_members)
     results = []
     for b, (mdl, d) in enumerate(zip(models, loaded)):
         members = [k for k, (bb, _) in enumerate(starts) if bb == b]
