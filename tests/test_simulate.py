@@ -215,3 +215,26 @@ def test_gradient_of_time_domain_loss_matches_finite_differences(truck, road_c60
         e = jnp.zeros(3).at[i].set(h)
         fd = (-f(theta + 2 * e) + 8 * f(theta + e) - 8 * f(theta - e) + f(theta - 2 * e)) / (12 * h)
         assert np.isclose(float(g[i]), float(fd), rtol=1e-4), (i, float(g[i]), float(fd))
+
+
+def test_model_without_semi_active_dampers_equals_passive_setting(x64):
+    """No semi-active damper (ns = 0: no solve in the step) against the same mounts declared
+    semi-active and driven at their own damping (the semi-active path at its passive point)."""
+    from conftest import model_from
+    from test_sysid import mini_doc
+
+    plain_doc, semi_doc = mini_doc(), mini_doc()
+    for m in plain_doc["mount"]:
+        m.pop("semi_active", None)
+    plain, semi = model_from(plain_doc), model_from(semi_doc)
+    assert not plain.topology.semi_active and len(semi.topology.semi_active) == 4
+    x, y = plain.road_channel_positions()
+    u = np.asarray(road.iso8608_channels(jax.random.PRNGKey(3), "C", 16.0, DT, 300, x, y))
+    names_p, vp = simulate(plain, u, config=SimConfig(dt=DT, damper_lag=0.0))
+    names_s, vs = simulate(semi, u, config=SimConfig(dt=DT, damper_lag=0.0))
+    common = [n for n in names_p if n in names_s]
+    assert "seat.az" in common and len(common) > 20
+    a = vp[:, [list(names_p).index(n) for n in common]]
+    b = vs[:, [list(names_s).index(n) for n in common]]
+    assert np.abs(a).max() > 0.1
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())

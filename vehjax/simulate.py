@@ -290,6 +290,8 @@ def _small_solve(A, b):
     few fused loops (LAPACK's per-matrix calls dominate a batched step otherwise). Derivatives
     by implicit differentiation (``lax.custom_linear_solve``: one more solve, with Aᵀ, instead of
     differentiating through the elimination), forward and reverse mode alike."""
+    if A.shape[0] == 0:  # no semi-active damper
+        return b
     if A.shape[0] > 8:
         return jnp.linalg.solve(A, b)
     return jax.lax.custom_linear_solve(
