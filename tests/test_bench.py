@@ -26,7 +26,7 @@ def quick():
 
 @pytest.mark.slow
 def test_quick_benchmark_schema(quick):
-    assert set(quick) >= {"machine", "rows"}
+    assert set(quick) >= {"machine", "rows", "targets"} and all(set(t) == {"target", "measured", "pass"} for t in quick["targets"])
     m = quick["machine"]
     for key in ("cpu", "cores", "devices", "versions", "mode", "date"):
         assert key in m
@@ -61,7 +61,9 @@ def test_quick_ratios_are_consistent(quick):
     assert {"sim/jax", "sim/jax-state-only", "sim/numpy-loop", "sim/solve_ivp", "limit/bare-product", "env/make_vec", "env/sb3",
             "env/SyncVectorEnv", "grad/forward", "grad/reverse", "assembly/jax-vmap", "assembly/numpy-loop"} <= names
     md = bench.markdown(quick)
-    assert md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in md
+    rows_md, _, targets_md = md.partition("\n\n| target")
+    assert rows_md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in rows_md
+    assert targets_md.count("\n|") + 1 == len(quick["targets"]) + 2
 
 
 def test_numpy_assembly_matches_jax():
@@ -84,3 +86,21 @@ def test_measure_interleaves_and_takes_the_best():
 def test_unknown_group_is_an_error():
     proc = subprocess.run([sys.executable, "-m", "vehjax.bench", "--only", "nope"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "unknown benchmark group" in proc.stderr
+
+
+def test_targets_read_the_ratios_off_the_rows():
+    def row(name, n, rate):
+        return {"name": name, "n": n, "seconds": 1.0, "steps_per_s": rate, "ratio": None, "vs": None, "note": ""}
+
+    rows = [row("limit/bare-product", 1024, 9.0), row("limit/bare-product+store", 1024, 4.0), row("sim/jax", 1024, 2.0),
+            row("sim/jax-state-only", 1024, 4.0), row("sim/numpy-loop", 1024, 0.03), row("env/make_vec", 64, 100.0),
+            row("env/sb3", 64, 100.0), row("env/SyncVectorEnv", 64, 4.0), row("grad/forward", 1, 10.0), row("grad/reverse", 1, 1.5)]
+    got = {t["target"]: (t["measured"], t["pass"]) for t in bench.targets({"machine": {}, "rows": rows})}
+    assert len(got) == 8  # the N = 4096 rows are missing: left out
+    assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"] == (4.5, False)
+    assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"] == (2.0, True)
+    assert got["N = 1024: simulation within 3x of the bare product (stepping (final state returned), vs the bare product)"] == (2.25, True)
+    assert got["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"][1] is False
+    assert got["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == (pytest.approx(4.0 / 0.03), True)
+    assert got["N = 64: vector env >= 20x Gymnasium's SyncVectorEnv"] == (25.0, True)
+    assert got["gradient <= 5x the forward run"] == (pytest.approx(10 / 1.5), False)

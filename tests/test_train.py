@@ -54,9 +54,44 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     for name, c in out["controllers"].items():
         assert np.all(bound >= np.array(c["per_road"]["mean_reward"]) - 1e-6), name
     assert out["controllers"]["passive_nominal"]["change_vs_nominal"] == 0.0
+    classes = {r["road_class"] for r in out["roads"]}
+    assert set(out["max_stroke_at_max_damping"]) == classes
+    for c in out["controllers"].values():  # the largest per class is the largest over the roads
+        assert set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke"]
 
 
 def test_parse_seeds():
     assert parse_seeds("1000-1003") == [1000, 1001, 1002, 1003] and parse_seeds("5,7") == [5, 7]
     with pytest.raises(ValueError, match="--seeds"):
         parse_seeds("a-b")
+
+
+def test_road_scaled_reward_divides_each_episode_by_its_own_road():
+    """The wrapper's reward equals the adapter's divided by sqrt(mean-square road velocity) of the
+    episode the reward belongs to, across the same-step autoreset (4 envs, 0.05 s episodes)."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from envs.sb3 import CabRideVecEnv
+    from train.__main__ import _road_scaled_reward_class, road_severity
+
+    def make():
+        env = VecMonitor(CabRideVecEnv(num_envs=4, duration=0.05))
+        env.seed(3)
+        return env
+
+    plain, scaled = make(), _road_scaled_reward_class()(make())
+    plain.reset(), scaled.reset()
+    base = plain.unwrapped.venv
+    n_steps, dt = base.config.n_steps, base.config.dt
+    rng = np.random.default_rng(0)
+    severities = []
+    for t in range(3 * n_steps):
+        if t % n_steps == 0:  # a new episode's roads (the same seeds in both)
+            severities.append(road_severity(base._state.road, dt))
+            assert np.all(severities[-1] > 0)
+        a = rng.uniform(-1, 1, (4, base.spec_.n_dampers)).astype(np.float32)
+        _, r_plain, done_p, _ = plain.step(a)
+        _, r_scaled, done_s, _ = scaled.step(a)
+        assert np.array_equal(done_p, done_s)
+        np.testing.assert_allclose(r_scaled, r_plain / np.sqrt(severities[-1]), rtol=1e-5)
+    assert len({tuple(s) for s in severities}) == 3  # the episodes had different roads

@@ -2,8 +2,9 @@
 
     python -m train [--profile quick|full] [--algo ppo|sac] [--out DIR] [--resume] [--seed 0]
 
-Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, VecNormalize) →
-algorithm → learn with checkpoints → final policy. Everything a run writes lies in ``--out``
+Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, the road-scaled
+training reward of :func:`road_severity`, VecNormalize) → algorithm → imitation warm start → learn
+with checkpoints → final policy. Everything a run writes lies in ``--out``
 (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the final policy and its
 observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
 Ctrl-C, written atomically: nothing is lost), ``progress.csv`` (SB3's log; TensorBoard too when
@@ -21,12 +22,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 PROFILES = {
     # minutes on a 2-core CPU: see the README for the measured time and result
     "quick": dict(timesteps=4_000_000, num_envs=64, n_steps=128, batch_size=1024, n_epochs=5, learning_rate=1e-4,
-                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2),
+                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2,
+                  reward_scale="road"),
     "full": dict(timesteps=30_000_000, num_envs=256, n_steps=128, batch_size=4096, n_epochs=5, learning_rate=1e-4,
-                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2),
+                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2,
+                 reward_scale="road"),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
 
@@ -38,12 +43,56 @@ def atomic_save(save, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def road_severity(road, dt: float):
+    """Mean-square road velocity of each episode's road channels, (N, T+1, n_road) -> (N,) (m²/s²):
+    what drives the ride (ISO 8608 roads: ∝ Gd(n0)·v), so r.m.s. responses scale with its root."""
+    road = np.asarray(road, np.float64)
+    return np.mean((np.diff(road, axis=-2) / dt) ** 2, axis=(-2, -1))
+
+
+def _road_scaled_reward_class():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class RoadScaledReward(VecEnvWrapper):
+        """Training reward = CabRide reward / sqrt(severity of the episode's road) (:func:`road_severity`,
+        relative to 1 m²/s²; VecNormalize rescales anyway). The environment's reward weighs each road by
+        its r.m.s.² (a class-D road 16× a class-B one at the same speed); the evaluation averages r.m.s.
+        over roads. Dividing by the root of the severity makes each road's weight in the gradient about
+        equal, as in the evaluation, and the returns of rough and smooth roads comparable. Logged
+        episode rewards (VecMonitor, below this wrapper) stay the environment's."""
+
+        def __init__(self, venv):
+            super().__init__(venv)
+            self.base = venv.unwrapped
+            self.scale = np.ones(venv.num_envs)
+
+        def _scales(self):
+            v = self.base.venv
+            return np.sqrt(np.maximum(road_severity(v._state.road, v.config.dt), 1e-12))
+
+        def reset(self):
+            obs = self.venv.reset()
+            self.scale = self._scales()
+            return obs
+
+        def step_wait(self):
+            obs, reward, done, infos = self.venv.step_wait()
+            reward = reward / self.scale  # the ended episodes' rewards: their own roads' scale
+            if done.any():
+                self.scale = np.where(done, self._scales(), self.scale)  # the new episodes' roads
+            return obs, reward.astype(np.float32), done, infos
+
+    return RoadScaledReward
+
+
 def make_env(profile: dict, seed: int, norm_path: Path | None = None):
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from envs.sb3 import CabRideVecEnv
 
     venv = VecMonitor(CabRideVecEnv(num_envs=profile["num_envs"], **profile.get("env", {})))
+    if profile.get("reward_scale") == "road":
+        venv = _road_scaled_reward_class()(venv)
     venv.seed(seed)
     if norm_path is not None and norm_path.exists():
         return VecNormalize.load(str(norm_path), venv)
@@ -68,7 +117,6 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     """Warm start: behaviour-clone the tuned ``teacher`` controller (``train/tuned_baselines.json``)
     into the policy's mean action and fit the value function to the teacher's discounted returns,
     on ``episodes`` episodes of every environment. PPO then improves on the teacher."""
-    import numpy as np
     import torch
 
     from envs.policies import ReferencePolicy
@@ -121,6 +169,8 @@ def main(argv=None) -> int:
     parser.add_argument("--timesteps", type=int, default=None, help="override the profile's total environment steps")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
+    parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
+                        help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
@@ -129,6 +179,8 @@ def main(argv=None) -> int:
         profile["timesteps"] = args.timesteps
     if args.num_envs is not None:
         profile["num_envs"] = args.num_envs
+    if args.reward_scale is not None:
+        profile["reward_scale"] = args.reward_scale
     if args.duration is not None:
         profile["env"] = {"duration": args.duration}
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")

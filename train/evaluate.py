@@ -14,7 +14,10 @@ semi-active controller could do (to the optimiser's accuracy).
 
 Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. (m/s²), its
 change against nominal passive (%), VDV (m/s^1.75), ISO 2631-1 comfort reaction, r.m.s. and max
-semi-active stroke (m), time over the stroke limit (s), mean reward per step. Plots (``--plots``):
+semi-active stroke (m; also the largest per road class, ``max_stroke_by_class``), time over the
+stroke limit (s), mean reward per step. ``max_stroke_at_max_damping``: the largest stroke per road
+class with every damper held at its maximum, about the least a fixed setting gives (is the stroke
+limit reachable at all on those roads?). Plots (``--plots``):
 seat acceleration PSD per controller with |Wk|², a time trace over a bump, the training curve.
 """
 
@@ -202,13 +205,22 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         entry["change_vs_nominal"] = float(np.mean(change))
         entry["max_stroke"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
+        entry["max_stroke_by_class"] = _by_class(roads, m["max_stroke"])
         entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
         result["controllers"][name] = entry
+    # the least stroke any damper setting gives, for scale: every damper held at its maximum
+    stiff = run_episodes(spec, params, lambda obs: np.ones((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed)
+    result["max_stroke_at_max_damping"] = _by_class(roads, summarise(stiff, config, config.dt)["max_stroke"])
     c = result["controllers"]
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
         c["policy"]["gap_closed"] = float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
     return result, runs, (spec, params, keys, gd0, speed)
+
+
+def _by_class(roads, values):
+    """The largest of ``values`` (one per road) on each road class."""
+    return {cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls)) for cls in sorted({r["road_class"] for r in roads})}
 
 
 def run_episodes_open_loop(spec, params, actions, keys, gd0, speed):
@@ -226,6 +238,11 @@ def table(result) -> str:
     if "gap_closed" in result["controllers"].get("policy", {}):
         g = result["controllers"]["policy"]["gap_closed"]
         rows.append(f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else "")
+    classes = result.get("max_stroke_at_max_damping", {})
+    if classes:
+        rows.append("\nmax stroke [mm] by road class: " + "; ".join(
+            f"{name} " + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in c["max_stroke_by_class"].items()) for name, c in result["controllers"].items()))
+        rows.append("every damper at its maximum (the least stroke a fixed setting gives): " + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in classes.items()))
     return "\n".join(rows)
 
 
@@ -293,9 +310,13 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
             fig = Figure(figsize=(6, 3.5), layout="constrained")
             FigureCanvasAgg(fig)
             ax = fig.add_subplot()
-            ax.plot(*zip(*pts))
+            steps, ret = (np.asarray(v) for v in zip(*pts))
+            ax.plot(steps, ret, lw=0.8, alpha=0.35, label="mean of the last episodes (random roads)")
+            w = min(25, len(ret))  # the returns swing with the roads' classes and speeds: a running mean shows the trend
+            ax.plot(steps[w - 1:], np.convolve(ret, np.ones(w) / w, mode="valid"), lw=2, label=f"running mean over {w} logs")
+            ax.legend(fontsize=8, loc="lower right")
             ax.set_xlabel("environment steps")
-            ax.set_ylabel("episode return (1000 steps)")
+            ax.set_ylabel("episode return (environment reward)")
             ax.set_title("training curve")
             ax.grid(True, alpha=0.3)
             fig.savefig(out / "training.png", dpi=110)

@@ -694,6 +694,29 @@ def _fmt(x, digits=3):
     return f"{x:.{digits}g}"
 
 
+def targets(result: dict) -> list[dict]:
+    """The issue's targets, read off the rows of one run: ``[{"target", "measured", "pass"}]``
+    (rows missing from a partial run, e.g. ``--quick`` or ``--only``, are left out). ``measured``
+    is a time-per-unit ratio (how many times slower the first row is than the second)."""
+    by = {f"{r['name']}@{r['n']}": r for r in result["rows"]}
+
+    def slower(a, b):  # time per unit of work of row a over that of row b
+        return by[b]["steps_per_s"] / by[a]["steps_per_s"] if a in by and b in by else None
+
+    checks = []
+    for n in (1024, 4096):
+        for row, vs, what in (("sim/jax", "limit/bare-product", "whole trajectory returned, vs the bare product"),
+                              ("sim/jax", "limit/bare-product+store", "whole trajectory returned, vs the bare product storing its trajectory"),
+                              ("sim/jax-state-only", "limit/bare-product", "stepping (final state returned), vs the bare product")):
+            checks.append((f"N = {n}: simulation within 3x of the bare product ({what})", slower(f"{row}@{n}", f"{vs}@{n}"), lambda x: x <= 3.0))
+    for row, what in (("sim/jax", "whole trajectory"), ("sim/jax-state-only", "stepping")):
+        checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0))
+    checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0))
+    checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0))
+    checks.append(("gradient <= 5x the forward run", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0))
+    return [{"target": t, "measured": float(x), "pass": bool(ok(x))} for t, x, ok in checks if x is not None]
+
+
 def markdown(result: dict) -> str:
     m = result["machine"]
     lines = [
@@ -707,6 +730,10 @@ def markdown(result: dict) -> str:
     for r in result["rows"]:
         lines.append(f"| {r['name']} | {r['n']} | {_fmt(r['seconds'])} | {_fmt(r['steps_per_s'])} | "
                      f"{_fmt(r['ratio'])} | {r['vs'] or ''} | {r['note'] or ''} |")
+    checks = result.get("targets") or targets(result)
+    if checks:
+        lines += ["", "| target | measured | |", "|---|---:|---|"]
+        lines += [f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} |" for c in checks]
     return "\n".join(lines)
 
 
@@ -723,9 +750,12 @@ def main(argv=None) -> int:
         result = run(settings, progress=lambda msg: print(msg, file=sys.stderr, flush=True), only=only)
     except ValueError as e:
         parser.error(str(e))
-    if args.out:
-        with open(args.out, "w") as f:
+    result["targets"] = targets(result)
+    if args.out:  # written whole or not at all
+        tmp = f"{args.out}.tmp"
+        with open(tmp, "w") as f:
             json.dump(result, f, indent=1)
+        os.replace(tmp, args.out)
     print(json.dumps(result, indent=1) if args.json else markdown(result))
     return 0
 
