@@ -65,9 +65,11 @@ from vehjax.simulate import (
     LinearSystem,
     SimConfig,
     SimState,
+    StepMatrices,
     initial_state,
     observe,
     step as sim_step,
+    step_matrices,
 )
 
 KMH = 1 / 3.6
@@ -124,6 +126,7 @@ class EnvParams(NamedTuple):
 
     sys: LinearSystem
     disc: Discrete
+    mats: StepMatrices  # the simulator step's stacked maps (computed once, in float64)
     seat_rows: jnp.ndarray  # (3, n) seat acceleration from q̈ (vehicle axes)
     rot_rows: jnp.ndarray  # (2, n) roll and pitch acceleration of the seat's body from q̈
     a_ref: jnp.ndarray  # () m/s²
@@ -166,6 +169,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         sys64, disc64 = system_jit(topo, as_jax(model.params), config.dt)
         a_ref = frf.road_weighted_rms(model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500))
         seat_rows = np.asarray(sys64.P[seat])
+        mats64 = step_matrices(sys64, disc64)
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
@@ -173,7 +177,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     filters = tuple(to32(comfort.design_discrete(w, config.dt)) for w in ("Wk", "Wd", "We"))
     spec = EnvSpec(config, tuple(map(float, x)), tuple(map(float, y)), n, len(topo.semi_active))
     params = EnvParams(
-        sys=to32(sys64), disc=to32(disc64), seat_rows=jnp.asarray(seat_rows, jnp.float32),
+        sys=to32(sys64), disc=to32(disc64), mats=to32(mats64), seat_rows=jnp.asarray(seat_rows, jnp.float32),
         rot_rows=jnp.asarray(rot, jnp.float32), a_ref=jnp.asarray(a_ref, jnp.float32), filters=filters,
     )
     return spec, params
@@ -263,7 +267,7 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     command = action_to_damping(params, action)
     k = state.k
     u0, u1 = state.road[k], state.road[k + 1]
-    sim = sim_step(sys, params.disc, sim_config(config), state.sim, u0, u1, command)
+    sim = sim_step(sys, params.disc, sim_config(config), state.sim, u0, u1, command, params.mats)
     qdd = sim.qdd
     seat_acc = params.seat_rows @ qdd
     rot_acc = params.rot_rows @ qdd

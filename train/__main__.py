@@ -57,9 +57,10 @@ def _road_scaled_reward_class():
         """Training reward = CabRide reward / sqrt(severity of the episode's road) (:func:`road_severity`,
         relative to 1 m²/s²; VecNormalize rescales anyway). The environment's reward weighs each road by
         its r.m.s.² (a class-D road 16× a class-B one at the same speed); the evaluation averages r.m.s.
-        over roads. Dividing by the root of the severity makes each road's weight in the gradient about
-        equal, as in the evaluation, and the returns of rough and smooth roads comparable. Logged
-        episode rewards (VecMonitor, below this wrapper) stay the environment's."""
+        over roads. Dividing by the root of the severity makes the training objective scale with each
+        road's r.m.s. (a class-D return 4× a class-B one instead of 16×), so its gradient weighs the
+        roads like the evaluation's mean r.m.s. (d rms = d(rms²) / (2 rms)). Logged episode rewards
+        (VecMonitor, below this wrapper) stay the environment's."""
 
         def __init__(self, venv):
             super().__init__(venv)
@@ -124,7 +125,7 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     from .tune_baselines import DEFAULT_OUT
 
     gains = json.loads(DEFAULT_OUT.read_text())["controllers"][teacher]["gains"]
-    base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor and VecNormalize
+    base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
     policy = ReferencePolicy(teacher, base.venv, gains)
     n_steps = base.config.n_steps
     obs = env.reset()
