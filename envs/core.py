@@ -126,7 +126,7 @@ class EnvParams(NamedTuple):
 
     sys: LinearSystem
     disc: Discrete
-    mats: StepMatrices  # the simulator step's stacked maps (computed once, in float64)
+    mats: StepMatrices  # step_matrices(sys, disc) in float64, cast: recompute it when replacing sys or disc
     seat_rows: jnp.ndarray  # (3, n) seat acceleration from q̈ (vehicle axes)
     rot_rows: jnp.ndarray  # (2, n) roll and pitch acceleration of the seat's body from q̈
     a_ref: jnp.ndarray  # () m/s²
