@@ -238,3 +238,24 @@ def test_model_without_semi_active_dampers_equals_passive_setting(x64):
     b = vs[:, [list(names_s).index(n) for n in common]]
     assert np.abs(a).max() > 0.1
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
+
+
+def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
+    """The step's stacked maps are a second writing of the EOM: after semi-active steps with a lag
+    and random commands, ``qdd`` equals :func:`accelerations` at the new state and ``vx`` equals V x."""
+    from vehjax.simulate import accelerations, initial_state, step
+
+    cfg = SimConfig(dt=DT, damper_lag=0.015)
+    sys = linear_system(truck.topology, as_jax(truck.params))
+    disc = discretize(sys, DT)
+    x, y = truck.road_channel_positions()
+    u = np.asarray(road.iso8608_channels(jax.random.PRNGKey(5), "D", 20.0, DT, 40, x, y))
+    rng = np.random.default_rng(0)
+    state = initial_state(sys)
+    for k in range(40):
+        cmd = rng.uniform(np.asarray(sys.c_min), np.asarray(sys.c_max))
+        state = step(sys, disc, cfg, state, jnp.asarray(u[k]), jnp.asarray(u[k + 1]), jnp.asarray(cmd))
+    want = accelerations(sys, state.x, jnp.asarray(u[40]), state.udot, state.c)
+    assert float(jnp.abs(want).max()) > 0.1
+    np.testing.assert_allclose(state.qdd, want, rtol=0, atol=1e-9 * float(jnp.abs(want).max()))
+    np.testing.assert_allclose(state.vx, disc.V @ state.x, rtol=0, atol=1e-12 * float(jnp.abs(disc.V @ state.x).max()))

@@ -279,7 +279,8 @@ def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
     """Pure: the stacked maps of :func:`step` (computed once per rollout, outside its scan)."""
     Minv = sys.Minv
     R = jnp.concatenate([disc.Gu0, disc.Gu1, disc.Gv, disc.E0, -disc.E1], axis=1)  # [u0, u1, u̇, g0, dc1 l u̇] -> y
-    W = jnp.concatenate([jnp.concatenate([disc.Phi, R], axis=1), disc.V @ jnp.concatenate([disc.Phi, R], axis=1)])
+    to_y = jnp.concatenate([disc.Phi, R], axis=1)
+    W = jnp.concatenate([to_y, disc.V @ to_y])  # -> [y, V y]
     acc = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C, Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T], axis=1)
     return StepMatrices(big=W.T, E1T=disc.E1.T, accT=acc.T, lT=sys.l.T)
 
