@@ -30,6 +30,9 @@ block  signal (along the damper axis; sampled before the action, t_k⁻)       s
 then one element: speed / 25 m/s. Every element is clipped to ±100 (the observation space's bounds). Blocks 4–5 are what a real controller estimates; skyhook and
 groundhook (:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the
 simulator's state, q / 0.05 and q̇ / 0.5, the previous action and the speed, for research.
+``history = K`` appends the signal blocks (0–5, or q and q̇ for ``"full"``) of the K previous
+steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
+signals' recent course (the rates a filter or observer would use) without a recurrent network.
 
 Reward. :math:`r = -\big(a_{wz}^2 + w_y a_{wy}^2 + (w_\phi \ddot\phi_{we})^2 + (w_\theta
 \ddot\theta_{we})^2\big)/a_{ref}^2 - p\sum_j \max(0, |s_j|/s_{lim} - 1)^2` with the seat's
@@ -98,6 +101,7 @@ class CabRideConfig:
     w_roll: float = 0.0  # m/rad
     w_pitch: float = 0.0  # m/rad
     observation: str = "sensors"
+    history: int = 0  # previous steps' signal blocks appended to the observation
 
     @property
     def n_steps(self) -> int:
@@ -115,10 +119,13 @@ class EnvSpec:
     n_dampers: int
 
     @property
+    def frame_size(self) -> int:
+        """Length of the signal blocks (the part of the observation that ``history`` repeats)."""
+        return 2 * self.n_dof if self.config.observation == "full" else 6 * self.n_dampers
+
+    @property
     def obs_size(self) -> int:
-        if self.config.observation == "full":
-            return 2 * self.n_dof + self.n_dampers + 1
-        return 7 * self.n_dampers + 1
+        return (1 + self.config.history) * self.frame_size + self.n_dampers + 1
 
 
 class EnvParams(NamedTuple):
@@ -142,6 +149,7 @@ class EnvState(NamedTuple):
     last_action: jnp.ndarray  # (n_dampers,)
     sum_aw2: jnp.ndarray  # () running Σ a_wz² (for the running weighted r.m.s.)
     diverged: jnp.ndarray  # () bool
+    history: jnp.ndarray  # (config.history, frame_size) previous steps' signal blocks, newest first
 
 
 def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
@@ -157,6 +165,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})")
     if config.observation not in ("sensors", "full"):
         raise ValueError(f"observation must be 'sensors' or 'full', got {config.observation!r}")
+    if not (isinstance(config.history, int) and config.history >= 0):
+        raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
         road_mod.iso8608_gd0(c)  # raises a clear error for a bad class
     lo, hi = config.speed_range
@@ -222,30 +232,33 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
     ``speed`` (m/s), e.g. a deterministic bump. Returns ``(obs, state)``."""
     road = jnp.asarray(road, jnp.float32)
     sys = params.sys
-    ns = sys.b.shape[0]
     filt = tuple(comfort.filter_init(f, (), jnp.float32) for f in (params.filters[0], params.filters[1], params.filters[2], params.filters[2]))
     state = EnvState(
         sim=initial_state(sys), road=road, speed=jnp.asarray(speed, jnp.float32), k=jnp.zeros((), jnp.int32), filt=filt,
         last_action=damping_to_action(params, sys.c_nom), sum_aw2=jnp.zeros((), jnp.float32), diverged=jnp.zeros((), bool),
+        history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32),
     )
     return observation(spec, params, state), state
 
 
-def observation(spec: EnvSpec, params: EnvParams, state: EnvState):
-    """The observation vector (float32) of the module docstring."""
+def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
+    """The signal blocks of the observation (``frame_size``,), scaled, before clipping."""
     config = spec.config
-    speed = jnp.reshape(state.speed / SPEED_SCALE, (1,))
     if config.observation == "full":
         n = params.sys.M.shape[0]
         x = state.sim.x
-        obs = jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE, state.last_action, speed])
-    else:
-        u = state.road[state.k]
-        o = observe(params.sys, sim_config(config), state.sim, u)
-        obs = jnp.concatenate([
-            o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
-            o.v_body / VEL_SCALE, o.v_to / VEL_SCALE, state.last_action, speed,
-        ])
+        return jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE])
+    o = observe(params.sys, sim_config(config), state.sim, state.road[state.k])
+    return jnp.concatenate([
+        o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
+        o.v_body / VEL_SCALE, o.v_to / VEL_SCALE,
+    ])
+
+
+def observation(spec: EnvSpec, params: EnvParams, state: EnvState):
+    """The observation vector (float32) of the module docstring."""
+    speed = jnp.reshape(state.speed / SPEED_SCALE, (1,))
+    obs = jnp.concatenate([signals(spec, params, state), state.last_action, speed, state.history.reshape(-1)])
     return jnp.clip(jnp.where(state.diverged, 0.0, obs), -OBS_BOUND, OBS_BOUND).astype(jnp.float32)
 
 
@@ -285,9 +298,12 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
     reward = jnp.where(diverged, 0.0, reward)
     sum_aw2 = state.sum_aw2 + az**2
+    history = state.history
+    if config.history > 0:
+        history = jnp.concatenate([signals(spec, params, state)[None].astype(jnp.float32), history[:-1]])
     new = EnvState(
         sim=sim, road=state.road, speed=state.speed, k=k + 1, filt=(fz, fy, fr, fp),
-        last_action=jnp.clip(action, -1.0, 1.0).astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged,
+        last_action=jnp.clip(action, -1.0, 1.0).astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,
     )
     truncated = (k + 1 >= config.n_steps) | diverged
     info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged)

@@ -49,6 +49,24 @@ def test_spaces_and_documented_observation(env):
     np.testing.assert_allclose(obs[8:12] * spec.config.stroke_limit, stroke, rtol=1e-4, atol=1e-7)
 
 
+def test_history_appends_the_previous_steps_signals_newest_first():
+    """``history=2``: the observation is the plain one followed by the signal blocks (0-5) of the two
+    previous steps, zeros before the first; the dynamics and the reward are the plain env's."""
+    plain, hist = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", history=2, **SHORT)
+    assert hist.observation_space.shape == (29 + 2 * 24,)
+    actions = np.random.default_rng(1).uniform(-1, 1, (30, 4)).astype(np.float32)
+    obs_p, rew_p, _ = rollout(plain, 3, actions)
+    obs_h, rew_h, _ = rollout(hist, 3, actions)
+    np.testing.assert_array_equal(obs_h[:, :29], obs_p)
+    np.testing.assert_array_equal(rew_h, rew_p)
+    assert np.abs(obs_p[1:, :24]).max() > 0.01
+    zeros = np.zeros((1, 24), np.float32)
+    np.testing.assert_array_equal(obs_h[:, 29:53], np.concatenate([zeros, obs_p[:-1, :24]]))  # one step back
+    np.testing.assert_array_equal(obs_h[:, 53:77], np.concatenate([zeros, zeros, obs_p[:-2, :24]]))  # two back
+    with pytest.raises(ValueError, match="history must be an integer >= 0"):
+        gym.make("CabRide-v0", history=-1)
+
+
 def rollout(e, seed, actions, options=None):
     obs, _ = e.reset(seed=seed, options=options)
     out = [obs]

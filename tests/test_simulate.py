@@ -242,8 +242,9 @@ def test_model_without_semi_active_dampers_equals_passive_setting(x64):
 
 def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     """The step's stacked maps are a second writing of the EOM: after semi-active steps with a lag
-    and random commands, ``qdd`` equals :func:`accelerations` at the new state and ``vx`` equals V x."""
-    from vehjax.simulate import accelerations, initial_state, step
+    and random commands, ``qdd`` equals :func:`accelerations` at the new state, ``vx`` equals V x and
+    ``a_end`` equals :func:`damper_end_accelerations` of ``qdd``."""
+    from vehjax.simulate import accelerations, damper_end_accelerations, initial_state, step
 
     cfg = SimConfig(dt=DT, damper_lag=0.015)
     sys = linear_system(truck.topology, as_jax(truck.params))
@@ -259,3 +260,6 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     assert float(jnp.abs(want).max()) > 0.1
     np.testing.assert_allclose(state.qdd, want, rtol=0, atol=1e-9 * float(jnp.abs(want).max()))
     np.testing.assert_allclose(state.vx, disc.V @ state.x, rtol=0, atol=1e-12 * float(jnp.abs(disc.V @ state.x).max()))
+    ends = damper_end_accelerations(sys, want)
+    assert float(jnp.abs(ends).max()) > 0.1
+    np.testing.assert_allclose(state.a_end, ends, rtol=0, atol=1e-9 * float(jnp.abs(ends).max()))

@@ -170,6 +170,8 @@ def main(argv=None) -> int:
     parser.add_argument("--timesteps", type=int, default=None, help="override the profile's total environment steps")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
+    parser.add_argument("--history", type=int, default=None,
+                        help="previous steps' sensor signals in the observation (CabRide history=; default: the profile's)")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -182,8 +184,11 @@ def main(argv=None) -> int:
         profile["num_envs"] = args.num_envs
     if args.reward_scale is not None:
         profile["reward_scale"] = args.reward_scale
+    profile["env"] = dict(profile.get("env", {}))
     if args.duration is not None:
-        profile["env"] = {"duration": args.duration}
+        profile["env"]["duration"] = args.duration
+    if args.history is not None:
+        profile["env"]["history"] = args.history
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)

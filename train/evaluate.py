@@ -159,6 +159,18 @@ class LearnedPolicy:
         self.algo = algo
         norm = path.with_name("vecnormalize.pkl") if path.name == "policy.zip" else path.with_name(path.stem + "_vecnormalize.pkl")
         self.norm = pickle.loads(norm.read_bytes()) if norm.exists() else None
+        # the observation options it was trained with (run.json of python -m train), for the evaluation env
+        run = path.with_name("run.json")
+        env = json.loads(run.read_text()).get("env", {}) if run.exists() else {}
+        if env.get("observation", "sensors") != "sensors":
+            raise ValueError(f"{path}: trained on observation={env['observation']!r}; evaluation runs the sensor observation")
+        self.env_options = {"history": int(env.get("history", 0))}
+
+    def check(self, spec) -> None:
+        """A clear error when the policy's observation does not match the environment's."""
+        shape = tuple(self.algo.observation_space.shape)
+        if shape != (spec.obs_size,):
+            raise ValueError(f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) (history={spec.config.history})")
 
     def __call__(self, obs):
         if self.norm is not None:
@@ -173,8 +185,12 @@ def reference(spec, params, name, gains):
 
 
 def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=200, log=print, duration=None):
-    config = make_config() if duration is None else make_config(duration=duration)
+    learned = LearnedPolicy(policy_path) if policy_path is not None else None
+    options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
+    config = make_config(**options) if duration is None else make_config(duration=duration, **options)
     _, spec, params = core.make_cached(config)
+    if learned is not None:
+        learned.check(spec)
     keys, gd0, speed, roads = evaluation_roads(config, seeds)
     tuned = json.loads(Path(baselines_path).read_text())["controllers"] if Path(baselines_path).exists() else None
     if tuned is None:
@@ -182,8 +198,8 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     acts = {"passive_nominal": reference(spec, params, "passive", default_gains(spec, params, "passive"))}
     for name in ("passive", "skyhook", "groundhook", "hybrid"):
         acts[f"{name}_tuned"] = reference(spec, params, name, tuned[name]["gains"])
-    if policy_path is not None:
-        acts = {"policy": LearnedPolicy(policy_path), **acts}
+    if learned is not None:
+        acts = {"policy": learned, **acts}
     runs = {}
     for name, act in acts.items():
         t0 = time.perf_counter()

@@ -5,13 +5,15 @@ what to read (absolute times on a shared machine move with its load). Rows:
 
 - ``assembly/*``: M, C, K of ``n`` truck48 parameter variants, ``jax.vmap`` (one jitted call)
   vs a plain NumPy loop over the variants (the same formulas, written in NumPy).
-- ``sim/*``: truck48, passive dampers, ``steps`` steps at 100 Hz (default damper lag and velocity
-  estimators) from rest over ISO 8608 class-C roads, for ``n`` environments: the JAX batched
-  ``rollout`` (``jit(vmap(...))``, float32 like the environment, the whole trajectory returned),
-  the same with only the final state returned (the time stepping without the trajectory's
-  memory traffic), a NumPy reference with the same discretised matrices (a Python loop over
-  environments and steps; for large ``n`` timed on a subset of environments and scaled, noted),
-  NumPy vectorised over the environments, and ``scipy.integrate.solve_ivp`` (RK45) for n = 1.
+- ``sim/*``: truck48, passive dampers through the semi-active update (default damper lag),
+  ``steps`` steps at 100 Hz from rest over ISO 8608 class-C roads, for ``n`` environments: the
+  JAX batched ``rollout`` (``jit(vmap(...))``, float32 like the environment, the whole trajectory
+  returned), the same with only the final state returned (the time stepping without the
+  trajectory's memory traffic), a NumPy reference with the same discretised matrices (a Python
+  loop over environments and steps; for large ``n`` timed on a subset of environments and
+  scaled, noted), NumPy vectorised over the environments, and ``scipy.integrate.solve_ivp``
+  (RK45) for n = 1. A passive controller reads no sensor, so neither side computes q̈ or the
+  velocity estimators (XLA compiles them out of the scan; the NumPy reference leaves them out).
 - ``limit/*``: the bare batched product of the same shape, ``X @ Phi.T`` with X (n, n_state),
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
@@ -308,32 +310,28 @@ def bench_assembly(s: Settings) -> list[Row]:
 
 
 class NumpySim:
-    """:func:`vehjax.simulate.step` in NumPy for a passive command, on one state (2n,) or a batch
-    (N, 2n): the same discretised matrices, the same semi-active update (the ns × ns solve), the
-    same damper lag and velocity estimators."""
+    """What a passive rollout of :func:`vehjax.simulate.step` computes, in NumPy, on one state (2n,)
+    or a batch (N, 2n): the same discretised matrices, the same semi-active update (the ns × ns
+    solve) and damper lag. Not q̈ or the velocity estimators: only a controller that reads them
+    needs them, and the jitted passive scan compiles them away, so neither side computes them."""
 
     def __init__(self, sys, disc, config):
         self.s, self.d, self.cfg = sys, disc, config
         self.n = sys.M.shape[0]
         self.lag = math.exp(-config.dt / config.damper_lag) if config.damper_lag > 0 else None
-        self.alpha = math.exp(-config.dt / config.velocity_tau) if config.velocity_tau > 0 else None
-        self.b_body = sys.b + sys.b_to
         self.eye = np.eye(sys.b.shape[0], dtype=sys.M.dtype)
         # transposes, made contiguous once
         self.T = {k: np.ascontiguousarray(getattr(disc, k).T) for k in ("Phi", "Gu0", "Gu1", "Gv", "E0", "E1", "V")}
-        self.KT, self.CT, self.KrT, self.CrT = (np.ascontiguousarray(a.T) for a in (sys.K, sys.C, sys.Kr, sys.Cr))
-        self.MinvT, self.lT, self.bT = np.ascontiguousarray(sys.Minv.T), np.ascontiguousarray(sys.l.T), np.ascontiguousarray(sys.b.T)
-        self.b_bodyT, self.b_toT = np.ascontiguousarray(self.b_body.T), np.ascontiguousarray(sys.b_to.T)
+        self.lT = np.ascontiguousarray(sys.l.T)
 
     def initial(self, batch=()):
         s, dtype = self.s, self.s.M.dtype
-        ns, nr = s.b.shape[0], s.Kr.shape[1]
-        z = lambda *shape: np.zeros(batch + shape, dtype)  # noqa: E731
-        return [z(2 * self.n), np.broadcast_to(s.c_nom, batch + (ns,)).copy(), z(self.n), z(2, ns), z(nr)]
+        ns = s.b.shape[0]
+        return [np.zeros(batch + (2 * self.n,), dtype), np.broadcast_to(s.c_nom, batch + (ns,)).copy()]
 
     def step(self, state, u0, u1, command):
-        s, T, n, dt = self.s, self.T, self.n, self.cfg.dt
-        x, c0, qdd, v_est, _ = state
+        s, T, dt = self.s, self.T, self.cfg.dt
+        x, c0 = state
         command = np.clip(command, s.c_min, s.c_max)
         udot = (u1 - u0) / dt
         if self.lag is not None:
@@ -346,16 +344,7 @@ class NumpySim:
         y = x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + g0 @ T["E0"] - (dc1 * road_v) @ T["E1"]
         A = self.eye - self.d.S * dc1[..., None, :]
         z = np.linalg.solve(A, (y @ T["V"])[..., None])[..., 0]
-        x1 = y + (dc1 * z) @ T["E1"]
-        q, qd = x1[..., :n], x1[..., n:]
-        g = dc1 * (qd @ self.bT - road_v)
-        force = -q @ self.KT - qd @ self.CT + u1 @ self.KrT + udot @ self.CrT - g @ s.b
-        qdd1 = force @ self.MinvT
-        if self.alpha is not None:
-            a = 0.5 * (qdd + qdd1)
-            ends = np.stack([a @ self.b_bodyT, a @ self.b_toT], axis=-2)
-            v_est = self.alpha * v_est + self.cfg.velocity_tau * (1 - self.alpha) * ends
-        return [x1, c1, qdd1, v_est, udot]
+        return [y + (dc1 * z) @ T["E1"], c1]
 
     def run_one(self, road, command):
         """One environment: road (T+1, n_road) -> states x (T+1, 2n)."""

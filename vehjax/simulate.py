@@ -210,9 +210,11 @@ class Observation(NamedTuple):
 class SimState(NamedTuple):
     """Carry of the scan: state x = [q, qdot], actual damper coefficients c, the DOF
     accelerations q̈ at t_k⁻, the velocity estimates of each damper's two ends (rows: body, to),
-    the last road slope and ``vx = V x`` (each semi-active damper's ``b q̇``; carried because the
-    step's solve yields it, which saves a product with the state per step; a hand-made state must
-    set it to ``disc.V @ x``)."""
+    the last road slope, ``vx = V x`` (each semi-active damper's ``b q̇``) and ``a_end``, the
+    accelerations of each damper's two ends (:func:`damper_end_accelerations` of ``qdd``). ``vx``
+    and ``a_end`` are carried because the step's fused product yields them (saving products per
+    step); a hand-made state must set them to ``disc.V @ x`` and
+    ``damper_end_accelerations(sys, qdd)``."""
 
     x: jnp.ndarray
     c: jnp.ndarray
@@ -220,6 +222,7 @@ class SimState(NamedTuple):
     v_est: jnp.ndarray
     udot: jnp.ndarray
     vx: jnp.ndarray
+    a_end: jnp.ndarray
 
 
 def initial_state(sys: LinearSystem, c0=None) -> SimState:
@@ -227,7 +230,8 @@ def initial_state(sys: LinearSystem, c0=None) -> SimState:
     n, ns, nr = sys.M.shape[0], sys.b.shape[0], sys.Kr.shape[1]
     dtype = sys.M.dtype
     c = sys.c_nom if c0 is None else jnp.asarray(c0, dtype)
-    return SimState(jnp.zeros(2 * n, dtype), c, jnp.zeros(n, dtype), jnp.zeros((2, ns), dtype), jnp.zeros(nr, dtype), jnp.zeros(ns, dtype))
+    return SimState(jnp.zeros(2 * n, dtype), c, jnp.zeros(n, dtype), jnp.zeros((2, ns), dtype), jnp.zeros(nr, dtype), jnp.zeros(ns, dtype),
+                    jnp.zeros((2, ns), dtype))
 
 
 def damper_end_accelerations(sys: LinearSystem, qdd):
@@ -258,20 +262,28 @@ def observe(sys: LinearSystem, config: SimConfig, state: SimState, u) -> Observa
         v_rel=sys.b @ qd - sys.l @ state.udot,
         v_body=v_body,
         v_to=v_to,
-        a_body=(sys.b + sys.b_to) @ state.qdd,
-        a_to=sys.b_to @ state.qdd,
+        a_body=state.a_end[0],
+        a_to=state.a_end[1],
         c_min=sys.c_min,
         c_max=sys.c_max,
     )
 
 
 class StepMatrices(NamedTuple):
-    """The maps of one step, stacked so that a step is one product with ``[x, u0, u1, u̇, g0, dc1 l u̇]``
-    (row-vector form, ``v @ M``: under ``vmap`` a batch of states is one GEMM, no transposes)."""
+    r"""The maps of one step, stacked so that a step is one product with
+    ``v = [x, u0, u1, u̇, g0, dc1 l u̇]`` and a rank-ns correction (row-vector form, ``v @ M``:
+    under ``vmap`` a batch of states is one GEMM, no transposes). With ``w = dc1 z``
+    (``z = V x1`` from the small solve) and D the damper-end rows of :func:`damper_end_accelerations`:
 
-    big: jnp.ndarray  # (2n + 3 n_road + 2 ns, 2n + ns) -> [y, V y]
-    E1T: jnp.ndarray  # (ns, 2n)
-    accT: jnp.ndarray  # (2n + 2 n_road + ns, n): [x1, u1, u̇, g1] -> q̈
+    .. math:: [x_1, D\ddot q_1] = v\,\mathrm{big}_{[:, :-n_s]} + w\,\mathrm{corr},
+              \qquad V y = v\,\mathrm{big}_{[:, -n_s:]},
+
+    since :math:`x_1 = y + E_1 w` and :math:`\ddot q_1 = A_x x_1 + A_u u_1 + A_{\dot u}\dot u + A_g g_1`
+    with :math:`g_1 = w - dc_1 l\dot u` (A: the rows of :func:`accelerations`, ``accT``)."""
+
+    big: jnp.ndarray  # (2n + 3 n_road + 2 ns, 2n + 3 ns) -> [y, D q̈ part, V y]
+    corr: jnp.ndarray  # (ns, 2n + 2 ns): w -> the rest of [x1, D q̈1]
+    accT: jnp.ndarray  # (2n + 2 n_road + ns, n): [x1, u1, u̇, g1] -> q̈1
     lT: jnp.ndarray  # (n_road, ns)
 
 
@@ -280,9 +292,15 @@ def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
     Minv = sys.Minv
     R = jnp.concatenate([disc.Gu0, disc.Gu1, disc.Gv, disc.E0, -disc.E1], axis=1)  # [u0, u1, u̇, g0, dc1 l u̇] -> y
     to_y = jnp.concatenate([disc.Phi, R], axis=1)
-    W = jnp.concatenate([to_y, disc.V @ to_y])  # -> [y, V y]
-    acc = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C, Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T], axis=1)
-    return StepMatrices(big=W.T, E1T=disc.E1.T, accT=acc.T, lT=sys.l.T)
+    Ax = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C], axis=1)
+    Au, Aud, Ag = Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
+    direct = jnp.concatenate([jnp.zeros_like(Ax), jnp.zeros_like(Au), Au, Aud, jnp.zeros_like(Ag), -Ag], axis=1)  # u1, u̇, g1 = w - dc1 l u̇
+    to_qdd = Ax @ to_y + direct
+    D = jnp.concatenate([sys.b + sys.b_to, sys.b_to])  # (2 ns, n)
+    W = jnp.concatenate([to_y, D @ to_qdd, disc.V @ to_y])
+    corr = jnp.concatenate([disc.E1, D @ (Ax @ disc.E1 + Ag)])
+    acc = jnp.concatenate([Ax, Au, Aud, Ag], axis=1)
+    return StepMatrices(big=W.T, corr=corr.T, accT=acc.T, lT=sys.l.T)
 
 
 def _small_solve(A, b):
@@ -335,18 +353,20 @@ def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, 
     road_v = udot @ mats.lT
     g0 = dc0 * (state.vx - road_v)
     yy = jnp.concatenate([state.x, u0, u1, udot, g0, dc1 * road_v]) @ mats.big
-    y, vy = yy[:m], yy[m:]
     ns = dc1.shape[0]
-    z = _small_solve(jnp.eye(ns, dtype=y.dtype) - disc.S * dc1[None, :], vy)  # = V x1
-    x1 = y + (dc1 * z) @ mats.E1T
-    g1 = dc1 * (z - road_v)
-    qdd = jnp.concatenate([x1, u1, udot, g1]) @ mats.accT  # = accelerations(sys, x1, u1, udot, c1)
+    vy = yy[m + 2 * ns :]
+    z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
+    w = dc1 * z
+    rest = yy[: m + 2 * ns] + w @ mats.corr  # [x1, D q̈1]
+    x1, a_end = rest[:m], rest[m:].reshape(2, ns)
+    # q̈1 = accelerations(sys, x1, u1, u̇, c1), with g1 = w - dc1 l u̇; a separate product, so a
+    # rollout that never reads q̈ (a passive one) has it compiled away
+    qdd = jnp.concatenate([x1, u1, udot, w - dc1 * road_v]) @ mats.accT
     v_est = state.v_est
     if config.velocity_tau > 0:
         alpha = jnp.exp(-dt / config.velocity_tau)
-        a_mean = 0.5 * damper_end_accelerations(sys, state.qdd + qdd)
-        v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * a_mean
-    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z)
+        v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
+    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
 class Trajectory(NamedTuple):
