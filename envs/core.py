@@ -165,7 +165,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})")
     if config.observation not in ("sensors", "full"):
         raise ValueError(f"observation must be 'sensors' or 'full', got {config.observation!r}")
-    if not (isinstance(config.history, int) and config.history >= 0):
+    if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
         road_mod.iso8608_gd0(c)  # raises a clear error for a bad class
@@ -300,7 +300,7 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     sum_aw2 = state.sum_aw2 + az**2
     history = state.history
     if config.history > 0:
-        history = jnp.concatenate([signals(spec, params, state)[None].astype(jnp.float32), history[:-1]])
+        history = jnp.concatenate([signals(spec, params, state)[None], history[:-1]])
     new = EnvState(
         sim=sim, road=state.road, speed=state.speed, k=k + 1, filt=(fz, fy, fr, fp),
         last_action=jnp.clip(action, -1.0, 1.0).astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,

@@ -47,6 +47,11 @@ def test_spaces_and_documented_observation(env):
     n = spec.n_dof
     stroke = np.asarray(params.sys.b @ state.sim.x[:n])
     np.testing.assert_allclose(obs[8:12] * spec.config.stroke_limit, stroke, rtol=1e-4, atol=1e-7)
+    # blocks 0-1: the accelerometers along each damper, = the ends' rows times q̈ (float32 paths)
+    qdd = np.asarray(state.sim.qdd, np.float64)
+    ends = np.stack([np.asarray(params.sys.b + params.sys.b_to, np.float64) @ qdd, np.asarray(params.sys.b_to, np.float64) @ qdd])
+    assert np.abs(ends).max() > 0.05
+    np.testing.assert_allclose(obs[:8] * core.ACC_SCALE, ends.reshape(-1), rtol=0, atol=1e-4 * np.abs(ends).max())
 
 
 def test_history_appends_the_previous_steps_signals_newest_first():
@@ -57,14 +62,19 @@ def test_history_appends_the_previous_steps_signals_newest_first():
     actions = np.random.default_rng(1).uniform(-1, 1, (30, 4)).astype(np.float32)
     obs_p, rew_p, _ = rollout(plain, 3, actions)
     obs_h, rew_h, _ = rollout(hist, 3, actions)
-    np.testing.assert_array_equal(obs_h[:, :29], obs_p)
-    np.testing.assert_array_equal(rew_h, rew_p)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731 (two compiled programs)
+    close(obs_h[:, :29], obs_p)
+    close(rew_h, rew_p)
     assert np.abs(obs_p[1:, :24]).max() > 0.01
     zeros = np.zeros((1, 24), np.float32)
-    np.testing.assert_array_equal(obs_h[:, 29:53], np.concatenate([zeros, obs_p[:-1, :24]]))  # one step back
-    np.testing.assert_array_equal(obs_h[:, 53:77], np.concatenate([zeros, zeros, obs_p[:-2, :24]]))  # two back
-    with pytest.raises(ValueError, match="history must be an integer >= 0"):
-        gym.make("CabRide-v0", history=-1)
+    close(obs_h[:, 29:53], np.concatenate([zeros, obs_p[:-1, :24]]))  # one step back
+    close(obs_h[:, 53:77], np.concatenate([zeros, zeros, obs_p[:-2, :24]]))  # two back
+    # a new episode starts with an empty history
+    obs0, _ = hist.reset(seed=4)
+    np.testing.assert_array_equal(obs0[29:], 0.0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="history must be an integer >= 0"):
+            gym.make("CabRide-v0", history=bad)
 
 
 def rollout(e, seed, actions, options=None):

@@ -242,9 +242,10 @@ def test_model_without_semi_active_dampers_equals_passive_setting(x64):
 
 def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     """The step's stacked maps are a second writing of the EOM: after semi-active steps with a lag
-    and random commands, ``qdd`` equals :func:`accelerations` at the new state, ``vx`` equals V x and
-    ``a_end`` equals :func:`damper_end_accelerations` of ``qdd``."""
-    from vehjax.simulate import accelerations, damper_end_accelerations, initial_state, step
+    and random commands, ``qdd`` equals :func:`accelerations` at the new state, ``vx`` equals V x,
+    ``a_end`` (what the sensors read) equals :func:`damper_end_accelerations` of ``qdd``, and the
+    velocity estimates follow their recurrence on those accelerations."""
+    from vehjax.simulate import accelerations, damper_end_accelerations, initial_state, observe, step
 
     cfg = SimConfig(dt=DT, damper_lag=0.015)
     sys = linear_system(truck.topology, as_jax(truck.params))
@@ -253,9 +254,18 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     u = np.asarray(road.iso8608_channels(jax.random.PRNGKey(5), "D", 20.0, DT, 40, x, y))
     rng = np.random.default_rng(0)
     state = initial_state(sys)
+    alpha = np.exp(-DT / cfg.velocity_tau)
+    v_est, ends_before = np.zeros((2, sys.b.shape[0])), np.zeros((2, sys.b.shape[0]))
     for k in range(40):
         cmd = rng.uniform(np.asarray(sys.c_min), np.asarray(sys.c_max))
         state = step(sys, disc, cfg, state, jnp.asarray(u[k]), jnp.asarray(u[k + 1]), jnp.asarray(cmd))
+        # the estimators integrate the trapezoidal mean of the end accelerations from the EOM
+        ends_after = np.asarray(damper_end_accelerations(sys, accelerations(sys, state.x, jnp.asarray(u[k + 1]), state.udot, state.c)))
+        v_est = alpha * v_est + cfg.velocity_tau * (1 - alpha) * 0.5 * (ends_before + ends_after)
+        ends_before = ends_after
+    np.testing.assert_allclose(state.v_est, v_est, rtol=0, atol=1e-9 * np.abs(v_est).max())
+    obs = observe(sys, cfg, state, jnp.asarray(u[40]))
+    np.testing.assert_allclose(np.stack([obs.a_body, obs.a_to]), ends_before, rtol=0, atol=1e-9 * np.abs(ends_before).max())
     want = accelerations(sys, state.x, jnp.asarray(u[40]), state.udot, state.c)
     assert float(jnp.abs(want).max()) > 0.1
     np.testing.assert_allclose(state.qdd, want, rtol=0, atol=1e-9 * float(jnp.abs(want).max()))

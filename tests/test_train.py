@@ -9,7 +9,7 @@ from train.__main__ import main as train_main
 from train.evaluate import CONTROLLERS, main as evaluate_main, parse_seeds
 from train.tune_baselines import DEFAULT_OUT
 
-TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1"]
+TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1", "--history", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def test_training_writes_everything(trained):
     for name in ("policy.zip", "vecnormalize.pkl", "checkpoint.zip", "checkpoint_vecnormalize.pkl", "progress.csv", "run.json"):
         assert (trained / name).exists(), name
     run = json.loads((trained / "run.json").read_text())
-    assert run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and "train_minutes" in run
+    assert run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and run["env"]["history"] == 1 and "train_minutes" in run
     assert not list(trained.glob(".*tmp*"))  # atomic writes left no temporaries
 
 
@@ -31,9 +31,17 @@ def test_checkpoint_resumes(trained):
     from stable_baselines3 import PPO
 
     before = PPO.load(str(trained / "checkpoint.zip")).num_timesteps
-    assert train_main(TINY[:1] + ["1024"] + TINY[2:] + ["--out", str(trained), "--resume"]) == 0
+    assert TINY[-2:] == ["--history", "1"]  # left out: --resume takes the environment from run.json
+    assert train_main(TINY[:1] + ["1024"] + TINY[2:-2] + ["--out", str(trained), "--resume"]) == 0
     after = PPO.load(str(trained / "checkpoint.zip")).num_timesteps
     assert before >= 512 and after >= 1024 and after > before
+    assert json.loads((trained / "run.json").read_text())["env"]["history"] == 1
+
+
+def test_resume_on_another_environment_is_an_error(trained, capsys):
+    assert train_main(TINY[:-1] + ["2", "--out", str(trained), "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train: error: --resume: --history 2 (the run has 1)") and "\n" not in err
 
 
 def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
@@ -58,6 +66,21 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     assert set(out["max_stroke_at_max_damping"]) == classes
     for c in out["controllers"].values():  # the largest per class is the largest over the roads
         assert set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke"]
+
+
+def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
+    """The evaluation env takes the policy's observation history from its run.json; a run.json that
+    disagrees with the policy is a one-line error, exit status 2."""
+    import shutil
+
+    for name in ("policy.zip", "vecnormalize.pkl"):
+        shutil.copy(trained / name, tmp_path / name)
+    run = json.loads((trained / "run.json").read_text())
+    run["env"]["history"] = 0
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("evaluate: error:") and "policy observes (53,)" in err and "(29,)" in err and "\n" not in err
 
 
 def test_parse_seeds():

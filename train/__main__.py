@@ -9,7 +9,8 @@ with checkpoints → final policy. Everything a run writes lies in ``--out``
 observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
 Ctrl-C, written atomically: nothing is lost), ``progress.csv`` (SB3's log; TensorBoard too when
 installed) and ``run.json`` (the settings). ``--resume`` continues from the checkpoint in
-``--out``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
+``--out``, on the environment, number of environments and reward scaling recorded in its
+``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
 """
 
 from __future__ import annotations
@@ -171,7 +172,7 @@ def main(argv=None) -> int:
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
     parser.add_argument("--history", type=int, default=None,
-                        help="previous steps' sensor signals in the observation (CabRide history=; default: the profile's)")
+                        help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -193,6 +194,17 @@ def main(argv=None) -> int:
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
         return 2
+    if args.resume and (out / "run.json").exists():  # continue what the checkpoint was trained on
+        saved = json.loads((out / "run.json").read_text())
+        env = saved.get("env", saved.get("settings", {}).get("env", {}))  # the whole environment config
+        clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in profile["env"].items() if k in env and env[k] != v]
+        if clash:
+            print(f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment", file=sys.stderr)
+            return 2
+        profile["env"] = env
+        for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale)):
+            if given is None and key in saved.get("settings", {}):
+                profile[key] = saved["settings"][key]
     out.mkdir(parents=True, exist_ok=True)
 
     import torch

@@ -5,7 +5,8 @@
 Held-out roads: seed s (never used in training, whose seeds are ≥ 10 000 or drawn at random by
 the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
 mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
-its VecNormalize statistics), ``passive_nominal`` (the model file's setting), the tuned
+its VecNormalize statistics, in an environment with the observation ``history`` of the
+``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
 ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``
 (``train/tuned_baselines.json``) and ``bound``: the per-step damping commands optimised for that
 road, known in advance, by gradient descent through the differentiable simulator (warm-started

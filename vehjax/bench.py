@@ -13,7 +13,8 @@ what to read (absolute times on a shared machine move with its load). Rows:
   loop over environments and steps; for large ``n`` timed on a subset of environments and
   scaled, noted), NumPy vectorised over the environments, and ``scipy.integrate.solve_ivp``
   (RK45) for n = 1. A passive controller reads no sensor, so neither side computes q̈ or the
-  velocity estimators (XLA compiles them out of the scan; the NumPy reference leaves them out).
+  velocity estimators (XLA compiles them out of the scan; the NumPy reference leaves them out;
+  only the damper-end accelerations' 2 ns columns of the step's GEMM stay on the JAX side).
 - ``limit/*``: the bare batched product of the same shape, ``X @ Phi.T`` with X (n, n_state),
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
@@ -313,7 +314,8 @@ class NumpySim:
     """What a passive rollout of :func:`vehjax.simulate.step` computes, in NumPy, on one state (2n,)
     or a batch (N, 2n): the same discretised matrices, the same semi-active update (the ns × ns
     solve) and damper lag. Not q̈ or the velocity estimators: only a controller that reads them
-    needs them, and the jitted passive scan compiles them away, so neither side computes them."""
+    needs them, and the jitted passive scan compiles them away (all but the damper-end
+    accelerations' 2 ns columns of its GEMM), so neither side computes them."""
 
     def __init__(self, sys, disc, config):
         self.s, self.d, self.cfg = sys, disc, config
@@ -394,21 +396,23 @@ def _solve_ivp_run(sys, road, steps):
 
 
 def _check_numpy_reference(steps: int = 100):
-    """The NumPy reference reproduces the JAX rollout (float64, one environment)."""
+    """The NumPy reference reproduces the JAX rollout (float64, one environment), at the nominal
+    command (the benchmarked one) and at the dampers' maxima (where the semi-active update, its
+    solve and the lag from nominal to the command do work)."""
     from vehjax import control
     from vehjax.simulate import SimConfig, rollout
 
     sys, disc = _system(np.float64)
     road = _roads(1, steps, seed=7)[0]
     cfg = SimConfig(dt=DT)
-    command = np.asarray(control.passive_params(_truck())["c"], np.float64)
-    ref = NumpySim(sys, disc, cfg).run_one(road, command)
-    with jax.enable_x64(True):
-        traj = rollout(sys, disc, cfg, jnp.asarray(road), control.passive(), {"c": jnp.asarray(command)})
-        x = np.asarray(traj.x)
-    err = np.abs(x - ref).max() / np.abs(ref).max()
-    if not err < 1e-9:
-        raise RuntimeError(f"NumPy reference differs from the JAX rollout: relative error {err:.2e}")
+    for command in (np.asarray(control.passive_params(_truck())["c"], np.float64), np.asarray(sys.c_max, np.float64)):
+        ref = NumpySim(sys, disc, cfg).run_one(road, command)
+        with jax.enable_x64(True):
+            traj = rollout(sys, disc, cfg, jnp.asarray(road), control.passive(), {"c": jnp.asarray(command)})
+            x = np.asarray(traj.x)
+        err = np.abs(x - ref).max() / np.abs(ref).max()
+        if not err < 1e-9:
+            raise RuntimeError(f"NumPy reference differs from the JAX rollout: relative error {err:.2e}")
 
 
 def _sim_functions(sys, disc, steps):
