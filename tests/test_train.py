@@ -81,6 +81,10 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "policy observes (53,)" in err and "(29,)" in err and "\n" not in err
+    (tmp_path / "run.json").write_text("{not json")
+    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
 
 def test_parse_seeds():

@@ -195,7 +195,11 @@ def main(argv=None) -> int:
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
         return 2
     if args.resume and (out / "run.json").exists():  # continue what the checkpoint was trained on
-        saved = json.loads((out / "run.json").read_text())
+        try:
+            saved = json.loads((out / "run.json").read_text())
+        except json.JSONDecodeError as err:
+            print(f"train: error: --resume: {out / 'run.json'}: not valid JSON ({err})", file=sys.stderr)
+            return 2
         env = saved.get("env", saved.get("settings", {}).get("env", {}))  # the whole environment config
         clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in profile["env"].items() if k in env and env[k] != v]
         if clash:

@@ -162,7 +162,10 @@ class LearnedPolicy:
         self.norm = pickle.loads(norm.read_bytes()) if norm.exists() else None
         # the observation options it was trained with (run.json of python -m train), for the evaluation env
         run = path.with_name("run.json")
-        env = json.loads(run.read_text()).get("env", {}) if run.exists() else {}
+        try:
+            env = json.loads(run.read_text()).get("env", {}) if run.exists() else {}
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{run}: not valid JSON ({err})") from None
         if env.get("observation", "sensors") != "sensors":
             raise ValueError(f"{path}: trained on observation={env['observation']!r}; evaluation runs the sensor observation")
         self.env_options = {"history": int(env.get("history", 0))}
