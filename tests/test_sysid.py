@@ -542,7 +542,7 @@ def test_truck48_intervals_cover_the_truth():
     """Repeated noise draws (and roads): each fit recovers the eight parameters from ±50 % within
     3 % and the 95 % intervals contain the true values in at least 90 % of the cases."""
     truck = vehjax.load_model("truck48")
-    draws = [make_time_data(truck, seed, duration=20.0, channels=TRUCK_CHANNELS, noise_seed=1000 + seed) for seed in range(20)]
+    draws = [make_time_data(truck, seed, duration=10.0, channels=TRUCK_CHANNELS, noise_seed=1000 + seed) for seed in range(20)]
     names = sysid.select(truck, FREE)
     start, truth = guesses(truck, names, FACTORS)
     results = sysid.fit_batch(start, draws, FREE)
