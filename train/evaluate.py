@@ -235,7 +235,7 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
         c["policy"]["gap_closed"] = float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
-    return result, runs, (spec, params, keys, gd0, speed)
+    return result, runs, (spec, params, keys, gd0, speed, learned)
 
 
 def _by_class(roads, values):
@@ -272,7 +272,7 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     from matplotlib.figure import Figure
     from scipy.signal import welch
 
-    spec, params, *_ = ctx
+    spec, params, *_, learned = ctx
     dt = spec.config.dt
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(8, 4.5), layout="constrained")
@@ -305,8 +305,8 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     acts = {"passive_nominal": reference(spec, params, "passive", default_gains(spec, params, "passive"))}
     tuned = json.loads(Path(DEFAULT_BASELINES).read_text())["controllers"]
     acts["skyhook_tuned"] = reference(spec, params, "skyhook", tuned["skyhook"]["gains"])
-    if policy_path is not None:
-        acts["policy"] = LearnedPolicy(policy_path)
+    if learned is not None:
+        acts["policy"] = learned
     for name, act in acts.items():
         obs, st = reset()
         az = []

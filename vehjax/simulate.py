@@ -234,9 +234,15 @@ def initial_state(sys: LinearSystem, c0=None) -> SimState:
                     jnp.zeros((2, ns), dtype))
 
 
+def damper_end_rows(sys: LinearSystem):
+    """(2, ns, n): each damper's body end and to end, along its axis, from the DOFs (rows
+    ``b + b_to`` and ``b_to``; times q̇ their velocities, times q̈ their accelerations)."""
+    return jnp.stack([sys.b + sys.b_to, sys.b_to])
+
+
 def damper_end_accelerations(sys: LinearSystem, qdd):
     """(2, ns): acceleration of each damper's body end and to end along its axis."""
-    return jnp.stack([(sys.b + sys.b_to) @ qdd, sys.b_to @ qdd])
+    return damper_end_rows(sys) @ qdd
 
 
 def accelerations(sys: LinearSystem, x, u, udot, c):
@@ -252,11 +258,10 @@ def observe(sys: LinearSystem, config: SimConfig, state: SimState, u) -> Observa
     """The sensors at t_k⁻ (see :class:`Observation`)."""
     n = sys.M.shape[0]
     q, qd = state.x[:n], state.x[n:]
-    b_body = sys.b + sys.b_to
     if config.velocity_tau > 0:
         v_body, v_to = state.v_est[0], state.v_est[1]
     else:
-        v_body, v_to = b_body @ qd, sys.b_to @ qd
+        v_body, v_to = damper_end_rows(sys) @ qd
     return Observation(
         d_rel=sys.b @ q - sys.l @ u,
         v_rel=sys.b @ qd - sys.l @ state.udot,
@@ -296,7 +301,7 @@ def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
     Au, Aud, Ag = Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
     direct = jnp.concatenate([jnp.zeros_like(Ax), jnp.zeros_like(Au), Au, Aud, jnp.zeros_like(Ag), -Ag], axis=1)  # u1, u̇, g1 = w - dc1 l u̇
     to_qdd = Ax @ to_y + direct
-    D = jnp.concatenate([sys.b + sys.b_to, sys.b_to])  # (2 ns, n)
+    D = damper_end_rows(sys).reshape(-1, sys.M.shape[0])  # (2 ns, n)
     W = jnp.concatenate([to_y, D @ to_qdd, disc.V @ to_y])
     corr = jnp.concatenate([disc.E1, D @ (Ax @ disc.E1 + Ag)])
     acc = jnp.concatenate([Ax, Au, Aud, Ag], axis=1)
