@@ -84,11 +84,14 @@ def _select(mask, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-# jitted once per EnvSpec (static, hashable) and shared by every instance with that spec
+# jitted once per EnvSpec (static, hashable) and shared by every instance with that spec. A step
+# donates the state it replaces: the state holds the episode's road, which the step returns
+# unchanged, and without donation every step copied it (at N = 4096 that copy was 17 ms of a
+# 20 ms vector step, 2-core Xeon). The shells never touch a state after stepping it.
 _reset = jax.jit(core.reset, static_argnums=0)
-_step = jax.jit(core.step, static_argnums=0)
+_step = jax.jit(core.step, static_argnums=0, donate_argnums=2)
 _vreset = jax.jit(jax.vmap(core.reset, in_axes=(None, None, 0, 0, 0)), static_argnums=0)
-_vstep = jax.jit(jax.vmap(core.step, in_axes=(None, None, 0, 0)), static_argnums=0)
+_vstep = jax.jit(jax.vmap(core.step, in_axes=(None, None, 0, 0)), static_argnums=0, donate_argnums=2)
 
 
 class _Compiled:
@@ -100,7 +103,7 @@ class _Compiled:
         self.step = lambda state, action: _step(spec, params, state, action)
         self.vreset = lambda keys, gd0, speed: _vreset(spec, params, keys, gd0, speed)
         self.vstep = lambda state, actions: _vstep(spec, params, state, actions)
-        self.select = jax.jit(_select)
+        self.select = jax.jit(_select, donate_argnums=2)
 
 
 def _info_dict(info: core.StepInfo, index=None) -> dict:

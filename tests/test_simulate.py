@@ -273,3 +273,15 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     ends = damper_end_accelerations(sys, want)
     assert float(jnp.abs(ends).max()) > 0.1
     np.testing.assert_allclose(state.a_end, ends, rtol=0, atol=1e-9 * float(jnp.abs(ends).max()))
+
+
+@pytest.mark.parametrize("rows", [0, 1, 4, 8, 9])
+def test_thin_product_is_the_matrix_product(rows, x64):
+    """The step's unrolled short products equal ``a @ M`` (batched, any contraction length)."""
+    from vehjax.simulate import _thin_product
+
+    rng = np.random.default_rng(rows)
+    a, M = rng.normal(size=(3, 5, rows)), rng.normal(size=(rows, 7))
+    got = np.asarray(_thin_product(jnp.asarray(a), jnp.asarray(M)))
+    assert got.shape == (3, 5, 7)
+    np.testing.assert_allclose(got, a @ M, rtol=1e-13, atol=1e-13)

@@ -308,6 +308,21 @@ def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
     return StepMatrices(big=W.T, corr=corr.T, accT=acc.T, lT=sys.l.T)
 
 
+def _thin_product(a, M):
+    """``a @ M`` for a short contraction (M with at most 8 rows): unrolled as broadcasts, which
+    fuse with their consumers into one loop under ``vmap``. A GEMM call with K = ns costs far more
+    than its flops on CPU: the passive truck48 scan at N = 1024 took 0.28 s per 1000 steps with
+    the two of a step as GEMMs, 0.20 s with them unrolled (2-core Xeon, float32)."""
+    if M.shape[0] == 0:
+        return jnp.zeros(a.shape[:-1] + M.shape[1:], jnp.result_type(a, M))
+    if M.shape[0] > 8:
+        return a @ M
+    out = a[..., 0, None] * M[0]
+    for j in range(1, M.shape[0]):
+        out = out + a[..., j, None] * M[j]
+    return out
+
+
 def _small_solve(A, b):
     """``solve(A, b)`` for a small (ns, ns) A: Gauss-Jordan elimination with partial pivoting,
     unrolled over the entries, so every operation is elementwise and a batch under ``vmap`` is a
@@ -355,14 +370,14 @@ def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, 
     else:
         c0 = c1 = command
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
-    road_v = udot @ mats.lT
+    road_v = _thin_product(udot, mats.lT)
     g0 = dc0 * (state.vx - road_v)
     yy = jnp.concatenate([state.x, u0, u1, udot, g0, dc1 * road_v]) @ mats.big
     ns = dc1.shape[0]
     vy = yy[m + 2 * ns :]
     z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
     w = dc1 * z
-    rest = yy[: m + 2 * ns] + w @ mats.corr  # [x1, D q̈1]
+    rest = yy[: m + 2 * ns] + _thin_product(w, mats.corr)  # [x1, D q̈1]
     x1, a_end = rest[:m], rest[m:].reshape(2, ns)
     # q̈1 = accelerations(sys, x1, u1, u̇, c1), with g1 = w - dc1 l u̇; a separate product, so a
     # rollout that never reads q̈ (a passive one) has it compiled away
