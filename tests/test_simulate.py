@@ -207,14 +207,14 @@ def test_gradient_of_time_domain_loss_matches_finite_differences(truck, road_c60
     theta = jnp.array([1.0, 1.0, 1.0])
     g = jax.jit(jax.grad(loss))(theta)
     f = jax.jit(loss)
-    # fourth-order central differences; h is large because the float64 loss carries ~1e-9
-    # relative rounding noise (scaling and squaring of the matrix exponential), which smaller
-    # steps amplify
-    h = 1e-2
+    # fourth-order central differences. The loss's float64 rounding noise sets the step: with the
+    # balanced matrix exponential (7 squarings on truck48) h = 1e-3 agrees to 3e-10, 3e-7 and
+    # 1e-10; the unbalanced one (19 squarings) agreed only to 8e-7, 8e-4 and needed h = 1e-2
+    h = 1e-3
     for i in range(3):
         e = jnp.zeros(3).at[i].set(h)
         fd = (-f(theta + 2 * e) + 8 * f(theta + e) - 8 * f(theta - e) + f(theta - 2 * e)) / (12 * h)
-        assert np.isclose(float(g[i]), float(fd), rtol=1e-4), (i, float(g[i]), float(fd))
+        assert np.isclose(float(g[i]), float(fd), rtol=1e-5), (i, float(g[i]), float(fd))
 
 
 def test_model_without_semi_active_dampers_equals_passive_setting(x64):
@@ -285,3 +285,23 @@ def test_thin_product_is_the_matrix_product(rows, x64):
     got = np.asarray(_thin_product(jnp.asarray(a), jnp.asarray(M)))
     assert got.shape == (3, 5, 7)
     np.testing.assert_allclose(got, a @ M, rtol=1e-13, atol=1e-13)
+
+
+def test_unrolled_rollout_and_its_gradient_equal_the_rolled_ones(truck, road_c60, x64):
+    """``SimConfig.unroll`` changes how the loop is compiled, not what it computes: the same
+    trajectory (a step count that is not a multiple of the unroll included) and the same gradient."""
+    sys = linear_system(truck.topology, as_jax(truck.params))
+    disc = discretize(sys, DT)
+    u = jnp.asarray(road_c60[:203])
+
+    def loss(c, config):
+        traj = rollout(sys, disc, config, u, control.passive(), {"c": c})
+        return jnp.mean(traj.x[:, :48] ** 2), traj
+
+    c = sys.c_nom * 1.3
+    (l1, t1), g1 = jax.value_and_grad(loss, has_aux=True)(c, SimConfig(dt=DT))
+    (l4, t4), g4 = jax.value_and_grad(loss, has_aux=True)(c, SimConfig(dt=DT, unroll=4))
+    assert np.abs(np.asarray(t1.x)).max() > 0
+    np.testing.assert_allclose(np.asarray(t4.x), np.asarray(t1.x), rtol=0, atol=1e-12 * np.abs(np.asarray(t1.x)).max())
+    np.testing.assert_allclose(np.asarray(g4), np.asarray(g1), rtol=1e-10)
+    assert np.abs(np.asarray(g1)).max() > 0

@@ -161,7 +161,7 @@ def test_phi_discretisation_matches_van_loan_expm(mini, presets):
         F[:m, :m], F[:m, m:2 * m], F[m:2 * m, 2 * m:] = A, np.eye(m), np.eye(m)
         Ed = expm(F * 0.01)
         for ours, ref in ((disc.Phi, Ed[:m, :m]), (disc.E1, Ed[:m, 2 * m:] / 0.01 @ np.concatenate([np.zeros((n, system.b.shape[0])), -Minv @ np.asarray(system.b).T]))):
-            assert np.max(np.abs(np.asarray(ours) - ref)) <= 1e-9 * np.max(np.abs(ref))
+            assert np.max(np.abs(np.asarray(ours) - ref)) <= 1e-12 * np.max(np.abs(ref))  # truck48: 2e-14 (unbalanced: 3e-11)
 
 
 def test_prediction_follows_a_changed_semi_active_damping(mini):

@@ -22,7 +22,8 @@ what to read (absolute times on a shared machine move with its load). Rows:
 - ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
   the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments.
 - ``grad/*``: a 10 s time-domain loss (mean squared driver-seat acceleration, float64) and its
-  gradient with respect to every mount stiffness and damping (reverse mode through the scan).
+  gradient with respect to every mount stiffness and damping (reverse mode through the scan);
+  ``-unroll8``: the same pair with ``SimConfig(unroll=8)``.
 - ``compile/*``: lowering + XLA compilation of each jitted entry point (``first-call`` for the
   environments: the first reset and step), reported apart from the run times above.
 
@@ -57,6 +58,7 @@ import numpy as np
 DT = 0.01
 SPEED = 60 / 3.6  # m/s: class-C road at 60 km/h
 SCHEMA_KEYS = ("name", "n", "seconds", "steps_per_s", "ratio", "vs")
+GRAD_UNROLL = 8  # SimConfig.unroll of the unrolled gradient rows
 
 
 @dataclasses.dataclass
@@ -600,8 +602,8 @@ def bench_grad(s: Settings) -> list[Row]:
         cp = as_jax(control.passive_params(model))
         theta = {"stiffness": base["mount"]["stiffness"], "damping": base["mount"]["damping"]}
 
-        def make_loss(checkpoint):
-            cfg = SimConfig(dt=DT, checkpoint=checkpoint)
+        def make_loss(**config):
+            cfg = SimConfig(dt=DT, **config)
 
             def loss(theta, base, u, cp):
                 p = dict(base, mount=dict(base["mount"], **theta))
@@ -611,18 +613,22 @@ def bench_grad(s: Settings) -> list[Row]:
 
             return loss
 
-        loss = make_loss(False)
         args = (theta, base, u, cp)
-        fns = {"forward": jax.jit(loss), "reverse": jax.jit(jax.grad(loss)), "reverse-checkpointed": jax.jit(jax.grad(make_loss(True)))}
+        unrolled = make_loss(unroll=GRAD_UNROLL)
+        fns = {"forward": jax.jit(make_loss()), "reverse": jax.jit(jax.grad(make_loss())),
+               "reverse-checkpointed": jax.jit(jax.grad(make_loss(checkpoint=True))),
+               f"forward-unroll{GRAD_UNROLL}": jax.jit(unrolled), f"reverse-unroll{GRAD_UNROLL}": jax.jit(jax.grad(unrolled))}
         compiled, tc = {}, {}
         for k, f in fns.items():
             tc[k], compiled[k] = compile_seconds(f, *args)
         t = measure({k: functools.partial(c, *args) for k, c in compiled.items()}, s.repeats, s.min_sample_s)
     n_par = theta["stiffness"].size + theta["damping"].size
-    fwd = "grad/forward@1"
+    fwd, fwd_u = "grad/forward@1", f"grad/forward-unroll{GRAD_UNROLL}@1"
     rows.append(Row("grad/forward", 1, t["forward"], steps, note=f"float64; mean(seat az^2) over {steps * DT:g} s: system, discretisation, rollout, outputs"))
     rows.append(Row("grad/reverse", 1, t["reverse"], steps, vs=fwd, note=f"jax.grad w.r.t. all {n_par} mount stiffnesses and dampings"))
     rows.append(Row("grad/reverse-checkpointed", 1, t["reverse-checkpointed"], steps, vs=fwd, note="SimConfig(checkpoint=True): each step rematerialised"))
+    rows.append(Row(f"grad/forward-unroll{GRAD_UNROLL}", 1, t[f"forward-unroll{GRAD_UNROLL}"], steps, vs=fwd, note=f"SimConfig(unroll={GRAD_UNROLL}): {GRAD_UNROLL} steps per loop iteration"))
+    rows.append(Row(f"grad/reverse-unroll{GRAD_UNROLL}", 1, t[f"reverse-unroll{GRAD_UNROLL}"], steps, vs=fwd_u, note=f"the same gradient, SimConfig(unroll={GRAD_UNROLL})"))
     for k in fns:
         rows.append(Row(f"compile/grad-{k}", 1, tc[k], None, vs=f"grad/{k}@1"))
     return rows
@@ -706,7 +712,8 @@ def targets(result: dict) -> list[dict]:
         checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0))
     checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0))
     checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0))
-    checks.append(("gradient <= 5x the forward run", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0))
+    checks.append(("gradient <= 5x the forward run (default SimConfig)", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0))
+    checks.append((f"gradient <= 5x the forward run (SimConfig(unroll={GRAD_UNROLL}), both)", slower(f"grad/reverse-unroll{GRAD_UNROLL}@1", f"grad/forward-unroll{GRAD_UNROLL}@1"), lambda x: x <= 5.0))
     return [{"target": t, "measured": float(x), "pass": bool(ok(x))} for t, x, ok in checks if x is not None]
 
 

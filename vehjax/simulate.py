@@ -128,14 +128,44 @@ class Discrete(NamedTuple):
 _TAYLOR_THETA = 1.0  # scale A dt down to this 1-norm, then square back
 _TAYLOR_DEGREE = 18  # truncation error < theta^19 / 19! ~ 1e-17
 _MAX_SQUARINGS = 40  # a static trip count keeps the loop reverse-differentiable (unused ones are skipped)
+_BALANCE_SWEEPS = 2
+_BALANCE_MAX_EXPONENT = 40  # d within 2^±40 (truck48 needs 2^-12 .. 2^1)
+
+
+def balance(X, sweeps: int = _BALANCE_SWEEPS):
+    r"""Powers of two d (m,) such that :math:`D^{-1} X D` (D = diag d) has off-diagonal row and
+    column 1-norms of about the same size (Osborne's iteration as in LAPACK's ``gebal``: index by
+    index, ``sweeps`` passes). A function of a matrix series commutes with the similarity,
+    :math:`f(X) = D f(D^{-1} X D) D^{-1}`, exactly and in floating point (d are powers of two);
+    d is held constant under differentiation, so derivatives stay exact. For truck48's A dt
+    (state [q, q̇]: stiff, light rotations) it brings the 1-norm from 3e5 to about 1e2."""
+    m = X.shape[0]
+    B = jax.lax.stop_gradient(jnp.abs(X)) * (1.0 - jnp.eye(m, dtype=X.dtype))
+
+    def update(k, e):  # e: the exponents of d
+        i = k % m
+        d = jnp.ldexp(jnp.ones((), X.dtype), e)
+        col = d[i] * jnp.sum(B[:, i] / d)  # off-diagonal column i of D^-1 X D
+        row = jnp.sum(B[i, :] * d) / d[i]
+        ok = (col > 0) & (row > 0)
+        f = jnp.round(0.5 * jnp.log2(jnp.where(ok, row, 1.0) / jnp.where(ok, col, 1.0)))
+        # column i scales by 2^f, row i by 2^-f: 2^f = sqrt(row / col) equalises them
+        return e.at[i].set(jnp.clip(e[i] + f.astype(jnp.int32), -_BALANCE_MAX_EXPONENT, _BALANCE_MAX_EXPONENT))
+
+    e = jax.lax.fori_loop(0, sweeps * m, update, jnp.zeros(m, jnp.int32))
+    return jnp.ldexp(jnp.ones((), X.dtype), e)
 
 
 def phi_functions(X):
     r""":math:`\varphi_0(X) = e^X`, :math:`\varphi_1(X) = \sum X^j/(j+1)!`, :math:`\varphi_2(X) =
     \sum X^j/(j+2)!` by Taylor on :math:`X/2^s` and the doubling rules
     :math:`\varphi_1(2Y) = (\varphi_0\varphi_1 + \varphi_1)/2`,
-    :math:`\varphi_2(2Y) = (\varphi_0\varphi_2 + \varphi_1 + \varphi_2)/4`, with s chosen from the
-    1-norm of X. Differentiable in forward and reverse mode."""
+    :math:`\varphi_2(2Y) = (\varphi_0\varphi_2 + \varphi_1 + \varphi_2)/4`, on X balanced by
+    :func:`balance`, with s chosen from the balanced 1-norm. Differentiable in forward and reverse
+    mode."""
+    d = balance(X)
+    scale = d[:, None] / d[None, :]
+    X = X / scale  # D^-1 X D
     norm = jnp.max(jnp.sum(jnp.abs(X), axis=0))
     s = jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / _TAYLOR_THETA))
     s = jnp.clip(s, 0, _MAX_SQUARINGS).astype(jnp.int32)
@@ -147,19 +177,20 @@ def phi_functions(X):
     p1 = eye + Y @ p2
     p0 = eye + Y @ p1
 
-    def double(i, c):
+    def doubled(c):
         p0, p1, p2 = c
-        doubled = (p0 @ p0, 0.5 * (p0 @ p1 + p1), 0.25 * (p0 @ p2 + p1 + p2))
-        return jax.tree_util.tree_map(lambda new, old: jnp.where(i < s, new, old), doubled, c)
+        return p0 @ p0, 0.5 * (p0 @ p1 + p1), 0.25 * (p0 @ p2 + p1 + p2)
 
-    return jax.lax.fori_loop(0, _MAX_SQUARINGS, double, (p0, p1, p2))
+    # the doublings past s are skipped (under vmap, with s batched, cond computes both branches)
+    p = jax.lax.fori_loop(0, _MAX_SQUARINGS, lambda i, c: jax.lax.cond(i < s, doubled, lambda c: c, c), (p0, p1, p2))
+    return tuple(pk * scale for pk in p)
 
 
 def discretize(sys: LinearSystem, dt: float) -> Discrete:
     """Pure: Φ = e^{A dt}, Γ0 = dt φ1(A dt), Γ1 = dt φ2(A dt) (the Van Loan blocks of the module
     docstring) from φ-functions of the 2n × 2n state matrix: agrees with ``scipy.linalg.expm`` of the
-    6n × 6n Van Loan matrix to ~1e-11 relative on truck48, and its derivatives cost a tenth of
-    differentiating that exponential."""
+    6n × 6n Van Loan matrix on truck48 to 2e-14 (Φ) and 5e-13 (Γ0, Γ1) relative, and its
+    derivatives cost a tenth of differentiating that exponential."""
     n = sys.M.shape[0]
     dtype = sys.M.dtype
     Minv = sys.Minv
@@ -182,12 +213,17 @@ class SimConfig:
     from command to damping coefficient, 0 for none. ``velocity_tau`` (s): leak time constant of the
     integrators that estimate each damper end's absolute velocity from its accelerometer (what a
     real controller has), 0 to give controllers the true velocities. ``checkpoint``: rematerialise
-    each step in reverse mode (less memory for long gradients)."""
+    each step in reverse mode (less memory for long gradients). ``unroll``: steps per iteration of
+    the rollout's loop (``lax.scan``'s ``unroll``); 4-8 make reverse-mode gradients faster (the
+    cotangents of the step's matrices, the same at every step, are summed once per iteration
+    instead of once per step: 1.2-1.6x with 8 on truck48, `python -m vehjax.bench`'s ``grad``
+    rows) at up to 1.8x the compile time; the same results to rounding."""
 
     dt: float = 0.01
     damper_lag: float = DEFAULT_DAMPER_LAG
     velocity_tau: float = DEFAULT_VELOCITY_TAU
     checkpoint: bool = False
+    unroll: int = 1
 
 
 class Observation(NamedTuple):
@@ -426,7 +462,7 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
 
     if config.checkpoint:
         body = jax.checkpoint(body)
-    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]))
+    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]), unroll=config.unroll)
     traj = Trajectory(
         x=jnp.concatenate([xs, last.x[None]]),
         u=road,
