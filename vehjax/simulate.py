@@ -438,7 +438,9 @@ class Trajectory(NamedTuple):
 
 def rollout(sys: LinearSystem, disc: Discrete, config: SimConfig, road, controller, ctrl_params, c0=None) -> Trajectory:
     """Simulate from rest over the road samples ``road`` (N+1, n_road) with a controller
-    (:class:`vehjax.control.Controller`) and its parameters. Pure: jit with sys/disc/params traced."""
+    (:class:`vehjax.control.Controller`) and its parameters. Pure: jit with sys/disc/params traced
+    (passed as arguments: closed over as constants, a batched truck48 rollout ran 3x slower in a
+    trial, XLA compiling the matrices into the program)."""
     state = initial_state(sys, c0)
     traj, _, _ = rollout_from(sys, disc, config, road, controller, ctrl_params, state, controller.init(ctrl_params, sys.b.shape[0]))
     return traj
