@@ -305,3 +305,31 @@ def test_unrolled_rollout_and_its_gradient_equal_the_rolled_ones(truck, road_c60
     np.testing.assert_allclose(np.asarray(t4.x), np.asarray(t1.x), rtol=0, atol=1e-12 * np.abs(np.asarray(t1.x)).max())
     np.testing.assert_allclose(np.asarray(g4), np.asarray(g1), rtol=1e-10)
     assert np.abs(np.asarray(g1)).max() > 0
+
+
+def test_balancing_matches_lapack_and_keeps_the_exponential_exact(x64):
+    """``balance`` on a badly scaled matrix X = S N S⁻¹ (N random, S = diag(2^±20)): exact powers of
+    two, LAPACK's (``scipy.linalg.matrix_balance``) balanced 1-norm to 10 %, and the φ-functions of
+    X equal S φ(N) S⁻¹, φ(N) from scipy's expm of N's well-scaled Van Loan matrix (scipy's expm of
+    X itself is off by 2e-14 there)."""
+    from scipy.linalg import expm, matrix_balance
+
+    from vehjax.simulate import balance, phi_functions
+
+    rng = np.random.default_rng(4)
+    m = 12
+    scales = 2.0 ** rng.integers(-20, 21, m)
+    N = 0.5 * rng.normal(size=(m, m))
+    X = N * scales[:, None] / scales[None, :]
+    d = np.asarray(balance(jnp.asarray(X), sweeps=4))
+    assert np.all(np.log2(d) == np.round(np.log2(d)))
+    ours = np.abs(X * d[None, :] / d[:, None]).sum(0).max()
+    lapack = np.abs(matrix_balance(X, permute=False)[0]).sum(0).max()
+    assert np.abs(X).sum(0).max() > 1e4 * lapack and ours <= 1.1 * lapack
+    p0, p1, p2 = (np.asarray(p) for p in phi_functions(jnp.asarray(X)))
+    F = np.zeros((3 * m, 3 * m))
+    F[:m, :m], F[:m, m:2 * m], F[m:2 * m, 2 * m:] = N, np.eye(m), np.eye(m)
+    E = expm(F)
+    unscale = scales[None, :] / scales[:, None]  # S⁻¹ (.) S, entrywise
+    for got, ref in ((p0, E[:m, :m]), (p1, E[:m, m:2 * m]), (p2, E[:m, 2 * m:])):
+        np.testing.assert_allclose(got * unscale, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
