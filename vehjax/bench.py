@@ -481,6 +481,14 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             if "final" in compiled:
                 calls["final"] = lambda: compiled["final"](sysj, discj, cp, roads)
                 calls["bare_store"] = lambda: compiled["bare_store"](X0, Phi)
+            # the NumPy baselines are timed interleaved with the JAX rows they are compared to
+            # (a change of the machine's load between them would move their ratios)
+            k_env = min(N, s.numpy_loop_max_envs)
+            sub = roads_np[:k_env]
+            if baselines:
+                calls["loop"] = lambda: nps.run_loop(sub, command)
+                if N in s.numpy_vector_sizes:
+                    calls["vec"] = lambda: nps.run_vectorised(roads_np, command)
             t = measure(calls, s.repeats, s.min_sample_s)
             bare_key = f"limit/bare-product{tag}@{N}"
             jax_key = f"sim/jax{tag}@{N}"
@@ -494,15 +502,11 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             if not baselines:
                 continue
             # NumPy per-environment loop: timed on at most numpy_loop_max_envs environments, scaled
-            k_env = min(N, s.numpy_loop_max_envs)
-            sub = roads_np[:k_env]
-            t_loop = measure({"loop": lambda: nps.run_loop(sub, command)}, max(1, s.repeats // 2), 0.0)["loop"]
             scale = N / k_env
             note = f"{dname}; Python loop over environments and steps" + (f"; timed on {k_env} environments, x{scale:g}" if k_env < N else "")
-            rows.append(Row("sim/numpy-loop" + tag, N, t_loop * scale, work, vs=jax_key, note=note))
-            if N in s.numpy_vector_sizes:
-                t_vec = measure({"vec": lambda: nps.run_vectorised(roads_np, command)}, max(1, s.repeats // 2), 0.0)["vec"]
-                rows.append(Row("sim/numpy-vectorised" + tag, N, t_vec, work, vs=jax_key, note=f"{dname}; NumPy over all environments, Python loop over steps"))
+            rows.append(Row("sim/numpy-loop" + tag, N, t["loop"] * scale, work, vs=jax_key, note=note))
+            if "vec" in t:
+                rows.append(Row("sim/numpy-vectorised" + tag, N, t["vec"], work, vs=jax_key, note=f"{dname}; NumPy over all environments, Python loop over steps"))
             if N == 1:
                 sys64, _ = _system(np.float64)
                 road64 = roads_np[0].astype(np.float64)
