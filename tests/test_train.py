@@ -122,3 +122,12 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
         assert np.array_equal(done_p, done_s)
         np.testing.assert_allclose(r_scaled, r_plain / np.sqrt(severities[-1]), rtol=1e-5)
     assert len({tuple(s) for s in severities}) == 3  # the episodes had different roads
+
+
+def test_evaluate_plots_are_written(trained, tmp_path):
+    """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
+    out = tmp_path / "plots"
+    code = evaluate_main([str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1", "--plots", str(out)])
+    assert code == 0
+    for name in ("psd.png", "bump.png", "training.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

@@ -235,7 +235,7 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
         c["policy"]["gap_closed"] = float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
-    return result, runs, (spec, params, keys, gd0, speed, learned)
+    return result, runs, (spec, params, keys, gd0, speed, acts)
 
 
 def _by_class(roads, values):
@@ -272,14 +272,15 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     from matplotlib.figure import Figure
     from scipy.signal import welch
 
-    spec, params, *_, learned = ctx
+    spec, params, *_, acts = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
     dt = spec.config.dt
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
+    skip = min(100, spec.config.n_steps // 2)  # the start-up transient: 1 s, or half a shorter episode
     for name, run in runs.items():
-        f, S = welch(run["az"][:, 100:], 1 / dt, nperseg=256)
+        f, S = welch(run["az"][:, skip:], 1 / dt, nperseg=min(256, run["az"].shape[1] - skip))
         ax.loglog(f[1:], S.mean(axis=0)[1:], lw=1, label=name)
     tw = ax.twinx()
     tw.loglog(f[1:], np.abs(np.asarray(comfort.weighting("Wk", f[1:]))) ** 2, "k--", lw=0.8)
@@ -302,18 +303,17 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     ax = fig.add_subplot()
     reset = jax.jit(lambda: core.reset_with_road(spec, params, bump_road, speed))
     step = jax.jit(lambda st, a: core.step(spec, params, st, a))
-    acts = {"passive_nominal": reference(spec, params, "passive", default_gains(spec, params, "passive"))}
-    tuned = json.loads(Path(DEFAULT_BASELINES).read_text())["controllers"]
-    acts["skyhook_tuned"] = reference(spec, params, "skyhook", tuned["skyhook"]["gains"])
-    if learned is not None:
-        acts["policy"] = learned
-    for name, act in acts.items():
+    n_trace = min(300, spec.config.n_steps)  # 3 s, or the whole of a shorter episode
+    for name in ("passive_nominal", "skyhook_tuned", "policy"):
+        if name not in acts:
+            continue
+        act = acts[name]
         obs, st = reset()
         az = []
-        for _ in range(300):
+        for _ in range(n_trace):
             obs, st, *_ = step(st, jnp.asarray(np.asarray(act(np.asarray(obs)[None]))[0]))
             az.append(float(params.seat_rows[2] @ st.sim.qdd))
-        ax.plot(t[1:301], az, label=name, lw=1)
+        ax.plot(t[1:n_trace + 1], az, label=name, lw=1)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("seat vertical acceleration [m/s²]")
     ax.set_title("60 mm bump at 40 km/h")
