@@ -216,9 +216,10 @@ class SimConfig:
     each step in reverse mode (less memory for long gradients). ``unroll``: steps per iteration of
     the rollout's loop (``lax.scan``'s ``unroll``); 4-8 make reverse-mode gradients faster (the
     cotangents of the step's matrices, the same at every step, are summed once per iteration
-    instead of once per step: 1.2-1.6x with 8 on truck48, `python -m vehjax.bench`'s ``grad``
-    rows) at up to 1.8x the compile time; the same results to rounding. Forward runs: batched ones
-    gain a little (N = 1024: 10-15 % with 2), a single environment loses (N = 1: 8-40 % slower)."""
+    instead of once per step: 1.2-1.3x with 8 on truck48, `python -m vehjax.bench`'s ``grad``
+    rows) at up to 1.8x the compile time; the same results to rounding. Forward runs, in a trial:
+    batched ones gain a little (N = 1024: 10-15 % with 2), a single environment loses (N = 1:
+    8-40 % slower)."""
 
     dt: float = 0.01
     damper_lag: float = DEFAULT_DAMPER_LAG
