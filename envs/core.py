@@ -133,7 +133,7 @@ class EnvParams(NamedTuple):
 
     sys: LinearSystem
     disc: Discrete
-    mats: StepMatrices  # step_matrices(sys, disc) in float64, cast: recompute it when replacing sys or disc
+    mats: StepMatrices  # step_matrices(sys, disc, dt) in float64, cast: recompute it when replacing sys or disc
     seat_rows: jnp.ndarray  # (3, n) seat acceleration from q̈ (vehicle axes)
     rot_rows: jnp.ndarray  # (2, n) roll and pitch acceleration of the seat's body from q̈
     a_ref: jnp.ndarray  # () m/s²
@@ -179,7 +179,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         sys64, disc64 = system_jit(topo, as_jax(model.params), config.dt)
         a_ref = frf.road_weighted_rms(model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500))
         seat_rows = np.asarray(sys64.P[seat])
-        mats64 = step_matrices(sys64, disc64)
+        mats64 = step_matrices(sys64, disc64, config.dt)
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0

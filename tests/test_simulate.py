@@ -1,6 +1,7 @@
 """Time-domain simulation against solve_ivp, stability, batching, gradients, output conventions."""
 
 import copy
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -78,10 +79,14 @@ def rel_rms(a, b):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("ctrl, lag", [("passive", 0.0), ("alternating", 0.0), ("alternating", 0.015)])
-def test_driver_seat_acceleration_matches_solve_ivp(truck, road_c60, ctrl, lag):
+@pytest.mark.parametrize("ctrl, lag, observes", [("passive", 0.0, False), ("alternating", 0.0, False), ("alternating", 0.015, False),
+                                                 ("alternating", 0.015, True)])
+def test_driver_seat_acceleration_matches_solve_ivp(truck, road_c60, ctrl, lag, observes):
+    """Both loops of the rollout: open loop (a controller that does not observe: its commands and
+    the step's solves computed first) and closed loop (the same commands, as an observing law)."""
     cfg = SimConfig(dt=DT, damper_lag=lag, velocity_tau=0.0)
-    names, y = simulate(truck, road_c60, control.BY_NAME[ctrl], control.default_params(ctrl, truck), cfg)
+    law = dataclasses.replace(control.BY_NAME[ctrl], observes=observes)
+    names, y = simulate(truck, road_c60, law, control.default_params(ctrl, truck), cfg)
     sa = truck.params["semi_active"]
     n_steps = len(road_c60) - 1
     if ctrl == "passive":
@@ -273,6 +278,43 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
     ends = damper_end_accelerations(sys, want)
     assert float(jnp.abs(ends).max()) > 0.1
     np.testing.assert_allclose(state.a_end, ends, rtol=0, atol=1e-9 * float(jnp.abs(ends).max()))
+
+
+@pytest.mark.parametrize("ctrl", ["passive", "alternating"])
+def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64):
+    """A controller that does not observe runs open loop (commands, lag and the step's solves first;
+    no sensor signals): the same trajectory, final state (q̈ included) and gradient as the closed
+    loop on the same commands, at a damping off the nominal one (so the solves do work)."""
+    from vehjax.simulate import accelerations, initial_state, rollout_from
+
+    sys = linear_system(truck.topology, as_jax(truck.params))
+    disc = discretize(sys, DT)
+    cfg = SimConfig(dt=DT, damper_lag=0.015)
+    u = jnp.asarray(road_c60[:201])
+    open_law = control.BY_NAME[ctrl]
+    closed_law = dataclasses.replace(open_law, observes=True)
+    assert not open_law.observes
+
+    def run(scale, law):
+        cp = {"c": sys.c_nom * scale} if ctrl == "passive" else {}
+        init = initial_state(sys, sys.c_nom * scale)
+        traj, last, _ = rollout_from(sys, disc, cfg, u, law, cp, init, law.init(cp, 4))
+        return jnp.mean(outputs(sys, traj)[:, 0] ** 2), (traj, last)
+
+    for scale in (1.7, 0.6):
+        (l_open, (t_open, s_open)), g_open = jax.value_and_grad(run, has_aux=True)(scale, open_law)
+        (l_closed, (t_closed, s_closed)), g_closed = jax.value_and_grad(run, has_aux=True)(scale, closed_law)
+        x_ref = np.asarray(t_closed.x)
+        assert np.abs(x_ref).max() > 1e-3
+        np.testing.assert_allclose(np.asarray(t_open.x), x_ref, rtol=0, atol=1e-11 * np.abs(x_ref).max())
+        np.testing.assert_allclose(np.asarray(t_open.c), np.asarray(t_closed.c), rtol=1e-13)
+        np.testing.assert_allclose(float(g_open), float(g_closed), rtol=1e-9)
+        assert float(g_closed) != 0
+        qdd = accelerations(sys, s_closed.x, u[-1], s_closed.udot, s_closed.c)
+        for s in (s_open, s_closed):
+            np.testing.assert_allclose(np.asarray(s.qdd), np.asarray(qdd), rtol=0, atol=1e-9 * float(jnp.abs(qdd).max()))
+        assert np.all(np.isnan(np.asarray(s_open.a_end))) and np.all(np.isnan(np.asarray(s_open.v_est)))
+        assert np.all(np.isfinite(np.asarray(s_closed.v_est)))
 
 
 @pytest.mark.parametrize("rows", [0, 1, 4, 8, 9])

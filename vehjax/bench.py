@@ -12,9 +12,11 @@ what to read (absolute times on a shared machine move with its load). Rows:
   trajectory's memory traffic), a NumPy reference with the same discretised matrices (a Python
   loop over environments and steps; for large ``n`` timed on a subset of environments and
   scaled, noted), NumPy vectorised over the environments, and ``scipy.integrate.solve_ivp``
-  (RK45) for n = 1. A passive controller reads no sensor, so neither side computes q̈ or the
-  velocity estimators (XLA compiles them out of the scan; the NumPy reference leaves them out;
-  only the damper-end accelerations' 2 ns columns of the step's GEMM stay on the JAX side).
+  (RK45) for n = 1. A passive controller reads no sensor, so neither side computes q̈, the
+  damper-end accelerations or the velocity estimators, and the JAX rollout runs it open loop
+  (its commands, the damper lag and each step's ns × ns solve computed before the loop over the
+  states: once for the whole batch, its command being shared), while the NumPy reference solves
+  per environment and step, as a loop over :func:`vehjax.simulate.step` would.
 - ``limit/*``: the bare batched product of the same shape, ``X @ Phi.T`` with X (n, n_state),
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
@@ -315,9 +317,8 @@ def bench_assembly(s: Settings) -> list[Row]:
 class NumpySim:
     """What a passive rollout of :func:`vehjax.simulate.step` computes, in NumPy, on one state (2n,)
     or a batch (N, 2n): the same discretised matrices, the same semi-active update (the ns × ns
-    solve) and damper lag. Not q̈ or the velocity estimators: only a controller that reads them
-    needs them, and the jitted passive scan compiles them away (all but the damper-end
-    accelerations' 2 ns columns of its GEMM), so neither side computes them."""
+    solve) and damper lag. Not q̈ or the sensor signals: only a controller that reads them needs
+    them, and the passive rollout leaves them out too."""
 
     def __init__(self, sys, disc, config):
         self.s, self.d, self.cfg = sys, disc, config

@@ -38,11 +38,15 @@ from .model import Model
 @dataclasses.dataclass(frozen=True)
 class Controller:
     """A semi-active control law: ``init(params, n) -> state``, ``apply(params, obs, state) ->
-    (command, state)``. Hashable (a static argument of ``jit``)."""
+    (command, state)``. Hashable (a static argument of ``jit``). ``observes``: False for a law
+    whose command never depends on the sensor signals of ``obs`` (its bounds ``c_min``/``c_max``
+    aside): a rollout then skips the sensors (the damper-end accelerations and the velocity
+    estimates, NaN in the state it returns; see :func:`vehjax.simulate.step_matrices`)."""
 
     name: str
     apply: Callable[[Any, Any, Any], tuple]
     init: Callable[[Any, int], Any] = lambda params, n: ()
+    observes: bool = True
 
 
 _TINY = 1e-12  # m^2/s^2: guards c = F / v at v = 0 (the result is clipped to c_max there)
@@ -112,12 +116,12 @@ def alternating() -> Controller:
     return _ALTERNATING
 
 
-_PASSIVE = Controller("passive", _passive)
+_PASSIVE = Controller("passive", _passive, observes=False)
 _SKYHOOK = Controller("skyhook", _skyhook)
 _SKYHOOK_ONOFF = Controller("skyhook_onoff", _skyhook_onoff)
 _GROUNDHOOK = Controller("groundhook", _groundhook)
 _HYBRID = Controller("hybrid", _hybrid)
-_ALTERNATING = Controller("alternating", _alternating, init=lambda params, n: jnp.zeros((), jnp.int32))
+_ALTERNATING = Controller("alternating", _alternating, init=lambda params, n: jnp.zeros((), jnp.int32), observes=False)
 
 BY_NAME = {c.name: c for c in (_PASSIVE, _SKYHOOK, _SKYHOOK_ONOFF, _GROUNDHOOK, _HYBRID, _ALTERNATING)}
 

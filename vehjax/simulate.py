@@ -314,36 +314,46 @@ def observe(sys: LinearSystem, config: SimConfig, state: SimState, u) -> Observa
 
 class StepMatrices(NamedTuple):
     r"""The maps of one step, stacked so that a step is one product with
-    ``v = [x, u0, u1, u̇, g0, dc1 l u̇]`` and a rank-ns correction (row-vector form, ``v @ M``:
-    under ``vmap`` a batch of states is one GEMM, no transposes). With ``w = dc1 z``
-    (``z = V x1`` from the small solve) and D the damper-end rows of :func:`damper_end_accelerations`:
+    ``v = [x, u0, u̇, g0, dc1 l u̇]`` and a rank-ns correction (row-vector form, ``v @ M``:
+    under ``vmap`` a batch of states is one GEMM, no transposes). ``u1`` enters as
+    :math:`u_0 + dt\,\dot u` (its coefficient folded into theirs: no cancellation, as it adds
+    coefficients of one variable). With ``w = dc1 z`` (``z = V x1`` from the small solve) and D
+    the damper-end rows of :func:`damper_end_accelerations`:
 
     .. math:: [x_1, D\ddot q_1] = v\,\mathrm{big}_{[:, :-n_s]} + w\,\mathrm{corr},
               \qquad V y = v\,\mathrm{big}_{[:, -n_s:]},
 
     since :math:`x_1 = y + E_1 w` and :math:`\ddot q_1 = A_x x_1 + A_u u_1 + A_{\dot u}\dot u + A_g g_1`
-    with :math:`g_1 = w - dc_1 l\dot u` (A: the rows of :func:`accelerations`, ``accT``)."""
+    with :math:`g_1 = w - dc_1 l\dot u` (A: the rows of :func:`accelerations`, ``accT``). Built
+    with ``sensors=False`` they leave out the :math:`D\ddot q_1` columns (2 ns of the product's
+    2n + 3 ns): a step with them does not track the damper-end accelerations and velocity
+    estimates (NaN in its state), for a controller that does not read them."""
 
-    big: jnp.ndarray  # (2n + 3 n_road + 2 ns, 2n + 3 ns) -> [y, D q̈ part, V y]
-    corr: jnp.ndarray  # (ns, 2n + 2 ns): w -> the rest of [x1, D q̈1]
+    big: jnp.ndarray  # (2n + 2 n_road + 2 ns, 2n + 3 ns) -> [y, D q̈ part, V y] (2n + ns without D q̈)
+    corr: jnp.ndarray  # (ns, 2n + 2 ns): w -> the rest of [x1, D q̈1] (2n without D q̈)
     accT: jnp.ndarray  # (2n + 2 n_road + ns, n): [x1, u1, u̇, g1] -> q̈1
     lT: jnp.ndarray  # (n_road, ns)
 
 
-def step_matrices(sys: LinearSystem, disc: Discrete) -> StepMatrices:
-    """Pure: the stacked maps of :func:`step` (computed once per rollout, outside its scan)."""
+def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = True) -> StepMatrices:
+    """Pure: the stacked maps of :func:`step` at step ``dt`` (s; the discretisation's), computed
+    once per rollout, outside its scan. ``sensors=False``: without the damper-end accelerations
+    (see :class:`StepMatrices`)."""
     Minv = sys.Minv
-    R = jnp.concatenate([disc.Gu0, disc.Gu1, disc.Gv, disc.E0, -disc.E1], axis=1)  # [u0, u1, u̇, g0, dc1 l u̇] -> y
+    R = jnp.concatenate([disc.Gu0 + disc.Gu1, disc.Gv + dt * disc.Gu1, disc.E0, -disc.E1], axis=1)  # [u0, u̇, g0, dc1 l u̇] -> y
     to_y = jnp.concatenate([disc.Phi, R], axis=1)
     Ax = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C], axis=1)
     Au, Aud, Ag = Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
-    direct = jnp.concatenate([jnp.zeros_like(Ax), jnp.zeros_like(Au), Au, Aud, jnp.zeros_like(Ag), -Ag], axis=1)  # u1, u̇, g1 = w - dc1 l u̇
-    to_qdd = Ax @ to_y + direct
-    D = damper_end_rows(sys).reshape(-1, sys.M.shape[0])  # (2 ns, n)
-    W = jnp.concatenate([to_y, D @ to_qdd, disc.V @ to_y])
-    corr = jnp.concatenate([disc.E1, D @ (Ax @ disc.E1 + Ag)])
     acc = jnp.concatenate([Ax, Au, Aud, Ag], axis=1)
-    return StepMatrices(big=W.T, corr=corr.T, accT=acc.T, lT=sys.l.T)
+    blocks, corr = [to_y], [disc.E1]
+    if sensors:
+        # u1 = u0 + dt u̇, g1 = w - dc1 l u̇
+        direct = jnp.concatenate([jnp.zeros_like(Ax), Au, Aud + dt * Au, jnp.zeros_like(Ag), -Ag], axis=1)
+        D = damper_end_rows(sys).reshape(-1, sys.M.shape[0])  # (2 ns, n)
+        blocks.append(D @ (Ax @ to_y + direct))
+        corr.append(D @ (Ax @ disc.E1 + Ag))
+    W = jnp.concatenate(blocks + [disc.V @ to_y])
+    return StepMatrices(big=W.T, corr=jnp.concatenate(corr).T, accT=acc.T, lT=sys.l.T)
 
 
 def _thin_product(a, M):
@@ -393,37 +403,57 @@ def _gauss_jordan(A, b):
     return jnp.stack([M[i][n] / M[i][i] for i in range(n)])
 
 
+def damper_coefficients(sys: LinearSystem, config: SimConfig, c, command):
+    """``(c0, c1)``: the damper coefficients (N s/m) at the start and end of a step from actual
+    coefficients ``c`` under ``command`` (clipped to [min, max]): through the exact first-order lag,
+    or both the command without one."""
+    command = jnp.clip(command, sys.c_min, sys.c_max)
+    if config.damper_lag > 0:
+        return c, command + (c - command) * jnp.exp(-config.dt / config.damper_lag)
+    return command, command
+
+
 def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, u0, u1, command, mats: StepMatrices | None = None) -> SimState:
     """One step of dt from t_k to t_{k+1}: road samples u0 = u_k, u1 = u_{k+1}, damper ``command``
     (N s/m, clipped to each damper's [min, max]). Pure; returns the state at t_{k+1}. ``mats``:
-    :func:`step_matrices` of (sys, disc), if already at hand."""
+    :func:`step_matrices` of (sys, disc), if already at hand (built with ``sensors=False``, the
+    step leaves the sensor signals ``a_end`` and ``v_est`` NaN)."""
+    c0, c1 = damper_coefficients(sys, config, state.c, command)
+    return _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
+
+
+def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None, solve_matrix_inverse=None):
+    """:func:`step` with the coefficients (c0, c1) of the step given, and optionally the inverse of
+    its ns × ns matrix ``I - S diag(c1 - c_nom)`` (else solved here)."""
     dt = config.dt
     m = disc.Phi.shape[0]
-    mats = step_matrices(sys, disc) if mats is None else mats
-    command = jnp.clip(command, sys.c_min, sys.c_max)
+    ns = sys.b.shape[0]
+    mats = step_matrices(sys, disc, dt) if mats is None else mats
+    n_end = mats.corr.shape[1] - m  # 2 ns, or 0 for matrices without the sensors
     udot = (u1 - u0) / dt
-    c0 = state.c
-    if config.damper_lag > 0:
-        c1 = command + (c0 - command) * jnp.exp(-dt / config.damper_lag)
-    else:
-        c0 = c1 = command
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
     road_v = _thin_product(udot, mats.lT)
     g0 = dc0 * (state.vx - road_v)
-    yy = jnp.concatenate([state.x, u0, u1, udot, g0, dc1 * road_v]) @ mats.big
-    ns = dc1.shape[0]
-    vy = yy[m + 2 * ns :]
-    z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
+    yy = jnp.concatenate([state.x, u0, udot, g0, dc1 * road_v]) @ mats.big
+    vy = yy[m + n_end :]
+    if solve_matrix_inverse is None:
+        z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
+    else:
+        z = _thin_product(vy, solve_matrix_inverse.T)
     w = dc1 * z
-    rest = yy[: m + 2 * ns] + _thin_product(w, mats.corr)  # [x1, D q̈1]
-    x1, a_end = rest[:m], rest[m:].reshape(2, ns)
+    rest = yy[: m + n_end] + _thin_product(w, mats.corr)  # [x1, D q̈1]
+    x1 = rest[:m]
     # q̈1 = accelerations(sys, x1, u1, u̇, c1), with g1 = w - dc1 l u̇; a separate product, so a
     # rollout that never reads q̈ (a passive one) has it compiled away
     qdd = jnp.concatenate([x1, u1, udot, w - dc1 * road_v]) @ mats.accT
-    v_est = state.v_est
-    if config.velocity_tau > 0:
-        alpha = jnp.exp(-dt / config.velocity_tau)
-        v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
+    if n_end:
+        a_end = rest[m:].reshape(2, ns)
+        v_est = state.v_est
+        if config.velocity_tau > 0:
+            alpha = jnp.exp(-dt / config.velocity_tau)
+            v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
+    else:  # not tracked
+        a_end = v_est = jnp.full_like(state.a_end, jnp.nan)
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
@@ -450,23 +480,54 @@ def rollout(sys: LinearSystem, disc: Discrete, config: SimConfig, road, controll
 
 def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimState, cstate):
     """:func:`rollout` from a given simulator and controller state; also returns the final ones
-    (so a long run can go in chunks)."""
+    (so a long run can go in chunks).
 
-    mats = step_matrices(sys, disc)
+    A controller that does not observe (``controller.observes`` False: passive, open-loop
+    schedules) runs open loop: its commands, the damper lag and the inverse of every step's
+    ns × ns matrix are computed first, for all steps at once, so the loop over the states does only
+    the batched work; the sensor signals are not tracked (``a_end``, ``v_est`` NaN in the final
+    state)."""
+    mats = step_matrices(sys, disc, config.dt, sensors=controller.observes)
+    n_steps = road.shape[0] - 1
+    ns = sys.b.shape[0]
 
-    def body(carry, u_pair):
-        state, cstate = carry
-        u0, u1 = u_pair
-        obs = observe(sys, config, state, u0)
-        command, cstate = controller.apply(ctrl_params, obs, cstate)
-        command = jnp.clip(command, sys.c_min, sys.c_max)
-        new = step(sys, disc, config, state, u0, u1, command, mats)
-        c_start = state.c if config.damper_lag > 0 else command
-        return (new, cstate), (state.x, c_start, new.udot)
+    if controller.observes:
+        def body(carry, u_pair):
+            state, cstate = carry
+            u0, u1 = u_pair
+            obs = observe(sys, config, state, u0)
+            command, cstate = controller.apply(ctrl_params, obs, cstate)
+            c0, c1 = damper_coefficients(sys, config, state.c, command)
+            new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
+            return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
+
+        xs_in = (road[:-1], road[1:])
+    else:
+        blind = Observation(*(jnp.full((ns,), jnp.nan, sys.M.dtype),) * 6, c_min=sys.c_min, c_max=sys.c_max)
+
+        def schedule(carry, _):
+            c, cstate = carry
+            command, cstate = controller.apply(ctrl_params, blind, cstate)
+            c0, c1 = damper_coefficients(sys, config, c, command)
+            return (c1, cstate), (c0, c1)
+
+        (_, cstate), (c0s, c1s) = jax.lax.scan(schedule, (state.c, cstate), None, length=n_steps)
+        eye = jnp.eye(ns, dtype=sys.M.dtype)
+        inverses = jax.vmap(lambda dc1: _small_solve(eye - disc.S * dc1[None, :], eye))(c1s - sys.c_nom)
+
+        def body(carry, xs):
+            state, cstate = carry
+            u0, u1, c0, c1, inverse = xs
+            new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats, inverse)
+            return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
+
+        xs_in = (road[:-1], road[1:], c0s, c1s, inverses)
 
     if config.checkpoint:
         body = jax.checkpoint(body)
-    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]), unroll=config.unroll)
+    # q̈ is not carried through the loop (nothing in it reads q̈): computed once, for the last state
+    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), xs_in, unroll=config.unroll)
+    last = last._replace(qdd=accelerations(sys, last.x, road[-1], last.udot, last.c))
     traj = Trajectory(
         x=jnp.concatenate([xs, last.x[None]]),
         u=road,
