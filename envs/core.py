@@ -30,6 +30,11 @@ block  signal (along the damper axis; sampled before the action, t_k⁻)       s
 then one element: speed / 25 m/s. Every element is clipped to ±100 (the observation space's bounds). Blocks 4–5 are what a real controller estimates; skyhook and
 groundhook (:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the
 simulator's state, q / 0.05 and q̇ / 0.5, the previous action and the speed, for research.
+``observation="privileged"`` (a diagnostic: what a feedback policy could do if it knew
+everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇ / 0.5, the road
+under each tyre / 0.05 m and its slope over the last step / 0.5 m/s, and the state of the
+reward's Wk filter (m/s²), then the previous action and the speed (the reference policies read
+its first blocks as they read the sensor observation).
 ``history = K`` appends the signal blocks (0–5, or q and q̇ for ``"full"``) of the K previous
 steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
 signals' recent course (the rates a filter or observer would use) without a recurrent network.
@@ -81,6 +86,8 @@ ACC_SCALE = 5.0  # m/s^2
 VEL_SCALE = 0.5  # m/s
 DIVERGED = 1e3  # |x| (m, rad, m/s, rad/s) beyond which a run is called diverged
 OBS_BOUND = 100.0  # observations are clipped to ±OBS_BOUND (normal values are of order one)
+OBSERVATIONS = ("sensors", "full", "privileged")
+ROAD_SCALE = 0.05  # m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,10 +125,14 @@ class EnvSpec:
     n_dof: int
     n_dampers: int
 
+    n_road: int = 0
+    n_filter_states: int = 0  # of the seat's Wk filter
+
     @property
     def frame_size(self) -> int:
         """Length of the signal blocks (the part of the observation that ``history`` repeats)."""
-        return 2 * self.n_dof if self.config.observation == "full" else 6 * self.n_dampers
+        sensors, state = 6 * self.n_dampers, 2 * self.n_dof
+        return {"full": state, "sensors": sensors, "privileged": sensors + state + 2 * self.n_road + self.n_filter_states}[self.config.observation]
 
     @property
     def obs_size(self) -> int:
@@ -163,8 +174,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         raise ValueError(f"{model.source}: CabRide needs road channels (a ground mount with road = ...)")
     if config.seat not in topo.point_names:
         raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})")
-    if config.observation not in ("sensors", "full"):
-        raise ValueError(f"observation must be 'sensors' or 'full', got {config.observation!r}")
+    if config.observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {', '.join(map(repr, OBSERVATIONS))}, got {config.observation!r}")
     if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
@@ -185,7 +196,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
     to32 = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
     filters = tuple(to32(comfort.design_discrete(w, config.dt)) for w in ("Wk", "Wd", "We"))
-    spec = EnvSpec(config, tuple(map(float, x)), tuple(map(float, y)), n, len(topo.semi_active))
+    spec = EnvSpec(config, tuple(map(float, x)), tuple(map(float, y)), n, len(topo.semi_active), n_road=len(x),
+                   n_filter_states=int(np.prod(comfort.filter_init(filters[0]).shape)))
     params = EnvParams(
         sys=to32(sys64), disc=to32(disc64), mats=to32(mats64), seat_rows=jnp.asarray(seat_rows, jnp.float32),
         rot_rows=jnp.asarray(rot, jnp.float32), a_ref=jnp.asarray(a_ref, jnp.float32), filters=filters,
@@ -248,11 +260,15 @@ def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
         n = params.sys.M.shape[0]
         x = state.sim.x
         return jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE])
-    o = observe(params.sys, sim_config(config), state.sim, state.road[state.k])
-    return jnp.concatenate([
-        o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
-        o.v_body / VEL_SCALE, o.v_to / VEL_SCALE,
-    ])
+    u = state.road[state.k]
+    o = observe(params.sys, sim_config(config), state.sim, u)
+    sensors = [o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
+               o.v_body / VEL_SCALE, o.v_to / VEL_SCALE]
+    if config.observation == "privileged":
+        n = params.sys.M.shape[0]
+        x = state.sim.x
+        sensors += [x[:n] / 0.05, x[n:] / VEL_SCALE, u / ROAD_SCALE, state.sim.udot / VEL_SCALE, state.filt[0].reshape(-1)]
+    return jnp.concatenate(sensors)
 
 
 def observation(spec: EnvSpec, params: EnvParams, state: EnvState):

@@ -22,8 +22,8 @@ NAMES = ("passive", "skyhook", "groundhook", "hybrid")
 
 def decode(spec: core.EnvSpec, params: core.EnvParams, obs) -> Observation:
     """The controller observation encoded in a CabRide ``"sensors"`` observation (…, obs_size)."""
-    if spec.config.observation != "sensors":
-        raise ValueError("reference policies need observation='sensors' (they use the sensor signals)")
+    if spec.config.observation not in ("sensors", "privileged"):
+        raise ValueError("reference policies need observation='sensors' or 'privileged' (they use the sensor signals)")
     n = spec.n_dampers
     block = lambda j: obs[..., j * n:(j + 1) * n]  # noqa: E731
     return Observation(

@@ -77,6 +77,40 @@ def test_history_appends_the_previous_steps_signals_newest_first():
             gym.make("CabRide-v0", history=bad)
 
 
+def test_privileged_observation_is_the_sensors_then_the_state_road_and_filter():
+    """``observation="privileged"`` (diagnostic): the sensor blocks, then q, q̇, the road under the
+    tyres and its last slope, the Wk filter state, scaled as documented, then the previous action
+    and the speed; the dynamics, the reward and a reference policy's actions are the sensor env's."""
+    plain, priv = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", observation="privileged", **SHORT)
+    spec = priv.unwrapped.spec_
+    n, n_f = spec.n_dof, spec.n_filter_states
+    assert n_f > 0 and spec.n_road == 4
+    assert priv.observation_space.shape == (24 + 2 * n + 8 + n_f + 5,)
+    actions = np.random.default_rng(2).uniform(-1, 1, (30, 4)).astype(np.float32)
+    obs_p, rew_p, _ = rollout(plain, 3, actions)
+    obs_v, rew_v, _ = rollout(priv, 3, actions)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731 (two compiled programs)
+    close(rew_v, rew_p)
+    close(obs_v[:, :24], obs_p[:, :24])
+    close(obs_v[:, -5:], obs_p[:, -5:])
+    state = priv.unwrapped._state  # after the last step
+    x = np.asarray(state.sim.x)
+    k = int(state.k)
+    last = obs_v[-1]
+    assert np.abs(x).max() > 1e-4
+    np.testing.assert_allclose(last[24:24 + n] * 0.05, x[:n], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(last[24 + n:24 + 2 * n] * core.VEL_SCALE, x[n:], rtol=1e-6, atol=1e-9)
+    road = np.asarray(state.road)
+    np.testing.assert_allclose(last[24 + 2 * n:28 + 2 * n] * core.ROAD_SCALE, road[k], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(last[28 + 2 * n:32 + 2 * n] * core.VEL_SCALE, (road[k] - road[k - 1]) / 0.01, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(last[32 + 2 * n:32 + 2 * n + n_f], np.asarray(state.filt[0]).reshape(-1), rtol=1e-6, atol=1e-9)
+    sky = {"c_sky": 4000.0}
+    np.testing.assert_allclose(ReferencePolicy("skyhook", priv, sky).predict(obs_v)[0],
+                               ReferencePolicy("skyhook", plain, sky).predict(obs_p)[0], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="observation must be one of"):
+        gym.make("CabRide-v0", observation="camera")
+
+
 def rollout(e, seed, actions, options=None):
     obs, _ = e.reset(seed=seed, options=options)
     out = [obs]

@@ -87,6 +87,24 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
 
+def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
+    """``--observation privileged`` (the diagnostic) trains (the imitation teacher reads its sensor
+    blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
+    out = tmp_path / "priv"
+    assert train_main(TINY[:-2] + ["--observation", "privileged", "--out", str(out)]) == 0
+    capsys.readouterr()  # the training's output
+    run = json.loads((out / "run.json").read_text())
+    assert run["env"]["observation"] == "privileged"
+    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert np.isfinite(result["controllers"]["policy"]["weighted_rms"])
+    run["env"]["observation"] = "full"
+    (out / "run.json").write_text(json.dumps(run))
+    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("evaluate: error:") and "observation='full'" in err and "\n" not in err
+
+
 def test_parse_seeds():
     assert parse_seeds("1000-1003") == [1000, 1001, 1002, 1003] and parse_seeds("5,7") == [5, 7]
     with pytest.raises(ValueError, match="--seeds"):

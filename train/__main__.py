@@ -173,6 +173,8 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
     parser.add_argument("--history", type=int, default=None,
                         help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)")
+    parser.add_argument("--observation", choices=("sensors", "privileged"), default=None,
+                        help="CabRide observation= (default sensors; privileged: a diagnostic that also sees the simulator's state)")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -190,6 +192,8 @@ def main(argv=None) -> int:
         profile["env"]["duration"] = args.duration
     if args.history is not None:
         profile["env"]["history"] = args.history
+    if args.observation is not None:
+        profile["env"]["observation"] = args.observation
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)

@@ -5,8 +5,8 @@
 Held-out roads: seed s (never used in training, whose seeds are ≥ 10 000 or drawn at random by
 the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
 mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
-its VecNormalize statistics, in an environment with the observation ``history`` of the
-``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
+its VecNormalize statistics, in an environment with the observation options (``history``,
+``observation``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
 ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``
 (``train/tuned_baselines.json``) and ``bound``: the per-step damping commands optimised for that
 road, known in advance, by gradient descent through the differentiable simulator (warm-started
@@ -166,9 +166,10 @@ class LearnedPolicy:
             env = json.loads(run.read_text()).get("env", {}) if run.exists() else {}
         except json.JSONDecodeError as err:
             raise ValueError(f"{run}: not valid JSON ({err})") from None
-        if env.get("observation", "sensors") != "sensors":
-            raise ValueError(f"{path}: trained on observation={env['observation']!r}; evaluation runs the sensor observation")
-        self.env_options = {"history": int(env.get("history", 0))}
+        observation = env.get("observation", "sensors")
+        if observation not in ("sensors", "privileged"):  # the reference policies read the sensor blocks
+            raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors' or 'privileged'")
+        self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
 
     def check(self, spec) -> None:
         """A clear error when the policy's observation does not match the environment's."""
