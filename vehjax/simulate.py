@@ -422,6 +422,12 @@ def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, 
     return _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
 
 
+def _input_row(mats, x, vx, u0, udot, dc0, dc1):
+    """The row ``v = [x, u0, u̇, g0, dc1 l u̇]`` that multiplies ``mats.big`` (see :class:`StepMatrices`)."""
+    road_v = _thin_product(udot, mats.lT)
+    return jnp.concatenate([x, u0, udot, dc0 * (vx - road_v), dc1 * road_v])
+
+
 def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None, solve_matrix_inverse=None):
     """:func:`step` with the coefficients (c0, c1) of the step given, and optionally the inverse of
     its ns × ns matrix ``I - S diag(c1 - c_nom)`` (else solved here)."""
@@ -433,8 +439,7 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None, solve_matrix_i
     udot = (u1 - u0) / dt
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
     road_v = _thin_product(udot, mats.lT)
-    g0 = dc0 * (state.vx - road_v)
-    yy = jnp.concatenate([state.x, u0, udot, g0, dc1 * road_v]) @ mats.big
+    yy = _input_row(mats, state.x, state.vx, u0, udot, dc0, dc1) @ mats.big
     vy = yy[m + n_end :]
     if solve_matrix_inverse is None:
         z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
@@ -483,50 +488,25 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
     (so a long run can go in chunks).
 
     A controller that does not observe (``controller.observes`` False: passive, open-loop
-    schedules) runs open loop: its commands, the damper lag and the inverse of every step's
-    ns × ns matrix are computed first, for all steps at once, so the loop over the states does only
-    the batched work; the sensor signals are not tracked (``a_end``, ``v_est`` NaN in the final
-    state)."""
+    schedules) runs open loop (:func:`_rollout_open_loop`): the same trajectory, faster; the
+    sensor signals are not tracked (``a_end``, ``v_est`` NaN in the final state)."""
+    if not controller.observes and road.shape[0] > 1:
+        return _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, cstate)
     mats = step_matrices(sys, disc, config.dt, sensors=controller.observes)
-    n_steps = road.shape[0] - 1
-    ns = sys.b.shape[0]
 
-    if controller.observes:
-        def body(carry, u_pair):
-            state, cstate = carry
-            u0, u1 = u_pair
-            obs = observe(sys, config, state, u0)
-            command, cstate = controller.apply(ctrl_params, obs, cstate)
-            c0, c1 = damper_coefficients(sys, config, state.c, command)
-            new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
-            return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
-
-        xs_in = (road[:-1], road[1:])
-    else:
-        blind = Observation(*(jnp.full((ns,), jnp.nan, sys.M.dtype),) * 6, c_min=sys.c_min, c_max=sys.c_max)
-
-        def schedule(carry, _):
-            c, cstate = carry
-            command, cstate = controller.apply(ctrl_params, blind, cstate)
-            c0, c1 = damper_coefficients(sys, config, c, command)
-            return (c1, cstate), (c0, c1)
-
-        (_, cstate), (c0s, c1s) = jax.lax.scan(schedule, (state.c, cstate), None, length=n_steps)
-        eye = jnp.eye(ns, dtype=sys.M.dtype)
-        inverses = jax.vmap(lambda dc1: _small_solve(eye - disc.S * dc1[None, :], eye))(c1s - sys.c_nom)
-
-        def body(carry, xs):
-            state, cstate = carry
-            u0, u1, c0, c1, inverse = xs
-            new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats, inverse)
-            return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
-
-        xs_in = (road[:-1], road[1:], c0s, c1s, inverses)
+    def body(carry, u_pair):
+        state, cstate = carry
+        u0, u1 = u_pair
+        obs = observe(sys, config, state, u0)
+        command, cstate = controller.apply(ctrl_params, obs, cstate)
+        c0, c1 = damper_coefficients(sys, config, state.c, command)
+        new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
+        # q̈ is not carried (nothing in the loop reads it): computed once, for the last state
+        return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
 
     if config.checkpoint:
         body = jax.checkpoint(body)
-    # q̈ is not carried through the loop (nothing in it reads q̈): computed once, for the last state
-    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), xs_in, unroll=config.unroll)
+    (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]), unroll=config.unroll)
     last = last._replace(qdd=accelerations(sys, last.x, road[-1], last.udot, last.c))
     traj = Trajectory(
         x=jnp.concatenate([xs, last.x[None]]),
@@ -534,6 +514,50 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
         udot=jnp.concatenate([udots, udots[-1:]]),
         c=jnp.concatenate([cs, last.c[None]]),
     )
+    return traj, last, cstate
+
+
+def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, cstate):
+    """:func:`rollout_from` for a controller whose commands do not depend on the state. Its
+    commands, the damper lag and the inverse of every step's ns × ns matrix are computed first, for
+    all steps at once (once for a whole batch that shares the commands); the loop over the states
+    then carries the product's input row ``v`` (:class:`StepMatrices`), the next one written in
+    the same pass that completes :math:`x_{k+1}` (the next step's road and coefficients being known),
+    and the step's matrices leave out the sensor columns. The same arithmetic as :func:`step`."""
+    mats = step_matrices(sys, disc, config.dt, sensors=False)
+    n_steps, ns, m = road.shape[0] - 1, sys.b.shape[0], disc.Phi.shape[0]
+    blind = Observation(*(jnp.full((ns,), jnp.nan, sys.M.dtype),) * 6, c_min=sys.c_min, c_max=sys.c_max)
+
+    def schedule(carry, _):
+        c, cstate = carry
+        command, cstate = controller.apply(ctrl_params, blind, cstate)
+        c0, c1 = damper_coefficients(sys, config, c, command)
+        return (c1, cstate), (c0, c1)
+
+    (_, cstate), (c0s, c1s) = jax.lax.scan(schedule, (state.c, cstate), None, length=n_steps)
+    dc0s, dc1s = c0s - sys.c_nom, c1s - sys.c_nom
+    eye = jnp.eye(ns, dtype=sys.M.dtype)
+    inverses = jax.vmap(lambda dc1: _small_solve(eye - disc.S * dc1[None, :], eye))(dc1s)
+    udots = (road[1:] - road[:-1]) / config.dt
+    after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s))  # step k+1's (the last: a copy)
+
+    def body(v, xs):
+        dc1, inverse, next_inputs = xs
+        yy = v @ mats.big
+        z = _thin_product(yy[m:], inverse.T)  # = V x1
+        x1 = yy[:m] + _thin_product(dc1 * z, mats.corr)
+        return _input_row(mats, x1, z, *next_inputs), v[:m]
+
+    if config.checkpoint:
+        body = jax.checkpoint(body)
+    v0 = _input_row(mats, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
+    v_last, xs = jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=config.unroll)
+    x_last = v_last[:m]
+    nan = jnp.full_like(state.a_end, jnp.nan)
+    last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
+    last = last._replace(qdd=accelerations(sys, x_last, road[-1], last.udot, last.c))
+    traj = Trajectory(x=jnp.concatenate([xs, x_last[None]]), u=road, udot=jnp.concatenate([udots, udots[-1:]]),
+                      c=jnp.concatenate([c0s, last.c[None]]))
     return traj, last, cstate
 
 
