@@ -93,16 +93,18 @@ def test_targets_read_the_ratios_off_the_rows():
         return {"name": name, "n": n, "seconds": 1.0, "steps_per_s": rate, "ratio": None, "vs": None, "note": ""}
 
     rows = [row("limit/bare-product", 1024, 9.0), row("limit/bare-product+store", 1024, 4.0), row("sim/jax", 1024, 2.0),
-            row("sim/jax-state-only", 1024, 4.0), row("sim/numpy-loop", 1024, 0.03), row("env/make_vec", 64, 100.0),
+            row("sim/jax-state-only", 1024, 4.0), row("sim/numpy-loop", 1024, 0.03), row("sim/numpy-loop-open", 1024, 0.05), row("env/make_vec", 64, 100.0),
             row("env/sb3", 64, 100.0), row("env/SyncVectorEnv", 64, 4.0), row("grad/forward", 1, 10.0), row("grad/reverse", 1, 1.5),
             row("grad/forward-unroll8", 1, 10.0), row("grad/reverse-unroll8", 1, 2.5)]
     got = {t["target"]: (t["measured"], t["pass"]) for t in bench.targets({"machine": {}, "rows": rows})}
-    assert len(got) == 9  # the N = 4096 rows are missing: left out
+    assert len(got) == 10  # the N = 4096 rows are missing: left out
     assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"] == (4.5, False)
     assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"] == (2.0, True)
     assert got["N = 1024: simulation within 3x of the bare product (stepping (final state returned), vs the bare product)"] == (2.25, True)
     assert got["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"][1] is False
     assert got["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == (pytest.approx(4.0 / 0.03), True)
+    like = "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)"
+    assert got[like] == (pytest.approx(4.0 / 0.05), False)
     assert got["N = 64: vector env >= 20x Gymnasium's SyncVectorEnv"] == (25.0, True)
     assert got["gradient <= 5x the forward run (default SimConfig)"] == (pytest.approx(10 / 1.5), False)
     assert got["gradient <= 5x the forward run (SimConfig(unroll=8), both)"] == (pytest.approx(10 / 2.5), True)

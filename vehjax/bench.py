@@ -16,7 +16,9 @@ what to read (absolute times on a shared machine move with its load). Rows:
   damper-end accelerations or the velocity estimators, and the JAX rollout runs it open loop
   (its commands, the damper lag and each step's ns × ns solve computed before the loop over the
   states: once for the whole batch, its command being shared), while the NumPy reference solves
-  per environment and step, as a loop over :func:`vehjax.simulate.step` would.
+  per environment and step, as a loop over :func:`vehjax.simulate.step` would;
+  ``sim/numpy-loop-open`` (n = 1024) is the per-environment loop given the same precomputation
+  (the like-for-like algorithm).
 - ``limit/*``: the bare batched product of the same shape, ``X @ Phi.T`` with X (n, n_state),
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
@@ -365,6 +367,41 @@ class NumpySim:
         """The per-environment loop: (N, T+1, n_road) -> (N, T+1, 2n)."""
         return np.stack([self.run_one(r, command) for r in roads])
 
+    def schedule(self, command, n_steps):
+        """What the open-loop JAX rollout computes before its loop, for a command shared by every
+        environment: each step's coefficients (c0, c1) and the inverse of its ns × ns matrix."""
+        s = self.s
+        command = np.clip(command, s.c_min, s.c_max)
+        c, c0s, c1s = np.asarray(s.c_nom), [], []
+        for _ in range(n_steps):
+            c1 = command + (c - command) * self.lag if self.lag is not None else command
+            c0s.append(c if self.lag is not None else command)
+            c1s.append(c1)
+            c = c1
+        c0s, c1s = np.array(c0s), np.array(c1s)
+        return c0s, c1s, np.linalg.inv(self.eye - self.d.S * (c1s - s.c_nom)[:, None, :])
+
+    def run_loop_open(self, roads, sched):
+        """The per-environment loop with the schedule given (the JAX open-loop rollout's algorithm):
+        a 4 × 4 product with each step's inverse instead of a solve."""
+        s, T, dt = self.s, self.T, self.cfg.dt
+        c0s, c1s, invs = sched
+        out = []
+        for road in roads:
+            x = np.zeros(2 * self.n, road.dtype)
+            xs = np.empty((road.shape[0], 2 * self.n), road.dtype)
+            for k in range(road.shape[0] - 1):
+                xs[k] = x
+                u0, u1 = road[k], road[k + 1]
+                udot = (u1 - u0) / dt
+                dc0, dc1 = c0s[k] - s.c_nom, c1s[k] - s.c_nom
+                road_v = udot @ self.lT
+                y = x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + (dc0 * (x @ T["V"] - road_v)) @ T["E0"] - (dc1 * road_v) @ T["E1"]
+                x = y + (dc1 * (invs[k] @ (y @ T["V"]))) @ T["E1"]
+            xs[-1] = x
+            out.append(xs)
+        return np.stack(out)
+
     def run_vectorised(self, roads, command):
         """All environments at once, a Python loop over the steps only."""
         N, T1 = roads.shape[:2]
@@ -408,14 +445,15 @@ def _check_numpy_reference(steps: int = 100):
     sys, disc = _system(np.float64)
     road = _roads(1, steps, seed=7)[0]
     cfg = SimConfig(dt=DT)
+    nps = NumpySim(sys, disc, cfg)
     for command in (np.asarray(control.passive_params(_truck())["c"], np.float64), np.asarray(sys.c_max, np.float64)):
-        ref = NumpySim(sys, disc, cfg).run_one(road, command)
         with jax.enable_x64(True):
             traj = rollout(sys, disc, cfg, jnp.asarray(road), control.passive(), {"c": jnp.asarray(command)})
             x = np.asarray(traj.x)
-        err = np.abs(x - ref).max() / np.abs(ref).max()
-        if not err < 1e-9:
-            raise RuntimeError(f"NumPy reference differs from the JAX rollout: relative error {err:.2e}")
+        for what, ref in (("", nps.run_one(road, command)), (" (open loop)", nps.run_loop_open(road[None], nps.schedule(command, steps))[0])):
+            err = np.abs(x - ref).max() / np.abs(ref).max()
+            if not err < 1e-9:
+                raise RuntimeError(f"NumPy reference{what} differs from the JAX rollout: relative error {err:.2e}")
 
 
 def _sim_functions(sys, disc, steps):
@@ -488,6 +526,8 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             sub = roads_np[:k_env]
             if baselines:
                 calls["loop"] = lambda: nps.run_loop(sub, command)
+                if N == 1024:
+                    calls["loop_open"] = lambda: nps.run_loop_open(sub, nps.schedule(command, steps))
                 if N in s.numpy_vector_sizes:
                     calls["vec"] = lambda: nps.run_vectorised(roads_np, command)
             t = measure(calls, s.repeats, s.min_sample_s)
@@ -506,6 +546,9 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             scale = N / k_env
             note = f"{dname}; Python loop over environments and steps" + (f"; timed on {k_env} environments, x{scale:g}" if k_env < N else "")
             rows.append(Row("sim/numpy-loop" + tag, N, t["loop"] * scale, work, vs=jax_key, note=note))
+            if "loop_open" in t:
+                rows.append(Row("sim/numpy-loop-open" + tag, N, t["loop_open"] * scale, work, vs=jax_key,
+                                note=note + "; the JAX open-loop algorithm: coefficients and 4 x 4 inverses first, once"))
             if "vec" in t:
                 rows.append(Row("sim/numpy-vectorised" + tag, N, t["vec"], work, vs=jax_key, note=f"{dname}; NumPy over all environments, Python loop over steps"))
             if N == 1:
@@ -715,6 +758,8 @@ def targets(result: dict) -> list[dict]:
             checks.append((f"N = {n}: simulation within 3x of the bare product ({what})", slower(f"{row}@{n}", f"{vs}@{n}"), lambda x: x <= 3.0))
     for row, what in (("sim/jax", "whole trajectory"), ("sim/jax-state-only", "stepping")):
         checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0))
+    checks.append(("N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)",
+                   slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"), lambda x: x >= 100.0))
     checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0))
     checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0))
     checks.append(("gradient <= 5x the forward run (default SimConfig)", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0))

@@ -428,9 +428,8 @@ def _input_row(mats, x, vx, u0, udot, dc0, dc1):
     return jnp.concatenate([x, u0, udot, dc0 * (vx - road_v), dc1 * road_v])
 
 
-def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None, solve_matrix_inverse=None):
-    """:func:`step` with the coefficients (c0, c1) of the step given, and optionally the inverse of
-    its ns × ns matrix ``I - S diag(c1 - c_nom)`` (else solved here)."""
+def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
+    """:func:`step` with the coefficients (c0, c1) of the step given."""
     dt = config.dt
     m = disc.Phi.shape[0]
     ns = sys.b.shape[0]
@@ -441,10 +440,7 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None, solve_matrix_i
     road_v = _thin_product(udot, mats.lT)
     yy = _input_row(mats, state.x, state.vx, u0, udot, dc0, dc1) @ mats.big
     vy = yy[m + n_end :]
-    if solve_matrix_inverse is None:
-        z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
-    else:
-        z = _thin_product(vy, solve_matrix_inverse.T)
+    z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
     w = dc1 * z
     rest = yy[: m + n_end] + _thin_product(w, mats.corr)  # [x1, D q̈1]
     x1 = rest[:m]
