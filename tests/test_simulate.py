@@ -301,9 +301,10 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
         traj, last, _ = rollout_from(sys, disc, cfg, u, law, cp, init, law.init(cp, 4))
         return jnp.mean(outputs(sys, traj)[:, 0] ** 2), (traj, last)
 
+    value_and_grad = jax.jit(jax.value_and_grad(run, has_aux=True), static_argnums=1)
     for scale in (1.7, 0.6):
-        (l_open, (t_open, s_open)), g_open = jax.value_and_grad(run, has_aux=True)(scale, open_law)
-        (l_closed, (t_closed, s_closed)), g_closed = jax.value_and_grad(run, has_aux=True)(scale, closed_law)
+        (l_open, (t_open, s_open)), g_open = value_and_grad(scale, open_law)
+        (l_closed, (t_closed, s_closed)), g_closed = value_and_grad(scale, closed_law)
         x_ref = np.asarray(t_closed.x)
         assert np.abs(x_ref).max() > 1e-3
         np.testing.assert_allclose(np.asarray(t_open.x), x_ref, rtol=0, atol=1e-11 * np.abs(x_ref).max())

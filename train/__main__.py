@@ -175,6 +175,7 @@ def main(argv=None) -> int:
                         help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)")
     parser.add_argument("--observation", choices=("sensors", "privileged"), default=None,
                         help="CabRide observation= (default sensors; privileged: a diagnostic that also sees the simulator's state)")
+    parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -185,6 +186,11 @@ def main(argv=None) -> int:
         profile["timesteps"] = args.timesteps
     if args.num_envs is not None:
         profile["num_envs"] = args.num_envs
+    if args.gamma is not None:
+        if not 0 < args.gamma <= 1:
+            print(f"train: error: --gamma must be in (0, 1], got {args.gamma}", file=sys.stderr)
+            return 2
+        profile["gamma"] = args.gamma
     if args.reward_scale is not None:
         profile["reward_scale"] = args.reward_scale
     profile["env"] = dict(profile.get("env", {}))
