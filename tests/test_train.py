@@ -44,6 +44,13 @@ def test_resume_on_another_environment_is_an_error(trained, capsys):
     assert err.startswith("train: error: --resume: --history 2 (the run has 1)") and "\n" not in err
 
 
+def test_bad_gamma_is_an_error(tmp_path, capsys):
+    assert train_main(TINY + ["--out", str(tmp_path / "g"), "--gamma", "1.5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "train: error: --gamma must be in (0, 1], got 1.5"
+    assert not (tmp_path / "g").exists()  # nothing written
+
+
 def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
     assert train_main(TINY + ["--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
