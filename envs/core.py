@@ -35,7 +35,7 @@ everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇
 under each tyre / 0.05 m and its slope over the last step / 0.5 m/s, and the state of the
 reward's Wk filter (m/s²), then the previous action and the speed (the reference policies read
 its first blocks as they read the sensor observation).
-``history = K`` appends the signal blocks (0–5, or q and q̇ for ``"full"``) of the K previous
+``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for ``"privileged"``) of the K previous
 steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
 signals' recent course (the rates a filter or observer would use) without a recurrent network.
 
@@ -124,7 +124,6 @@ class EnvSpec:
     y_tyre: tuple[float, ...]
     n_dof: int
     n_dampers: int
-
     n_road: int = 0
     n_filter_states: int = 0  # of the seat's Wk filter
 
@@ -262,13 +261,13 @@ def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
         return jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE])
     u = state.road[state.k]
     o = observe(params.sys, sim_config(config), state.sim, u)
-    sensors = [o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
-               o.v_body / VEL_SCALE, o.v_to / VEL_SCALE]
+    blocks = [o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
+              o.v_body / VEL_SCALE, o.v_to / VEL_SCALE]
     if config.observation == "privileged":
         n = params.sys.M.shape[0]
         x = state.sim.x
-        sensors += [x[:n] / 0.05, x[n:] / VEL_SCALE, u / ROAD_SCALE, state.sim.udot / VEL_SCALE, state.filt[0].reshape(-1)]
-    return jnp.concatenate(sensors)
+        blocks += [x[:n] / 0.05, x[n:] / VEL_SCALE, u / ROAD_SCALE, state.sim.udot / VEL_SCALE, state.filt[0].reshape(-1)]
+    return jnp.concatenate(blocks)
 
 
 def observation(spec: EnvSpec, params: EnvParams, state: EnvState):

@@ -21,7 +21,8 @@ NAMES = ("passive", "skyhook", "groundhook", "hybrid")
 
 
 def decode(spec: core.EnvSpec, params: core.EnvParams, obs) -> Observation:
-    """The controller observation encoded in a CabRide ``"sensors"`` observation (…, obs_size)."""
+    """The controller observation encoded in a CabRide ``"sensors"`` or ``"privileged"`` observation
+    (…, obs_size): its first six blocks."""
     if spec.config.observation not in ("sensors", "privileged"):
         raise ValueError("reference policies need observation='sensors' or 'privileged' (they use the sensor signals)")
     n = spec.n_dampers

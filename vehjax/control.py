@@ -39,9 +39,10 @@ from .model import Model
 class Controller:
     """A semi-active control law: ``init(params, n) -> state``, ``apply(params, obs, state) ->
     (command, state)``. Hashable (a static argument of ``jit``). ``observes``: False for a law
-    whose command never depends on the sensor signals of ``obs`` (its bounds ``c_min``/``c_max``
-    aside): a rollout then skips the sensors (the damper-end accelerations and the velocity
-    estimates, NaN in the state it returns; see :func:`vehjax.simulate.step_matrices`)."""
+    whose commands never depend on the sensor signals of ``obs`` (its bounds ``c_min``/``c_max``
+    aside): a rollout then runs it open loop (:func:`vehjax.simulate.rollout_from`: the same
+    trajectory, faster), handing it an ``obs`` whose sensor signals are NaN, so a law that reads
+    them anyway gives NaN, not a silently wrong run."""
 
     name: str
     apply: Callable[[Any, Any, Any], tuple]
