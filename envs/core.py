@@ -33,7 +33,7 @@ simulator's state, q / 0.05 and q̇ / 0.5, the previous action and the speed, fo
 ``observation="privileged"`` (a diagnostic: what a feedback policy could do if it knew
 everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇ / 0.5, the road
 under each tyre / 0.05 m and its slope over the last step / 0.5 m/s, and the state of the
-reward's Wk filter (m/s²), then the previous action and the speed (the reference policies read
+reward's Wk filter (its sections' states, unscaled), then the previous action and the speed (the reference policies read
 its first blocks as they read the sensor observation).
 ``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for ``"privileged"``) of the K previous
 steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the

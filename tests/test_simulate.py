@@ -298,24 +298,51 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
     def run(scale, law):
         cp = {"c": sys.c_nom * scale} if ctrl == "passive" else {}
         init = initial_state(sys, sys.c_nom * scale)
-        traj, last, _ = rollout_from(sys, disc, cfg, u, law, cp, init, law.init(cp, 4))
-        return jnp.mean(outputs(sys, traj)[:, 0] ** 2), (traj, last)
+        traj, last, cstate = rollout_from(sys, disc, cfg, u, law, cp, init, law.init(cp, 4))
+        return jnp.mean(outputs(sys, traj)[:, 0] ** 2), (traj, last, cstate)
 
     value_and_grad = jax.jit(jax.value_and_grad(run, has_aux=True), static_argnums=1)
     for scale in (1.7, 0.6):
-        (l_open, (t_open, s_open)), g_open = value_and_grad(scale, open_law)
-        (l_closed, (t_closed, s_closed)), g_closed = value_and_grad(scale, closed_law)
+        (l_open, (t_open, s_open, cs_open)), g_open = value_and_grad(scale, open_law)
+        (l_closed, (t_closed, s_closed, cs_closed)), g_closed = value_and_grad(scale, closed_law)
         x_ref = np.asarray(t_closed.x)
         assert np.abs(x_ref).max() > 1e-3
         np.testing.assert_allclose(np.asarray(t_open.x), x_ref, rtol=0, atol=1e-11 * np.abs(x_ref).max())
         np.testing.assert_allclose(np.asarray(t_open.c), np.asarray(t_closed.c), rtol=1e-13)
         np.testing.assert_allclose(float(g_open), float(g_closed), rtol=1e-9)
         assert float(g_closed) != 0
+        np.testing.assert_allclose(np.asarray(s_open.x), np.asarray(s_closed.x), rtol=0, atol=1e-11 * np.abs(x_ref).max())
+        np.testing.assert_allclose(np.asarray(s_open.vx), np.asarray(s_closed.vx), rtol=0, atol=1e-11 * np.abs(np.asarray(s_closed.vx)).max())
+        np.testing.assert_array_equal(np.asarray(s_open.udot), np.asarray(s_closed.udot))
+        np.testing.assert_allclose(np.asarray(s_open.c), np.asarray(s_closed.c), rtol=1e-14)
+        jax.tree_util.tree_map(np.testing.assert_array_equal, cs_open, cs_closed)  # the controller's state (alternating: its step count)
         qdd = accelerations(sys, s_closed.x, u[-1], s_closed.udot, s_closed.c)
         for s in (s_open, s_closed):
             np.testing.assert_allclose(np.asarray(s.qdd), np.asarray(qdd), rtol=0, atol=1e-9 * float(jnp.abs(qdd).max()))
         assert np.all(np.isnan(np.asarray(s_open.a_end))) and np.all(np.isnan(np.asarray(s_open.v_est)))
         assert np.all(np.isfinite(np.asarray(s_closed.v_est)))
+
+
+def test_step_without_sensor_columns_moves_the_state_alike(truck, x64):
+    """``step_matrices(..., sensors=False)``: the same state as with the sensor columns; the sensor
+    signals (damper-end accelerations, velocity estimates) NaN, not stale."""
+    from vehjax.simulate import initial_state, step, step_matrices
+
+    cfg = SimConfig(dt=DT, damper_lag=0.015)
+    sys = linear_system(truck.topology, as_jax(truck.params))
+    disc = discretize(sys, DT)
+    x, y = truck.road_channel_positions()
+    u = jnp.asarray(road.iso8608_channels(jax.random.PRNGKey(6), "D", 20.0, DT, 20, x, y))
+    full, bare = step_matrices(sys, disc, DT), step_matrices(sys, disc, DT, sensors=False)
+    assert bare.big.shape[1] == full.big.shape[1] - 8
+    a = b = initial_state(sys)
+    for k in range(20):
+        cmd = jnp.where(k % 2, sys.c_max, sys.c_min)
+        a, b = (step(sys, disc, cfg, s, u[k], u[k + 1], cmd, m) for s, m in ((a, full), (b, bare)))
+    assert np.abs(np.asarray(a.x)).max() > 1e-4
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-13 * np.abs(np.asarray(a.x)).max())
+    assert np.all(np.isnan(np.asarray(b.a_end))) and np.all(np.isnan(np.asarray(b.v_est)))
+    assert np.all(np.isfinite(np.asarray(a.a_end)))
 
 
 @pytest.mark.parametrize("rows", [0, 1, 4, 8, 9])

@@ -51,6 +51,12 @@ def test_bad_gamma_is_an_error(tmp_path, capsys):
     assert not (tmp_path / "g").exists()  # nothing written
 
 
+def test_resume_with_another_gamma_is_an_error(trained, capsys):
+    assert train_main(TINY[:-2] + ["--out", str(trained), "--resume", "--gamma", "0.9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train: error: --resume: --gamma 0.9 (the run has 0.98)") and "\n" not in err
+
+
 def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
     assert train_main(TINY + ["--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err

@@ -216,7 +216,11 @@ def main(argv=None) -> int:
             print(f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment", file=sys.stderr)
             return 2
         profile["env"] = env
-        for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale)):
+        saved_gamma = saved.get("settings", {}).get("gamma")
+        if args.gamma is not None and saved_gamma is not None and args.gamma != saved_gamma:
+            print(f"train: error: --resume: --gamma {args.gamma} (the run has {saved_gamma}): the checkpoint was trained with the run's", file=sys.stderr)
+            return 2
+        for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale), ("gamma", args.gamma)):
             if given is None and key in saved.get("settings", {}):
                 profile[key] = saved["settings"][key]
     out.mkdir(parents=True, exist_ok=True)

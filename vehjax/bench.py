@@ -526,8 +526,9 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             sub = roads_np[:k_env]
             if baselines:
                 calls["loop"] = lambda: nps.run_loop(sub, command)
-                if N == 1024:
-                    calls["loop_open"] = lambda: nps.run_loop_open(sub, nps.schedule(command, steps))
+                if N == 1024:  # the schedule is once per batch: left out of the per-environment time that is scaled
+                    sched = nps.schedule(command, steps)
+                    calls["loop_open"] = lambda: nps.run_loop_open(sub, sched)
                 if N in s.numpy_vector_sizes:
                     calls["vec"] = lambda: nps.run_vectorised(roads_np, command)
             t = measure(calls, s.repeats, s.min_sample_s)

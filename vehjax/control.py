@@ -41,8 +41,9 @@ class Controller:
     (command, state)``. Hashable (a static argument of ``jit``). ``observes``: False for a law
     whose commands never depend on the sensor signals of ``obs`` (its bounds ``c_min``/``c_max``
     aside): a rollout then runs it open loop (:func:`vehjax.simulate.rollout_from`: the same
-    trajectory, faster), handing it an ``obs`` whose sensor signals are NaN, so a law that reads
-    them anyway gives NaN, not a silently wrong run."""
+    trajectory, faster), handing it an ``obs`` whose sensor signals are NaN. Mark only laws that
+    do not read them: a comparison with NaN is False, so a switching law marked so would quietly
+    command its fallback, not fail."""
 
     name: str
     apply: Callable[[Any, Any, Any], tuple]

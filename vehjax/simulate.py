@@ -488,7 +488,7 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
     sensor signals are not tracked (``a_end``, ``v_est`` NaN in the final state)."""
     if not controller.observes and road.shape[0] > 1:
         return _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, cstate)
-    mats = step_matrices(sys, disc, config.dt, sensors=controller.observes)
+    mats = step_matrices(sys, disc, config.dt)
 
     def body(carry, u_pair):
         state, cstate = carry
@@ -519,7 +519,8 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     all steps at once (once for a whole batch that shares the commands); the loop over the states
     then carries the product's input row ``v`` (:class:`StepMatrices`), the next one written in
     the same pass that completes :math:`x_{k+1}` (the next step's road and coefficients being known),
-    and the step's matrices leave out the sensor columns. The same arithmetic as :func:`step`."""
+    and the step's matrices leave out the sensor columns. The arithmetic of :func:`step`, but for
+    a product with each step's precomputed inverse in place of its solve (equal to rounding)."""
     mats = step_matrices(sys, disc, config.dt, sensors=False)
     n_steps, ns, m = road.shape[0] - 1, sys.b.shape[0], disc.Phi.shape[0]
     blind = Observation(*(jnp.full((ns,), jnp.nan, sys.M.dtype),) * 6, c_min=sys.c_min, c_max=sys.c_max)
@@ -537,20 +538,21 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     udots = (road[1:] - road[:-1]) / config.dt
     after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s))  # step k+1's (the last: a copy)
 
-    def body(v, xs):
+    def body(carry, xs):
+        v, _ = carry
         dc1, inverse, next_inputs = xs
         yy = v @ mats.big
         z = _thin_product(yy[m:], inverse.T)  # = V x1
         x1 = yy[:m] + _thin_product(dc1 * z, mats.corr)
-        return _input_row(mats, x1, z, *next_inputs), v[:m]
+        return (_input_row(mats, x1, z, *next_inputs), z), v[:m]
 
     if config.checkpoint:
         body = jax.checkpoint(body)
     v0 = _input_row(mats, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
-    v_last, xs = jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=config.unroll)
+    (v_last, vx_last), xs = jax.lax.scan(body, (v0, state.vx), (dc1s, inverses, after), unroll=config.unroll)
     x_last = v_last[:m]
     nan = jnp.full_like(state.a_end, jnp.nan)
-    last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
+    last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=vx_last, a_end=nan, v_est=nan)
     last = last._replace(qdd=accelerations(sys, x_last, road[-1], last.udot, last.c))
     traj = Trajectory(x=jnp.concatenate([xs, x_last[None]]), u=road, udot=jnp.concatenate([udots, udots[-1:]]),
                       c=jnp.concatenate([c0s, last.c[None]]))
