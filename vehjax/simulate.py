@@ -538,21 +538,22 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     udots = (road[1:] - road[:-1]) / config.dt
     after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s))  # step k+1's (the last: a copy)
 
-    def body(carry, xs):
-        v, _ = carry
+    def body(v, xs):
         dc1, inverse, next_inputs = xs
         yy = v @ mats.big
         z = _thin_product(yy[m:], inverse.T)  # = V x1
         x1 = yy[:m] + _thin_product(dc1 * z, mats.corr)
-        return (_input_row(mats, x1, z, *next_inputs), z), v[:m]
+        return _input_row(mats, x1, z, *next_inputs), v[:m]
 
     if config.checkpoint:
         body = jax.checkpoint(body)
     v0 = _input_row(mats, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
-    (v_last, vx_last), xs = jax.lax.scan(body, (v0, state.vx), (dc1s, inverses, after), unroll=config.unroll)
+    v_last, xs = jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=config.unroll)
     x_last = v_last[:m]
     nan = jnp.full_like(state.a_end, jnp.nan)
-    last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=vx_last, a_end=nan, v_est=nan)
+    # V x of the last state from x (equal to the loop's z to rounding: carrying z out of the loop
+    # beside the row made the passive stepping 45 % slower in a trial)
+    last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
     last = last._replace(qdd=accelerations(sys, x_last, road[-1], last.udot, last.c))
     traj = Trajectory(x=jnp.concatenate([xs, x_last[None]]), u=road, udot=jnp.concatenate([udots, udots[-1:]]),
                       c=jnp.concatenate([c0s, last.c[None]]))
