@@ -336,19 +336,27 @@ class NumpySim:
         ns = s.b.shape[0]
         return [np.zeros(batch + (2 * self.n,), dtype), np.broadcast_to(s.c_nom, batch + (ns,)).copy()]
 
-    def step(self, state, u0, u1, command):
-        s, T, dt = self.s, self.T, self.cfg.dt
-        x, c0 = state
-        command = np.clip(command, s.c_min, s.c_max)
-        udot = (u1 - u0) / dt
-        if self.lag is not None:
-            c1 = command + (c0 - command) * self.lag
-        else:
-            c0 = c1 = command
+    def coefficients(self, c, command):
+        """(c0, c1) of a step, as :func:`vehjax.simulate.damper_coefficients`."""
+        command = np.clip(command, self.s.c_min, self.s.c_max)
+        if self.lag is None:
+            return command, command
+        return c, command + (c - command) * self.lag
+
+    def free_response(self, x, u0, u1, c0, c1):
+        """y (the state at the step's end before the implicit damper correction) and dc1."""
+        s, T = self.s, self.T
+        udot = (u1 - u0) / self.cfg.dt
         dc0, dc1 = c0 - s.c_nom, c1 - s.c_nom
         road_v = udot @ self.lT
         g0 = dc0 * (x @ T["V"] - road_v)
-        y = x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + g0 @ T["E0"] - (dc1 * road_v) @ T["E1"]
+        return x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + g0 @ T["E0"] - (dc1 * road_v) @ T["E1"], dc1
+
+    def step(self, state, u0, u1, command):
+        T = self.T
+        x, c = state
+        c0, c1 = self.coefficients(c, command)
+        y, dc1 = self.free_response(x, u0, u1, c0, c1)
         A = self.eye - self.d.S * dc1[..., None, :]
         z = np.linalg.solve(A, (y @ T["V"])[..., None])[..., 0]
         return [y + (dc1 * z) @ T["E1"], c1]
@@ -370,21 +378,18 @@ class NumpySim:
     def schedule(self, command, n_steps):
         """What the open-loop JAX rollout computes before its loop, for a command shared by every
         environment: each step's coefficients (c0, c1) and the inverse of its ns × ns matrix."""
-        s = self.s
-        command = np.clip(command, s.c_min, s.c_max)
-        c, c0s, c1s = np.asarray(s.c_nom), [], []
+        c, c0s, c1s = np.asarray(self.s.c_nom), [], []
         for _ in range(n_steps):
-            c1 = command + (c - command) * self.lag if self.lag is not None else command
-            c0s.append(c if self.lag is not None else command)
-            c1s.append(c1)
-            c = c1
+            c0, c = self.coefficients(c, command)
+            c0s.append(c0)
+            c1s.append(c)
         c0s, c1s = np.array(c0s), np.array(c1s)
-        return c0s, c1s, np.linalg.inv(self.eye - self.d.S * (c1s - s.c_nom)[:, None, :])
+        return c0s, c1s, np.linalg.inv(self.eye - self.d.S * (c1s - self.s.c_nom)[:, None, :])
 
     def run_loop_open(self, roads, sched):
         """The per-environment loop with the schedule given (the JAX open-loop rollout's algorithm):
         a 4 × 4 product with each step's inverse instead of a solve."""
-        s, T, dt = self.s, self.T, self.cfg.dt
+        T = self.T
         c0s, c1s, invs = sched
         out = []
         for road in roads:
@@ -392,11 +397,7 @@ class NumpySim:
             xs = np.empty((road.shape[0], 2 * self.n), road.dtype)
             for k in range(road.shape[0] - 1):
                 xs[k] = x
-                u0, u1 = road[k], road[k + 1]
-                udot = (u1 - u0) / dt
-                dc0, dc1 = c0s[k] - s.c_nom, c1s[k] - s.c_nom
-                road_v = udot @ self.lT
-                y = x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + (dc0 * (x @ T["V"] - road_v)) @ T["E0"] - (dc1 * road_v) @ T["E1"]
+                y, dc1 = self.free_response(x, road[k], road[k + 1], c0s[k], c1s[k])
                 x = y + (dc1 * (invs[k] @ (y @ T["V"]))) @ T["E1"]
             xs[-1] = x
             out.append(xs)

@@ -497,12 +497,18 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
         command, cstate = controller.apply(ctrl_params, obs, cstate)
         c0, c1 = damper_coefficients(sys, config, state.c, command)
         new = _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
-        # q̈ is not carried (nothing in the loop reads it): computed once, for the last state
+        # q̈ is not carried (nothing in the loop reads it): _trajectory computes the last one
         return (new._replace(qdd=state.qdd), cstate), (state.x, c0, new.udot)
 
     if config.checkpoint:
         body = jax.checkpoint(body)
     (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]), unroll=config.unroll)
+    return (*_trajectory(sys, road, xs, cs, udots, last), cstate)
+
+
+def _trajectory(sys, road, xs, cs, udots, last):
+    """The :class:`Trajectory` of a rollout from its per-step outputs and last state, and that state
+    with its q̈ (not carried through the loop: computed here, once)."""
     last = last._replace(qdd=accelerations(sys, last.x, road[-1], last.udot, last.c))
     traj = Trajectory(
         x=jnp.concatenate([xs, last.x[None]]),
@@ -510,7 +516,7 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
         udot=jnp.concatenate([udots, udots[-1:]]),
         c=jnp.concatenate([cs, last.c[None]]),
     )
-    return traj, last, cstate
+    return traj, last
 
 
 def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, cstate):
@@ -554,10 +560,7 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     # V x of the last state from x (equal to the loop's z to rounding: carrying z out of the loop
     # beside the row made the passive stepping 45 % slower in a trial)
     last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
-    last = last._replace(qdd=accelerations(sys, x_last, road[-1], last.udot, last.c))
-    traj = Trajectory(x=jnp.concatenate([xs, x_last[None]]), u=road, udot=jnp.concatenate([udots, udots[-1:]]),
-                      c=jnp.concatenate([c0s, last.c[None]]))
-    return traj, last, cstate
+    return (*_trajectory(sys, road, xs, c0s, udots, last), cstate)
 
 
 def trajectory_accelerations(sys: LinearSystem, traj: Trajectory):
