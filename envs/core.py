@@ -35,7 +35,13 @@ everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇
 under each tyre / 0.05 m and its slope over the last step / 0.5 m/s, and the state of the
 reward's Wk filter (its sections' states, unscaled), then the previous action and the speed (the reference policies read
 its first blocks as they read the sensor observation).
-``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for ``"privileged"``) of the K previous
+``observation="estimated"`` has the privileged layout, but with the estimates of a steady-state
+Kalman filter running on the sensor signals (blocks 0–3) in place of the true state, road, last
+slope and filter state: what a real controller with a model of the truck can know. It is the
+filter of the clipped-optimal LQG controller (:func:`vehjax.control.lqg_design` through
+:func:`design_lqg`, arrays in ``EnvParams.lqg``), carried in ``EnvState.estimate`` and predicted
+through each step with the damping the action commands.
+``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for ``"privileged"`` and ``"estimated"``) of the K previous
 steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
 signals' recent course (the rates a filter or observer would use) without a recurrent network.
 
@@ -64,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vehjax
-from vehjax import comfort, frf
+from vehjax import comfort, control, frf
 from vehjax import road as road_mod
 from vehjax.assembly import as_jax
 from vehjax.simulate import _system_jit as system_jit
@@ -86,7 +92,7 @@ ACC_SCALE = 5.0  # m/s^2
 VEL_SCALE = 0.5  # m/s
 DIVERGED = 1e3  # |x| (m, rad, m/s, rad/s) beyond which a run is called diverged
 OBS_BOUND = 100.0  # observations are clipped to ±OBS_BOUND (normal values are of order one)
-OBSERVATIONS = ("sensors", "full", "privileged")
+OBSERVATIONS = ("sensors", "full", "privileged", "estimated")
 ROAD_SCALE = 0.05  # m
 
 
@@ -131,7 +137,8 @@ class EnvSpec:
     def frame_size(self) -> int:
         """Length of the signal blocks (the part of the observation that ``history`` repeats)."""
         sensors, state = 6 * self.n_dampers, 2 * self.n_dof
-        return {"full": state, "sensors": sensors, "privileged": sensors + state + 2 * self.n_road + self.n_filter_states}[self.config.observation]
+        everything = sensors + state + 2 * self.n_road + self.n_filter_states
+        return {"full": state, "sensors": sensors, "privileged": everything, "estimated": everything}[self.config.observation]
 
     @property
     def obs_size(self) -> int:
@@ -148,6 +155,7 @@ class EnvParams(NamedTuple):
     rot_rows: jnp.ndarray  # (2, n) roll and pitch acceleration of the seat's body from q̈
     a_ref: jnp.ndarray  # () m/s²
     filters: tuple  # Wk, Wd, We discrete filters
+    lqg: dict  # observation "estimated": vehjax.control.lqg_design's arrays (its Kalman filter), else {}
 
 
 class EnvState(NamedTuple):
@@ -160,6 +168,7 @@ class EnvState(NamedTuple):
     sum_aw2: jnp.ndarray  # () running Σ a_wz² (for the running weighted r.m.s.)
     diverged: jnp.ndarray  # () bool
     history: jnp.ndarray  # (config.history, frame_size) previous steps' signal blocks, newest first
+    estimate: tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
 
 
 def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
@@ -190,6 +199,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         a_ref = frf.road_weighted_rms(model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500))
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
+        lqg = design_lqg(config, sys64, disc64, seat_rows[2], a_ref) if config.observation == "estimated" else {}
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
@@ -199,9 +209,23 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
                    n_filter_states=int(np.prod(comfort.filter_init(filters[0]).shape)))
     params = EnvParams(
         sys=to32(sys64), disc=to32(disc64), mats=to32(mats64), seat_rows=jnp.asarray(seat_rows, jnp.float32),
-        rot_rows=jnp.asarray(rot, jnp.float32), a_ref=jnp.asarray(a_ref, jnp.float32), filters=filters,
+        rot_rows=jnp.asarray(rot, jnp.float32), a_ref=jnp.asarray(a_ref, jnp.float32), filters=filters, lqg=to32(lqg),
     )
     return spec, params
+
+
+LQG_WEIGHTS = {"stroke_weight": 0.3, "force_weight": 0.3}  # default cost weights of design_lqg
+
+
+def design_lqg(config: CabRideConfig, sys: LinearSystem, disc: Discrete, seat_row, a_ref, weights: dict | None = None) -> dict:
+    """:func:`vehjax.control.lqg_design` (float64) for this environment's reward: the seat's
+    Wk-weighted vertical acceleration (``seat_row`` of q̈) against ``a_ref``, the strokes against
+    ``stroke_limit``, cost ``weights`` (default :data:`LQG_WEIGHTS`), the config's step and lag;
+    ``sys``, ``disc`` in float64."""
+    weights = {**LQG_WEIGHTS, **(weights or {})}
+    return control.lqg_design(sys, disc, config.dt, np.asarray(seat_row, np.float64), comfort.design_discrete("Wk", config.dt),
+                              output_scale=float(a_ref), stroke_scale=config.stroke_limit, damper_lag=config.damper_lag,
+                              **{k: float(v) for k, v in weights.items()})
 
 
 @functools.lru_cache(maxsize=16)
@@ -210,6 +234,14 @@ def make_cached(config: CabRideConfig):
     once per config (environments with equal configs share their arrays and compiled steps)."""
     model = vehjax.load_model(config.model)
     return (model, *make(config, model))
+
+
+def road_severity(road, dt: float):
+    """Mean-square road velocity of each episode's road channels, (…, T+1, n_road) -> (…) (m²/s²):
+    what drives the ride (ISO 8608 roads: ∝ Gd(n0)·v), so r.m.s. responses scale with its root.
+    NumPy or JAX arrays."""
+    slope = (road[..., 1:, :] - road[..., :-1, :]) / dt
+    return (slope**2).mean(axis=(-2, -1))
 
 
 def sim_config(config: CabRideConfig) -> SimConfig:
@@ -247,9 +279,19 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
     state = EnvState(
         sim=initial_state(sys), road=road, speed=jnp.asarray(speed, jnp.float32), k=jnp.zeros((), jnp.int32), filt=filt,
         last_action=damping_to_action(params, sys.c_nom), sum_aw2=jnp.zeros((), jnp.float32), diverged=jnp.zeros((), bool),
-        history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32),
+        history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32), estimate=(),
     )
+    if spec.config.observation == "estimated":
+        X0, c0 = control.lqg().init(params.lqg, spec.n_dampers)
+        state = state._replace(estimate=(X0, c0))
+        state = state._replace(estimate=(_correct(spec, params, state), c0))
     return observation(spec, params, state), state
+
+
+def _correct(spec: EnvSpec, params: EnvParams, state: EnvState):
+    """The Kalman filter's estimate of X_k given the sensors at t_k⁻ (from the prediction in ``state.estimate``)."""
+    o = observe(params.sys, sim_config(spec.config), state.sim, state.road[state.k])
+    return control.lqg_correct(params.lqg, o, *state.estimate)
 
 
 def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
@@ -263,10 +305,14 @@ def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
     o = observe(params.sys, sim_config(config), state.sim, u)
     blocks = [o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
               o.v_body / VEL_SCALE, o.v_to / VEL_SCALE]
+    n, nr = params.sys.M.shape[0], spec.n_road
     if config.observation == "privileged":
-        n = params.sys.M.shape[0]
         x = state.sim.x
         blocks += [x[:n] / 0.05, x[n:] / VEL_SCALE, u / ROAD_SCALE, state.sim.udot / VEL_SCALE, state.filt[0].reshape(-1)]
+    elif config.observation == "estimated":  # the same quantities, as the Kalman filter estimates them
+        X = state.estimate[0]
+        blocks += [X[:n] / 0.05, X[n:2 * n] / VEL_SCALE, X[2 * n:2 * n + nr] / ROAD_SCALE, X[2 * n + nr:2 * n + 2 * nr] / VEL_SCALE,
+                   X[2 * n + 2 * nr:]]
     return jnp.concatenate(blocks)
 
 
@@ -319,7 +365,12 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     new = EnvState(
         sim=sim, road=state.road, speed=state.speed, k=k + 1, filt=(fz, fy, fr, fp),
         last_action=jnp.clip(action, -1.0, 1.0).astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,
+        estimate=state.estimate,
     )
+    if config.observation == "estimated":
+        o = observe(sys, sim_config(config), state.sim, u0)  # the sensors the estimate was corrected with
+        new = new._replace(estimate=control.lqg_predict(params.lqg, o, *state.estimate, command))
+        new = new._replace(estimate=(_correct(spec, params, new), new.estimate[1]))
     truncated = (k + 1 >= config.n_steps) | diverged
     info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged)
     return observation(spec, params, new), new, reward.astype(jnp.float32), truncated, info

@@ -21,10 +21,10 @@ NAMES = ("passive", "skyhook", "groundhook", "hybrid")
 
 
 def decode(spec: core.EnvSpec, params: core.EnvParams, obs) -> Observation:
-    """The controller observation encoded in a CabRide ``"sensors"`` or ``"privileged"`` observation
-    (…, obs_size): its first six blocks."""
-    if spec.config.observation not in ("sensors", "privileged"):
-        raise ValueError("reference policies need observation='sensors' or 'privileged' (they use the sensor signals)")
+    """The controller observation encoded in a CabRide ``"sensors"``, ``"privileged"`` or
+    ``"estimated"`` observation (…, obs_size): its first six blocks."""
+    if spec.config.observation == "full":
+        raise ValueError("reference policies need observation='sensors', 'privileged' or 'estimated' (they use the sensor signals)")
     n = spec.n_dampers
     block = lambda j: obs[..., j * n:(j + 1) * n]  # noqa: E731
     return Observation(
@@ -52,6 +52,50 @@ def default_gains(spec, params, name: str) -> dict:
         "groundhook": {"c_gnd": np.asarray(sys.c_max)},
         "hybrid": {"c_sky": np.asarray(sys.c_max), "c_gnd": np.asarray(sys.c_max), "alpha": np.full(spec.n_dampers, 0.5)},
     }[name]
+
+
+def lqg_params(spec: core.EnvSpec, params: core.EnvParams, weights: dict | None = None, model=None) -> dict:
+    """The clipped-optimal LQG controller of this environment (:func:`envs.core.design_lqg` with
+    cost ``weights``), float32 arrays. ``model``: the environment's, if already loaded."""
+    import vehjax
+    from vehjax.assembly import as_jax
+    from vehjax.simulate import _system_jit
+
+    config = spec.config
+    model = vehjax.load_model(config.model) if model is None else model  # a preset or a file path
+    seat = model.topology.point_names.index(config.seat)
+    with jax.enable_x64(True):
+        sys, disc = _system_jit(model.topology, as_jax(model.params), config.dt)
+        p = core.design_lqg(config, sys, disc, np.asarray(sys.P[seat, 2]), float(params.a_ref), weights)
+    return {k: jnp.asarray(v, jnp.float32) for k, v in p.items()}
+
+
+def lqg_action(spec, params, lqg: dict, obs, state):
+    """Pure: ``(action, state)`` of the LQG controller for one observation (``state``:
+    ``control.lqg().init(lqg, n)`` at an episode's start)."""
+    c, state = control.lqg().apply(lqg, decode(spec, params, obs), state)
+    return core.damping_to_action(params, c), state
+
+
+class LqgPolicy:
+    """The LQG controller on a batch of environments, ``act(obs) -> actions`` with its Kalman
+    filter's state inside; ``reset(n)`` before each batch of episodes."""
+
+    def __init__(self, spec, params, lqg: dict):
+        self.lqg = lqg
+        self._init = jax.jit(jax.vmap(lambda _: control.lqg().init(lqg, spec.n_dampers)))
+        self._act = jax.jit(jax.vmap(lambda obs, st: lqg_action(spec, params, lqg, obs, st)))
+        self.state = None
+
+    def reset(self, n: int) -> None:
+        self.state = self._init(jnp.arange(n))
+
+    def __call__(self, obs):
+        obs = jnp.asarray(obs, jnp.float32)
+        if self.state is None:
+            self.reset(obs.shape[0])
+        action, self.state = self._act(obs, self.state)
+        return np.asarray(action)
 
 
 class ReferencePolicy:

@@ -111,6 +111,40 @@ def test_privileged_observation_is_the_sensors_then_the_state_road_and_filter():
         gym.make("CabRide-v0", observation="camera")
 
 
+def test_estimated_observation_is_the_kalman_filter_of_the_lqg_controller():
+    """``observation="estimated"``: the sensor blocks, then the Kalman filter's estimates of what the
+    privileged observation shows (same layout and scales), then the previous action and the speed.
+    The environment carries the filter of vehjax.control.lqg: the clipped-optimal command computed
+    from its estimate block equals the command of the controller running its own filter
+    (envs.policies.LqgPolicy) on the sensor blocks, step after step."""
+    from vehjax import control
+
+    from envs.policies import LqgPolicy, decode
+
+    plain, est = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", observation="estimated", **SHORT)
+    spec, params = est.unwrapped.spec_, est.unwrapped._fn.params
+    n, nr = spec.n_dof, spec.n_road
+    assert est.observation_space.shape == (24 + 2 * n + 2 * nr + spec.n_filter_states + 5,)
+    policy = LqgPolicy(spec, params, params.lqg)
+    policy.reset(1)
+    obs, _ = est.reset(seed=4)
+    obs_plain, _ = plain.reset(seed=4)
+    moved = 0.0
+    for _ in range(40):
+        np.testing.assert_allclose(obs[:24], obs_plain[:24], rtol=1e-5, atol=1e-6)
+        action = policy(obs[None])[0]
+        e = obs[24:spec.frame_size]
+        X = np.concatenate([e[:n] * 0.05, e[n:2 * n] * core.VEL_SCALE, e[2 * n:2 * n + nr] * core.ROAD_SCALE,
+                            e[2 * n + nr:2 * n + 2 * nr] * core.VEL_SCALE, e[2 * n + 2 * nr:]])
+        c = control.lqg_command(params.lqg, decode(spec, params, obs), X)
+        np.testing.assert_allclose(np.asarray(core.damping_to_action(params, c)), action, rtol=0, atol=2e-4)
+        moved = max(moved, float(np.abs(action - action.mean()).max()))
+        obs, r, *_ = est.step(action)
+        obs_plain, r_plain, *_ = plain.step(action)
+        assert r == pytest.approx(r_plain, rel=1e-5, abs=1e-7)
+    assert moved > 0.01  # the commands differ between dampers: the test saw the controller act
+
+
 def rollout(e, seed, actions, options=None):
     obs, _ = e.reset(seed=seed, options=options)
     out = [obs]

@@ -100,14 +100,15 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
 
-def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
-    """``--observation privileged`` (the diagnostic) trains (the imitation teacher reads its sensor
-    blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
-    out = tmp_path / "priv"
-    assert train_main(TINY[:-2] + ["--observation", "privileged", "--out", str(out)]) == 0
-    capsys.readouterr()  # the training's output
+def test_full_profile_trains_on_the_estimated_observation_and_evaluates(tmp_path, capsys):
+    """The full profile (tiny budget) trains on ``observation="estimated"`` with the LQG teacher
+    (its own Kalman filter, reset with the episodes), records it in run.json and is evaluated on
+    the same observation; ``full`` is refused."""
+    out = tmp_path / "est"
+    assert train_main(TINY[:-2] + ["--profile", "full", "--out", str(out)]) == 0
+    assert "imitated lqg" in capsys.readouterr().err
     run = json.loads((out / "run.json").read_text())
-    assert run["env"]["observation"] == "privileged"
+    assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
     assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert np.isfinite(result["controllers"]["policy"]["weighted_rms"])
@@ -130,7 +131,8 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     from stable_baselines3.common.vec_env import VecMonitor
 
     from envs.sb3 import CabRideVecEnv
-    from train.__main__ import _road_scaled_reward_class, road_severity
+    from envs.core import road_severity
+    from train.__main__ import _road_scaled_reward_class
 
     def make():
         env = VecMonitor(CabRideVecEnv(num_envs=4, duration=0.05))

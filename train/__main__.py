@@ -3,7 +3,7 @@
     python -m train [--profile quick|full] [--algo ppo|sac] [--out DIR] [--resume] [--seed 0]
 
 Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, the road-scaled
-training reward of :func:`road_severity`, VecNormalize) → algorithm → imitation warm start → learn
+training reward of :func:`envs.core.road_severity`, VecNormalize) → algorithm → imitation warm start → learn
 with checkpoints → final policy. Everything a run writes lies in ``--out``
 (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the final policy and its
 observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
@@ -31,8 +31,8 @@ PROFILES = {
                   gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2,
                   reward_scale="road"),
     "full": dict(timesteps=30_000_000, num_envs=256, n_steps=128, batch_size=4096, n_epochs=5, learning_rate=1e-4,
-                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2,
-                 reward_scale="road"),
+                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="lqg", imitate_episodes=2,
+                 reward_scale="road", env={"observation": "estimated"}),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
 
@@ -44,18 +44,13 @@ def atomic_save(save, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def road_severity(road, dt: float):
-    """Mean-square road velocity of each episode's road channels, (N, T+1, n_road) -> (N,) (m²/s²):
-    what drives the ride (ISO 8608 roads: ∝ Gd(n0)·v), so r.m.s. responses scale with its root."""
-    road = np.asarray(road, np.float64)
-    return np.mean((np.diff(road, axis=-2) / dt) ** 2, axis=(-2, -1))
-
-
 def _road_scaled_reward_class():
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
+    from envs.core import road_severity
+
     class RoadScaledReward(VecEnvWrapper):
-        """Training reward = CabRide reward / sqrt(severity of the episode's road) (:func:`road_severity`,
+        """Training reward = CabRide reward / sqrt(severity of the episode's road) (:func:`envs.core.road_severity`,
         relative to 1 m²/s²; VecNormalize rescales anyway). The environment's reward weighs each road by
         its r.m.s.² (a class-D road 16× a class-B one at the same speed); the evaluation averages r.m.s.
         over roads. Dividing by the root of the severity makes the training objective scale with each
@@ -121,18 +116,27 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     on ``episodes`` episodes of every environment. PPO then improves on the teacher."""
     import torch
 
-    from envs.policies import ReferencePolicy
+    from envs.policies import LqgPolicy, ReferencePolicy, lqg_params
 
     from .tune_baselines import DEFAULT_OUT
 
-    gains = json.loads(DEFAULT_OUT.read_text())["controllers"][teacher]["gains"]
+    tuned = json.loads(DEFAULT_OUT.read_text())["controllers"][teacher]
+    gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
-    policy = ReferencePolicy(teacher, base.venv, gains)
+    if teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
+        spec, params = base.venv.spec_, base.venv._fn.params
+        lqg = LqgPolicy(spec, params, lqg_params(spec, params, gains))
+        policy = lambda obs: lqg(obs)  # noqa: E731
+    else:
+        reference = ReferencePolicy(teacher, base.venv, gains)
+        policy = lambda obs: reference.predict(obs)[0]  # noqa: E731
     n_steps = base.config.n_steps
     obs = env.reset()
     observations, actions, rewards = [], [], []
-    for _ in range(episodes * n_steps):
-        a = policy.predict(env.get_original_obs())[0]
+    for t in range(episodes * n_steps):
+        if teacher == "lqg" and t % n_steps == 0:  # the episodes start together
+            lqg.reset(env.num_envs)
+        a = policy(env.get_original_obs())
         observations.append(obs)
         actions.append(a)
         obs, r, done, _ = env.step(a)
@@ -173,8 +177,9 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
     parser.add_argument("--history", type=int, default=None,
                         help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)")
-    parser.add_argument("--observation", choices=("sensors", "privileged"), default=None,
-                        help="CabRide observation= (default sensors; privileged: a diagnostic that also sees the simulator's state)")
+    parser.add_argument("--observation", choices=("sensors", "estimated", "privileged"), default=None,
+                        help="CabRide observation= (default: the profile's; estimated: the sensors and a Kalman filter's state "
+                             "estimate; privileged: a diagnostic that also sees the simulator's state)")
     parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")

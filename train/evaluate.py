@@ -7,8 +7,9 @@ the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h 
 mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
 its VecNormalize statistics, in an environment with the observation options (``history``,
 ``observation``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
-``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``
-(``train/tuned_baselines.json``) and ``bound``: the per-step damping commands optimised for that
+``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned`` (the
+clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``)
+and ``bound``: the per-step damping commands optimised for that
 road, known in advance, by gradient descent through the differentiable simulator (warm-started
 from the best controller on the road, so it is at least as good as each), the best any
 semi-active controller could do (to the optimiser's accuracy).
@@ -36,12 +37,12 @@ import numpy as np
 
 from envs import core
 from envs.cabride import EpisodeSampler, make_config
-from envs.policies import default_gains, policy_action
+from envs.policies import LqgPolicy, default_gains, lqg_params, policy_action
 from vehjax import comfort
 
 from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
 
-CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "bound")
+CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "bound")
 CLASSES, SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)
 
 
@@ -68,11 +69,14 @@ def evaluation_roads(config, seeds):
 
 
 def run_episodes(spec, params, act, keys, gd0, speed):
-    """Run one batched episode per road with ``act(obs) -> actions`` (NumPy, batched); returns
-    per-step weighted seat accelerations, strokes, rewards, raw seat accelerations and the actions."""
+    """Run one batched episode per road with ``act(obs) -> actions`` (NumPy, batched; a controller
+    with a state has ``act.reset(n)``, called first); returns per-step weighted seat accelerations,
+    strokes, rewards, raw seat accelerations and the actions."""
     reset = jax.jit(jax.vmap(lambda k, g, s: core.reset(spec, params, k, g, s)))
     step = jax.jit(jax.vmap(lambda st, a: core.step(spec, params, st, a)))
     obs, state = reset(keys, gd0, speed)
+    if hasattr(act, "reset"):
+        act.reset(len(keys))
     out = {"aw": [], "stroke": [], "reward": [], "az": [], "action": []}
     seat = jax.jit(jax.vmap(lambda st: params.seat_rows[2] @ st.sim.qdd))
     for _ in range(spec.config.n_steps):
@@ -167,8 +171,8 @@ class LearnedPolicy:
         except json.JSONDecodeError as err:
             raise ValueError(f"{run}: not valid JSON ({err})") from None
         observation = env.get("observation", "sensors")
-        if observation not in ("sensors", "privileged"):  # the reference policies read the sensor blocks
-            raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors' or 'privileged'")
+        if observation == "full":  # the reference policies read the sensor blocks
+            raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'")
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
 
     def check(self, spec) -> None:
@@ -203,6 +207,8 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     acts = {"passive_nominal": reference(spec, params, "passive", default_gains(spec, params, "passive"))}
     for name in ("passive", "skyhook", "groundhook", "hybrid"):
         acts[f"{name}_tuned"] = reference(spec, params, name, tuned[name]["gains"])
+    if "lqg" in tuned:  # (absent from a baselines file written before it existed)
+        acts["lqg_tuned"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["gains"]))
     if learned is not None:
         acts = {"policy": learned, **acts}
     runs = {}
@@ -305,11 +311,13 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     reset = jax.jit(lambda: core.reset_with_road(spec, params, bump_road, speed))
     step = jax.jit(lambda st, a: core.step(spec, params, st, a))
     n_trace = min(300, spec.config.n_steps)  # 3 s, or the whole of a shorter episode
-    for name in ("passive_nominal", "skyhook_tuned", "policy"):
+    for name in ("passive_nominal", "skyhook_tuned", "lqg_tuned", "policy"):
         if name not in acts:
             continue
         act = acts[name]
         obs, st = reset()
+        if hasattr(act, "reset"):
+            act.reset(1)
         az = []
         for _ in range(n_trace):
             obs, st, *_ = step(st, jnp.asarray(np.asarray(act(np.asarray(obs)[None]))[0]))

@@ -4,7 +4,10 @@
 
 Passive damping c, the skyhook gain c_sky, the groundhook gain c_gnd and the hybrid (c_sky,
 c_gnd, alpha) are searched on a log grid over each damper's range (the same value on every damper),
-every (grid point, road) episode in ONE jitted, vmapped call per controller. The score is the mean
+every (grid point, road) episode in ONE jitted, vmapped call per controller; the clipped-optimal
+LQG's cost weights (stroke_weight, force_weight: :func:`envs.core.design_lqg`) on a log grid, one
+design per point (and, as ``teacher_gains``, the weights that maximise the road-scaled reward
+``python -m train`` trains on: its imitation teacher). The score is the mean
 episode reward (what a learned policy maximises: comfort and the bump-stop penalty). Training
 roads use seeds ≥ 10_000 (evaluation seeds are 1000–1999). The file written is what
 ``python -m train.evaluate`` reads: the tuned baselines are what a learned policy has to beat.
@@ -25,7 +28,8 @@ import numpy as np
 
 from envs import core
 from envs.cabride import EpisodeSampler, make_config
-from envs.policies import policy_action
+from envs.policies import lqg_action, lqg_params, policy_action
+from vehjax import control
 from vehjax import road as road_mod
 
 DEFAULT_OUT = Path(__file__).with_name("tuned_baselines.json")
@@ -43,31 +47,48 @@ def training_roads(config: core.CabRideConfig, n_roads: int, seed_base: int = TR
     return keys, jnp.asarray([d[1] for d in draws], jnp.float32), jnp.asarray([d[2] for d in draws], jnp.float32), [d[3] for d in draws]
 
 
-def episode_score(spec, params, name, gains, key, gd0, speed):
-    """Pure: (mean reward per step, seat Wk-weighted r.m.s.) of one episode under a reference policy."""
+def episode_score(spec, params, act, cstate, key, gd0, speed):
+    """Pure: (mean reward per step, seat Wk-weighted r.m.s., mean reward per step / the root of the
+    road's severity: the training reward of ``python -m train``'s ``--reward-scale road``) of one
+    episode under a controller ``act(obs, cstate) -> (action, cstate)`` from controller state ``cstate``."""
     obs, state = core.reset(spec, params, key, gd0, speed)
 
     def body(carry, _):
-        obs, state = carry
-        action = policy_action(spec, params, name, gains, obs)
+        obs, state, cstate = carry
+        action, cstate = act(obs, cstate)
         obs, state, reward, _, info = core.step(spec, params, state, action)
-        return (obs, state), reward
+        return (obs, state, cstate), reward
 
-    (_, state), rewards = jax.lax.scan(body, (obs, state), None, length=spec.config.n_steps)
-    return rewards.mean(), jnp.sqrt(state.sum_aw2 / spec.config.n_steps)
+    (_, state, _), rewards = jax.lax.scan(body, (obs, state, cstate), None, length=spec.config.n_steps)
+    scaled = rewards.mean() / jnp.sqrt(jnp.maximum(core.road_severity(state.road, spec.config.dt), 1e-12))
+    return rewards.mean(), jnp.sqrt(state.sum_aw2 / spec.config.n_steps), scaled
+
+
+def _scores(spec, params, name, gains, roads):
+    """Scores (n_grid,) of a stack of gains averaged over the roads (:func:`episode_score`'s three), in one vmapped call."""
+    keys, gd0, speed, _ = roads
+    if name == "lqg":
+        act = lambda g: (lambda obs, cs: lqg_action(spec, params, g, obs, cs), control.lqg().init(g, spec.n_dampers))  # noqa: E731
+    else:
+        act = lambda g: (lambda obs, cs: (policy_action(spec, params, name, g, obs), cs), ())  # noqa: E731
+
+    def one(g):
+        r, rms, scaled = jax.vmap(lambda k, d, s: episode_score(spec, params, *act(g), k, d, s))(keys, gd0, speed)
+        return r.mean(), rms.mean(), scaled.mean()
+
+    return jax.jit(jax.vmap(one))(gains)
 
 
 def grid_search(spec, params, name, grid: dict, roads):
-    """Scores (n_grid,) of every grid point averaged over the roads, in one vmapped call."""
-    keys, gd0, speed, _ = roads
+    """Scores (n_grid,) of every grid point averaged over the roads, in one vmapped call (for
+    ``lqg``: one design per point, its arrays stacked)."""
     n = spec.n_dampers
-    gains = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32)[:, None], (len(v), n)) for k, v in grid.items()}
-
-    def one(g):
-        r, rms = jax.vmap(lambda k, d, s: episode_score(spec, params, name, g, k, d, s))(keys, gd0, speed)
-        return r.mean(), rms.mean()
-
-    return jax.jit(jax.vmap(one))(gains)
+    if name == "lqg":
+        designs = [lqg_params(spec, params, {k: v[i] for k, v in grid.items()}) for i in range(len(next(iter(grid.values()))))]
+        gains = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *designs)
+    else:
+        gains = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32)[:, None], (len(v), n)) for k, v in grid.items()}
+    return _scores(spec, params, name, gains, roads)
 
 
 def grids(params, n: int) -> dict:
@@ -76,11 +97,13 @@ def grids(params, n: int) -> dict:
     gain = np.geomspace(lo, 8 * hi, n)
     h = max(3, n // 3)
     hyb = list(itertools.product(np.geomspace(lo, 8 * hi, h), np.geomspace(lo, 8 * hi, h), [0.25, 0.5, 0.75]))
+    lqg_w = np.geomspace(0.03, 3.0, max(3, n // 2))  # each of (stroke_weight, force_weight)
     return {
         "passive": {"c": c},
         "skyhook": {"c_sky": gain},
         "groundhook": {"c_gnd": gain},
         "hybrid": {"c_sky": np.array([x[0] for x in hyb]), "c_gnd": np.array([x[1] for x in hyb]), "alpha": np.array([x[2] for x in hyb])},
+        "lqg": {"stroke_weight": np.repeat(lqg_w, len(lqg_w)), "force_weight": np.tile(lqg_w, len(lqg_w))},
     }
 
 
@@ -92,13 +115,17 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
               "training_roads": roads[3], "score": "mean reward per step", "controllers": {}}
     for name, grid in grids(params, n_grid).items():
         t0 = time.perf_counter()
-        reward, rms = (np.asarray(a) for a in grid_search(spec, params, name, grid, roads))
+        reward, rms, scaled = (np.asarray(a) for a in grid_search(spec, params, name, grid, roads))
         best = int(np.argmax(reward))
         gains = {k: float(v[best]) for k, v in grid.items()}
         result["controllers"][name] = {"gains": gains, "mean_reward": float(reward[best]), "weighted_rms": float(rms[best]),
                                        "grid_points": len(reward)}
         log(f"{name:<11} best {gains} mean reward {reward[best]:.4f}, seat Wk rms {rms[best]:.4f} m/s² "
             f"({len(reward)} points x {n_roads} roads, {time.perf_counter() - t0:.1f} s)")
+        if name == "lqg":  # the imitation teacher of python -m train: tuned for the road-scaled reward it trains on
+            t = int(np.argmax(scaled))
+            result["controllers"][name]["teacher_gains"] = {k: float(v[t]) for k, v in grid.items()}
+            log(f"{'':<11} teacher (road-scaled reward) {result['controllers'][name]['teacher_gains']}, seat Wk rms {rms[t]:.4f} m/s²")
     return result
 
 

@@ -22,17 +22,22 @@ side with :math:`-c\,v`.
   (zero where its condition fails), then clipped.
 - alternating: :math:`c_{min}` and :math:`c_{max}` on alternate steps (a stress test of the
   discretisation, not a controller anyone would use).
+- lqg (clipped optimal): the damper force an LQ regulator asks of an active actuator, made where
+  the damper can make it (as skyhook does for its sky force), on the state a steady-state Kalman
+  filter estimates from the dampers' own sensors: :func:`lqg_design` has the model and the cost.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable
 
 import jax.numpy as jnp
 import numpy as np
 
 from .model import Model
+from .simulate import DEFAULT_DAMPER_LAG, Discrete, LinearSystem
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +89,42 @@ def _hybrid(params, obs, state):
     return jnp.maximum(c, obs.c_min), state
 
 
+def _clip_force(f, v, c_min, c_max):
+    """The coefficient that makes force ``f`` (N, resisting: ``f = c v``) at relative velocity v where
+    a damper can (``f v > 0``), else ``c_min``; clipped to [min, max]."""
+    return jnp.clip(jnp.where(f * v > 0, f * v / (v * v + _TINY), c_min), c_min, c_max)
+
+
+def lqg_correct(params, obs, X, c):
+    """The Kalman filter's measurement update: the estimate of X_k given the sensors of ``obs``
+    (``X`` the prediction, ``c`` the coefficients it expects the dampers to have)."""
+    y = jnp.concatenate([obs.a_body, obs.a_to, obs.d_rel, obs.v_rel])
+    return X + params["L"] @ (y - params["Cy"] @ X - params["Dy"] @ ((c - params["c_nom"]) * obs.v_rel))
+
+
+def lqg_command(params, obs, X):
+    """The clipped-optimal command (N s/m) for the estimate X (:func:`lqg_correct`)."""
+    return _clip_force(params["c_nom"] * obs.v_rel - params["K"] @ X, obs.v_rel, obs.c_min, obs.c_max)
+
+
+def lqg_predict(params, obs, X, c, command):
+    """The Kalman filter's time update: ``(X, c)`` one step on, the dampers following ``command``
+    through the design's lag (the force over the step taken at the lagged coefficient's mean)."""
+    c_mean = command + (c - command) * params["lag_mean"]
+    X = params["A"] @ X + params["B"] @ ((c_mean - params["c_nom"]) * obs.v_rel)
+    return X, command + (c - command) * params["lag_decay"]
+
+
+def _lqg(params, obs, state):
+    X = lqg_correct(params, obs, *state)
+    command = lqg_command(params, obs, X)
+    return command, lqg_predict(params, obs, X, state[1], command)
+
+
+def _lqg_init(params, n):
+    return jnp.zeros(params["A"].shape[0], params["A"].dtype), jnp.asarray(params["c_nom"])
+
+
 def _alternating(params, obs, state):
     return jnp.where(state % 2 == 0, obs.c_min, obs.c_max), state + 1
 
@@ -113,6 +154,12 @@ def hybrid() -> Controller:
     return _HYBRID
 
 
+def lqg() -> Controller:
+    """Clipped-optimal LQG, ``params = lqg_design(...)``; its state is the Kalman filter's estimate
+    and the damper coefficients it expects (through the design's lag)."""
+    return _LQG
+
+
 def alternating() -> Controller:
     """c_min, c_max, c_min, … on successive steps (discretisation stress test)."""
     return _ALTERNATING
@@ -123,9 +170,10 @@ _SKYHOOK = Controller("skyhook", _skyhook)
 _SKYHOOK_ONOFF = Controller("skyhook_onoff", _skyhook_onoff)
 _GROUNDHOOK = Controller("groundhook", _groundhook)
 _HYBRID = Controller("hybrid", _hybrid)
+_LQG = Controller("lqg", _lqg, init=_lqg_init)
 _ALTERNATING = Controller("alternating", _alternating, init=lambda params, n: jnp.zeros((), jnp.int32), observes=False)
 
-BY_NAME = {c.name: c for c in (_PASSIVE, _SKYHOOK, _SKYHOOK_ONOFF, _GROUNDHOOK, _HYBRID, _ALTERNATING)}
+BY_NAME = {c.name: c for c in (_PASSIVE, _SKYHOOK, _SKYHOOK_ONOFF, _GROUNDHOOK, _HYBRID, _LQG, _ALTERNATING)}
 
 
 def passive_params(model: Model) -> dict:
@@ -145,3 +193,122 @@ def default_params(name: str, model: Model) -> dict:
         "hybrid": {"c_sky": c_max, "c_gnd": c_max, "alpha": np.full_like(c_max, 0.5)},
         "alternating": {},
     }[name]
+
+
+def _cascade(filt):
+    """One state space ``(A, B, C, D)`` of a discrete filter's sections in series; its state is the
+    sections' states in order (``filter_step``'s ``state.reshape(-1)``)."""
+    A, B, C, D = (np.asarray(a, np.float64) for a in (filt.A[0], filt.B[0][:, None], filt.C[0][None, :], filt.D[0]))
+    D = np.array([[D]])
+    for i in range(1, filt.A.shape[0]):
+        Ai, Bi, Ci, Di = (np.asarray(a, np.float64) for a in (filt.A[i], filt.B[i][:, None], filt.C[i][None, :], filt.D[i]))
+        A = np.block([[A, np.zeros((A.shape[0], 2))], [Bi @ C, Ai]])
+        B, C, D = np.vstack([B, Bi * D]), np.hstack([Di * C, Ci]), Di * D
+    return A, B, C, D
+
+
+def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighting, road_tau: float = 5.0) -> dict:
+    r"""The discrete model the clipped-optimal design works on (float64 NumPy), with state
+
+    .. math:: X_k = [x_k,\; u_k,\; \dot u_{k-1},\; z_k]
+
+    (the simulator's state, the road under each tyre, the last road slope, the weighting filter's
+    state after the output at :math:`t_k^-`), control :math:`g_k` (each semi-active damper's force
+    beyond its nominal coefficient, N, held over the step) and disturbance :math:`w_k = \dot u_k`
+    (the road slope of step k, white for an ISO 8608 road):
+
+    .. math:: X_{k+1} = A X_k + B g_k + W w_k, \qquad
+              y_k = C_y X_k + D_y g^-_k, \qquad e_{k+1} = H X_k + G g_k + J w_k
+
+    with y the sensors at :math:`t_k^-` (the damper ends' accelerations, body then to, the strokes
+    and stroke rates, :class:`vehjax.simulate.Observation`; :math:`g^-_k` the force deviation just
+    before the step) and e the costed outputs at :math:`t_{k+1}^-`: the weighted output
+    (``weighting`` applied to ``output_row @ q̈``, m/s²) then the strokes (m). ``A`` is the
+    simulator's exact step (:mod:`vehjax.simulate`) for a force deviation held over the step; the
+    road height, a random walk no damper can regulate, leaks with time constant ``road_tau`` (s) so
+    the Riccati equations have solutions. Returns ``A, B, W, Cy, Dy, H, G, J``."""
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    M_inv, K, C, Kr, Cr, b, l = (f64(a) for a in (sys.Minv, sys.K, sys.C, sys.Kr, sys.Cr, sys.b, sys.l))
+    Phi, Gu0, Gu1, Gv, E0, E1 = (f64(a) for a in (disc.Phi, disc.Gu0, disc.Gu1, disc.Gv, disc.E0, disc.E1))
+    n, ns, nr = M_inv.shape[0], b.shape[0], Kr.shape[1]
+    Af, Bf, Cf, Df = _cascade(weighting)
+    nf = Af.shape[0]
+    N = 2 * n + 2 * nr + nf
+    ix, iu, ip, iz = slice(0, 2 * n), slice(2 * n, 2 * n + nr), slice(2 * n + nr, 2 * n + 2 * nr), slice(2 * n + 2 * nr, N)
+    leak = np.exp(-dt / road_tau)
+    A, B, W = np.zeros((N, N)), np.zeros((N, ns)), np.zeros((N, nr))
+    A[ix, ix], A[ix, iu], B[ix], W[ix] = Phi, Gu0 + Gu1, E0 + E1, Gv + dt * Gu1  # u_{k+1} = u_k + dt w_k
+    A[iu, iu], W[iu] = leak * np.eye(nr), dt * np.eye(nr)
+    W[ip] = np.eye(nr)
+    acc_x, acc_u, acc_w, acc_g = np.hstack([-M_inv @ K, -M_inv @ C]), M_inv @ Kr, M_inv @ Cr, -M_inv @ b.T  # q̈ rows
+    # the output at t_{k+1}^-: a = r q̈(x_{k+1}, u_{k+1}, w_k, g_k)
+    r = f64(output_row)
+    a_X = r @ acc_x @ A[ix]
+    a_X[iu] += leak * (r @ acc_u)
+    a_g = r @ acc_x @ B[ix] + r @ acc_g
+    a_w = r @ acc_x @ W[ix] + dt * (r @ acc_u) + r @ acc_w
+    A[iz, iz] = Af
+    A[iz] += Bf @ a_X[None]
+    B[iz], W[iz] = Bf @ a_g[None], Bf @ a_w[None]
+    H = np.zeros((1 + ns, N))
+    H[0] = Df[0, 0] * a_X  # e_0 = Cf z_k + Df a
+    H[0, iz] += Cf[0]
+    strokes = np.hstack([b, np.zeros_like(b)])
+    H[1:] = strokes @ A[ix]
+    H[1:, iu] -= leak * l
+    G = np.vstack([Df[0, 0] * a_g[None], strokes @ B[ix]])
+    J = np.vstack([Df[0, 0] * a_w[None], strokes @ W[ix] - dt * l])
+    b_to = f64(sys.b_to)
+    D_end = np.concatenate([b + b_to, b_to])  # damper_end_rows, in NumPy (float64 whatever JAX's precision)
+    Cy, Dy = np.zeros((4 * ns, N)), np.zeros((4 * ns, ns))
+    Cy[:2 * ns, ix], Cy[:2 * ns, iu], Cy[:2 * ns, ip], Dy[:2 * ns] = D_end @ acc_x, D_end @ acc_u, D_end @ acc_w, D_end @ acc_g
+    Cy[2 * ns:3 * ns, :n], Cy[2 * ns:3 * ns, iu] = b, -l
+    Cy[3 * ns:, n:2 * n], Cy[3 * ns:, ip] = b, -l
+    return dict(A=A, B=B, W=W, Cy=Cy, Dy=Dy, H=H, G=G, J=J)
+
+
+def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighting, *, output_scale: float, stroke_scale: float,
+               stroke_weight: float = 0.3, force_weight: float = 0.3, force_scale: float = 1000.0,
+               damper_lag: float = DEFAULT_DAMPER_LAG, road_slope_rms: float = 0.1, sensor_noise=(0.01, 1e-4, 1e-3),
+               discount: float = 0.999, road_tau: float = 5.0) -> dict:
+    r"""Parameters of the clipped-optimal :func:`lqg` controller (float64 NumPy; cast them for a
+    float32 rollout), on the model of :func:`lqg_model`.
+
+    Regulator: the force deviations :math:`g_k = -K\hat X_k` minimising
+
+    .. math:: E\sum_k \gamma^k\Big[\big(e_{0}/s_a\big)^2 + \rho\sum_j \big(s_j/s_s\big)^2
+              + r\sum_j \big(g_j/s_g\big)^2\Big]_{k}
+
+    (e_0 the weighted output, s_j the strokes at :math:`t_{k+1}^-`; :math:`s_a` = ``output_scale``
+    m/s², :math:`s_s` = ``stroke_scale`` m, :math:`s_g` = ``force_scale`` N, ρ = ``stroke_weight``,
+    r = ``force_weight``, γ = ``discount``) for an active actuator, from the discrete Riccati
+    equation. The damper makes the force :math:`\bar c_j v_j + g_j` where it can (the sign of v),
+    with the coefficient clipped to its range: "clipped optimal".
+    Estimator: the steady-state Kalman filter (filter form: the estimate of :math:`X_k` given
+    :math:`y_k`) for road slopes of r.m.s. ``road_slope_rms`` (m/s, per sample and tyre, independent)
+    and sensor noise r.m.s. ``sensor_noise`` = (accelerations m/s², strokes m, stroke rates m/s).
+    Between samples it predicts with the force the damper made over the step, through the
+    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``).
+
+    The design ignores that the rear tyres meet the front tyres' road later (a preview a
+    controller could use) and the lag's effect on the force within a step beyond its mean."""
+    from scipy.linalg import solve_discrete_are
+
+    m = lqg_model(sys, disc, dt, output_row, weighting, road_tau)
+    A, B, W, Cy, H, G = m["A"], m["B"], m["W"], m["Cy"], m["H"], m["G"]
+    ns, N = B.shape[1], A.shape[0]
+    scale = np.concatenate([[1.0 / output_scale], np.full(ns, math.sqrt(stroke_weight) / stroke_scale)])[:, None]
+    Hs, Gs = scale * H, scale * G
+    Q, S, R = Hs.T @ Hs, Hs.T @ Gs, Gs.T @ Gs + force_weight / force_scale**2 * np.eye(ns)
+    root = math.sqrt(discount)  # discounted problem = undiscounted on sqrt(gamma) (A, B): the rigid-body modes at |z| = 1
+    Ad, Bd = root * A, root * B
+    P = solve_discrete_are(Ad, Bd, Q, R, s=S)
+    K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad + S.T)
+    na, nd, nv = sensor_noise
+    Rn = np.diag(np.concatenate([np.full(2 * ns, na), np.full(ns, nd), np.full(ns, nv)]) ** 2)
+    Pe = solve_discrete_are(Ad.T, Cy.T, road_slope_rms**2 * W @ W.T, Rn)
+    L = Pe @ Cy.T @ np.linalg.inv(Cy @ Pe @ Cy.T + Rn)
+    decay = math.exp(-dt / damper_lag) if damper_lag > 0 else 0.0
+    mean = damper_lag / dt * (1 - decay) if damper_lag > 0 else 0.0
+    return dict(A=A, B=B, K=K, L=L, Cy=Cy, Dy=m["Dy"], c_nom=np.asarray(sys.c_nom, np.float64),
+                lag_decay=np.float64(decay), lag_mean=np.float64(mean))
