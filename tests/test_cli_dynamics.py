@@ -1,6 +1,7 @@
 """`vehjax frf` and `vehjax simulate`: JSON, CSV round trips, noise, plots, bad input."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,11 +64,24 @@ def test_simulate_csv_round_trip_and_noise(tmp_path, capsys):
 
 def test_simulate_controllers_change_the_ride(capsys):
     rms = {}
-    for ctrl in ("passive", "skyhook"):
+    for ctrl in ("passive", "skyhook", "lqg"):
         assert main(["simulate", "truck48", "--road", "C", "--duration", "8", "--controller", ctrl, "--outputs", "driver_seat.az"]) == 0
         line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("driver_seat.az")][0]
         rms[ctrl] = float(line.split()[1])
     assert rms["skyhook"] != rms["passive"]
+    assert rms["lqg"] < 0.9 * min(rms["skyhook"], rms["passive"])  # the model-based design, for the seat
+
+
+def test_simulate_lqg_needs_a_seat(tmp_path, capsys):
+    """``--controller lqg`` minimises the driver seat's acceleration: a model without that point is
+    a one-line error naming it, exit status 2."""
+    text = (Path(vehjax.__file__).parent / "presets" / "truck48.toml").read_text().replace('"driver_seat"', '"passenger_seat"')
+    assert '"passenger_seat"' in text
+    path = tmp_path / "noseat.toml"
+    path.write_text(text)
+    assert main(["simulate", str(path), "--road", "C", "--duration", "1", "--controller", "lqg"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'driver_seat'" in err and "\n" not in err
 
 
 @pytest.mark.parametrize(

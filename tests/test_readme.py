@@ -18,3 +18,6 @@ def test_readme_example_runs(code, capsys):
     exec(compile(code, str(README), "exec"), {})
     if "skyhook" in code:
         assert "skyhook: seat Wk rms" in capsys.readouterr().out
+    if "LqgPolicy" in code:
+        rms = float(capsys.readouterr().out.split("LQG: seat Wk rms")[1].split()[0])
+        assert 0.3 < rms < 0.9  # class C at 60 km/h: passive scores about 0.96

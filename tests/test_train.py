@@ -24,6 +24,8 @@ def test_training_writes_everything(trained):
         assert (trained / name).exists(), name
     run = json.loads((trained / "run.json").read_text())
     assert run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and run["env"]["history"] == 1 and "train_minutes" in run
+    # the profiles train on the Kalman filter's estimates, warm-started by imitating the LQG controller
+    assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
     assert not list(trained.glob(".*tmp*"))  # atomic writes left no temporaries
 
 
@@ -93,22 +95,21 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     (tmp_path / "run.json").write_text(json.dumps(run))
     assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("evaluate: error:") and "policy observes (53,)" in err and "(29,)" in err and "\n" not in err
+    assert err.startswith("evaluate: error:") and "policy observes (273,)" in err and "(139,)" in err and "\n" not in err
     (tmp_path / "run.json").write_text("{not json")
     assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
 
-def test_full_profile_trains_on_the_estimated_observation_and_evaluates(tmp_path, capsys):
-    """The full profile (tiny budget) trains on ``observation="estimated"`` with the LQG teacher
-    (its own Kalman filter, reset with the episodes), records it in run.json and is evaluated on
-    the same observation; ``full`` is refused."""
-    out = tmp_path / "est"
-    assert train_main(TINY[:-2] + ["--profile", "full", "--out", str(out)]) == 0
-    assert "imitated lqg" in capsys.readouterr().err
+def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
+    """``--observation privileged`` (the diagnostic) trains (the LQG teacher reads its sensor
+    blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
+    out = tmp_path / "priv"
+    assert train_main(TINY[:-2] + ["--observation", "privileged", "--out", str(out)]) == 0
+    capsys.readouterr()  # the training's output
     run = json.loads((out / "run.json").read_text())
-    assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
+    assert run["env"]["observation"] == "privileged"
     assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert np.isfinite(result["controllers"]["policy"]["weighted_rms"])
@@ -147,7 +148,7 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     severities = []
     for t in range(3 * n_steps):
         if t % n_steps == 0:  # a new episode's roads (the same seeds in both)
-            severities.append(road_severity(base._state.road, dt))
+            severities.append(np.asarray(road_severity(base._state.road, dt)))
             assert np.all(severities[-1] > 0)
         a = rng.uniform(-1, 1, (4, base.spec_.n_dampers)).astype(np.float32)
         _, r_plain, done_p, _ = plain.step(a)

@@ -28,8 +28,8 @@ import numpy as np
 PROFILES = {
     # minutes on a 2-core CPU: see the README for the measured time and result
     "quick": dict(timesteps=4_000_000, num_envs=64, n_steps=128, batch_size=1024, n_epochs=5, learning_rate=1e-4,
-                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="hybrid", imitate_episodes=2,
-                  reward_scale="road"),
+                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="lqg", imitate_episodes=2,
+                  reward_scale="road", env={"observation": "estimated"}),
     "full": dict(timesteps=30_000_000, num_envs=256, n_steps=128, batch_size=4096, n_epochs=5, learning_rate=1e-4,
                  gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="lqg", imitate_episodes=2,
                  reward_scale="road", env={"observation": "estimated"}),

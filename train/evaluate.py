@@ -26,6 +26,7 @@ seat acceleration PSD per controller with |Wk|², a time trace over a bump, the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -221,8 +222,10 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         names = list(runs)
         best = rewards.argmax(axis=0)
         init = np.stack([runs[names[b]]["action"][i] for i, b in enumerate(best)])
-        actions = optimise_bound(spec, params, keys, gd0, speed, init, iters=bound_iters, log=log)
-        runs["bound"] = run_episodes_open_loop(spec, params, actions, keys, gd0, speed)
+        # open loop, the observation unread: the plain sensor environment (the same dynamics and reward)
+        _, plain_spec, plain_params = core.make_cached(dataclasses.replace(config, observation="sensors", history=0))
+        actions = optimise_bound(plain_spec, plain_params, keys, gd0, speed, init, iters=bound_iters, log=log)
+        runs["bound"] = run_episodes_open_loop(plain_spec, plain_params, actions, keys, gd0, speed)
     per = {name: summarise(run, config, config.dt) for name, run in runs.items()}
     nominal = per["passive_nominal"]["weighted_rms"]
     result = {"roads": roads, "controllers": {}}

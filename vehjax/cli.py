@@ -136,7 +136,8 @@ def _simulate(args) -> int:
         raise ValueError(f"--controller {args.controller}: the model has no semi-active dampers")
     ctrl = control.BY_NAME[args.controller]
     config = SimConfig(dt=dt, damper_lag=args.lag)
-    names, y = simulate(model, u, ctrl, control.default_params(args.controller, model), config,
+    gains = control.lqg_default_params(model, dt, args.lag) if args.controller == "lqg" else control.default_params(args.controller, model)
+    names, y = simulate(model, u, ctrl, gains, config,
                         progress=_progress if len(t) > 20000 and sys.stderr.isatty() else None)
     names = list(names)
     if args.outputs:

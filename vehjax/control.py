@@ -312,3 +312,28 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     mean = damper_lag / dt * (1 - decay) if damper_lag > 0 else 0.0
     return dict(A=A, B=B, K=K, L=L, Cy=Cy, Dy=m["Dy"], c_nom=np.asarray(sys.c_nom, np.float64),
                 lag_decay=np.float64(decay), lag_mean=np.float64(mean))
+
+
+def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMPER_LAG, seat: str = "driver_seat",
+                       stroke_limit: float = 0.05, **weights) -> dict:
+    """:func:`lqg_design` for a model file at step ``dt`` (s): minimising the Wk-weighted vertical
+    acceleration of point ``seat`` (per 1 m/s²) and the semi-active strokes (per ``stroke_limit``,
+    m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2; ``weights``
+    overrides them). Float64 arrays."""
+    from . import comfort
+    from .assembly import as_jax
+    from .simulate import _system_jit
+
+    topo = model.topology
+    if seat not in topo.point_names:
+        raise ValueError(f"{model.source}: the LQG controller minimises the acceleration of a point named '{seat}'; the model has "
+                         f"{', '.join(topo.point_names) or 'no points'}")
+    if not topo.semi_active or not topo.road_channels:
+        raise ValueError(f"{model.source}: the LQG controller needs semi-active dampers and road channels")
+    import jax
+
+    with jax.enable_x64(True):
+        sys, disc = _system_jit(topo, as_jax(model.params), dt)
+        row = np.asarray(sys.P[topo.point_names.index(seat), 2])
+        return lqg_design(sys, disc, dt, row, comfort.design_discrete("Wk", dt), output_scale=1.0, stroke_scale=stroke_limit,
+                          damper_lag=damper_lag, **{"stroke_weight": 0.8, "force_weight": 0.2, **weights})
