@@ -3,7 +3,6 @@
 import warnings
 
 import gymnasium as gym
-import jax
 import numpy as np
 import pytest
 

@@ -30,7 +30,6 @@ from envs import core
 from envs.cabride import EpisodeSampler, make_config
 from envs.policies import lqg_action, lqg_params, policy_action
 from vehjax import control
-from vehjax import road as road_mod
 
 DEFAULT_OUT = Path(__file__).with_name("tuned_baselines.json")
 TRAIN_SEED_BASE = 10_000

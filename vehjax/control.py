@@ -288,7 +288,9 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     :math:`y_k`) for road slopes of r.m.s. ``road_slope_rms`` (m/s, per sample and tyre, independent)
     and sensor noise r.m.s. ``sensor_noise`` = (accelerations m/s², strokes m, stroke rates m/s).
     Between samples it predicts with the force the damper made over the step, through the
-    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``).
+    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``). Both
+    Riccati equations are solved on the model scaled by √γ, which the truck's rigid-body modes
+    (unreachable and unobservable, at |z| = 1) need; the filter predicts with the unscaled model.
 
     The design ignores that the rear tyres meet the front tyres' road later (a preview a
     controller could use) and the lag's effect on the force within a step beyond its mean."""
@@ -296,7 +298,7 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
 
     m = lqg_model(sys, disc, dt, output_row, weighting, road_tau)
     A, B, W, Cy, H, G = m["A"], m["B"], m["W"], m["Cy"], m["H"], m["G"]
-    ns, N = B.shape[1], A.shape[0]
+    ns = B.shape[1]
     scale = np.concatenate([[1.0 / output_scale], np.full(ns, math.sqrt(stroke_weight) / stroke_scale)])[:, None]
     Hs, Gs = scale * H, scale * G
     Q, S, R = Hs.T @ Hs, Hs.T @ Gs, Gs.T @ Gs + force_weight / force_scale**2 * np.eye(ns)
