@@ -20,4 +20,4 @@ def test_readme_example_runs(code, capsys):
         assert "skyhook: seat Wk rms" in capsys.readouterr().out
     if "LqgPolicy" in code:
         rms = float(capsys.readouterr().out.split("LQG: seat Wk rms")[1].split()[0])
-        assert 0.3 < rms < 0.9  # class C at 60 km/h: passive scores about 0.96
+        assert 0.3 < rms < 0.62  # the skyhook example above scores 0.651 on this episode, the LQG 0.572

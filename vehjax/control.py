@@ -183,7 +183,10 @@ def passive_params(model: Model) -> dict:
 
 
 def default_params(name: str, model: Model) -> dict:
-    """Untuned but sensible gains: skyhook/groundhook gains at each damper's maximum."""
+    """Untuned but sensible gains: skyhook/groundhook gains at each damper's maximum (for ``lqg``,
+    which needs the step and the point it minimises, :func:`lqg_default_params`)."""
+    if name == "lqg":
+        raise ValueError("the lqg controller's parameters are a design for a step and a seat: use control.lqg_default_params(model, dt)")
     c_max = model.params["semi_active"]["max"]
     return {
         "passive": passive_params(model),
@@ -270,7 +273,7 @@ def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weightin
 def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighting, *, output_scale: float, stroke_scale: float,
                stroke_weight: float = 0.3, force_weight: float = 0.3, force_scale: float = 1000.0,
                damper_lag: float = DEFAULT_DAMPER_LAG, road_slope_rms: float = 0.1, sensor_noise=(0.01, 1e-4, 1e-3),
-               discount: float = 0.999, road_tau: float = 5.0) -> dict:
+               discount: float = 0.999, estimator_scale: float = 0.999, road_tau: float = 5.0) -> dict:
     r"""Parameters of the clipped-optimal :func:`lqg` controller (float64 NumPy; cast them for a
     float32 rollout), on the model of :func:`lqg_model`.
 
@@ -288,12 +291,17 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     :math:`y_k`) for road slopes of r.m.s. ``road_slope_rms`` (m/s, per sample and tyre, independent)
     and sensor noise r.m.s. ``sensor_noise`` = (accelerations m/s², strokes m, stroke rates m/s).
     Between samples it predicts with the force the damper made over the step, through the
-    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``). Both
-    Riccati equations are solved on the model scaled by √γ, which the truck's rigid-body modes
-    (unreachable and unobservable, at |z| = 1) need; the filter predicts with the unscaled model.
+    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``; the
+    coefficient's mean over the step). The regulator's Riccati equation is solved on the model
+    scaled by √γ, the filter's on the model scaled by √``estimator_scale`` (the truck's rigid-body
+    modes, unreachable and unobservable at |z| = 1, need a factor below 1; the filter predicts with
+    the unscaled model). With road_slope_rms = 0.1 m/s and these sensors the filter estimates the
+    cab's motion and the weighting filter's state well (within 10 % r.m.s. on class C,
+    tests/test_lqg.py), the wheels, axles and the road itself roughly.
 
     The design ignores that the rear tyres meet the front tyres' road later (a preview a
-    controller could use) and the lag's effect on the force within a step beyond its mean."""
+    controller could use), and the regulator ignores the damper lag: it takes the force it asks
+    for as acting from the start of the step."""
     from scipy.linalg import solve_discrete_are
 
     m = lqg_model(sys, disc, dt, output_row, weighting, road_tau)
@@ -308,7 +316,8 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad + S.T)
     na, nd, nv = sensor_noise
     Rn = np.diag(np.concatenate([np.full(2 * ns, na), np.full(ns, nd), np.full(ns, nv)]) ** 2)
-    Pe = solve_discrete_are(Ad.T, Cy.T, road_slope_rms**2 * W @ W.T, Rn)
+    Ae = math.sqrt(estimator_scale) * A
+    Pe = solve_discrete_are(Ae.T, Cy.T, road_slope_rms**2 * W @ W.T, Rn)
     L = Pe @ Cy.T @ np.linalg.inv(Cy @ Pe @ Cy.T + Rn)
     decay = math.exp(-dt / damper_lag) if damper_lag > 0 else 0.0
     mean = damper_lag / dt * (1 - decay) if damper_lag > 0 else 0.0
