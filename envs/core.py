@@ -199,7 +199,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         a_ref = frf.road_weighted_rms(model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500))
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
-        lqg = design_lqg(config, sys64, disc64, seat_rows[2], a_ref) if config.observation == "estimated" else {}
+        lqg = design_lqg(config, model, a_ref) if config.observation == "estimated" else {}
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
@@ -217,15 +217,13 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
 LQG_WEIGHTS = {"stroke_weight": 0.3, "force_weight": 0.3}  # default cost weights of design_lqg
 
 
-def design_lqg(config: CabRideConfig, sys: LinearSystem, disc: Discrete, seat_row, a_ref, weights: dict | None = None) -> dict:
+def design_lqg(config: CabRideConfig, model: vehjax.Model, a_ref, weights: dict | None = None) -> dict:
     """:func:`vehjax.control.lqg_design` (float64) for this environment's reward: the seat's
-    Wk-weighted vertical acceleration (``seat_row`` of q̈) against ``a_ref``, the strokes against
-    ``stroke_limit``, cost ``weights`` (default :data:`LQG_WEIGHTS`), the config's step and lag;
-    ``sys``, ``disc`` in float64."""
+    Wk-weighted vertical acceleration against ``a_ref`` (m/s²), the strokes against
+    ``stroke_limit``, cost ``weights`` (default :data:`LQG_WEIGHTS`), the config's step and lag."""
     weights = {**LQG_WEIGHTS, **(weights or {})}
-    return control.lqg_design(sys, disc, config.dt, np.asarray(seat_row, np.float64), comfort.design_discrete("Wk", config.dt),
-                              output_scale=float(a_ref), stroke_scale=config.stroke_limit, damper_lag=config.damper_lag,
-                              **{k: float(v) for k, v in weights.items()})
+    return control.lqg_default_params(model, config.dt, config.damper_lag, seat=config.seat, stroke_limit=config.stroke_limit,
+                                      output_scale=float(a_ref), **{k: float(v) for k, v in weights.items()})
 
 
 @functools.lru_cache(maxsize=16)

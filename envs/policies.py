@@ -58,16 +58,9 @@ def lqg_params(spec: core.EnvSpec, params: core.EnvParams, weights: dict | None 
     """The clipped-optimal LQG controller of this environment (:func:`envs.core.design_lqg` with
     cost ``weights``), float32 arrays. ``model``: the environment's, if already loaded."""
     import vehjax
-    from vehjax.assembly import as_jax
-    from vehjax.simulate import _system_jit
 
-    config = spec.config
-    model = vehjax.load_model(config.model) if model is None else model  # a preset or a file path
-    seat = model.topology.point_names.index(config.seat)
-    with jax.enable_x64(True):
-        sys, disc = _system_jit(model.topology, as_jax(model.params), config.dt)
-        p = core.design_lqg(config, sys, disc, np.asarray(sys.P[seat, 2]), float(params.a_ref), weights)
-    return {k: jnp.asarray(v, jnp.float32) for k, v in p.items()}
+    model = vehjax.load_model(spec.config.model) if model is None else model  # a preset or a file path
+    return {k: jnp.asarray(v, jnp.float32) for k, v in core.design_lqg(spec.config, model, params.a_ref, weights).items()}
 
 
 def lqg_action(spec, params, lqg: dict, obs, state):
@@ -83,18 +76,19 @@ class LqgPolicy:
 
     def __init__(self, spec, params, lqg: dict):
         self.lqg = lqg
-        self._init = jax.jit(jax.vmap(lambda _: control.lqg().init(lqg, spec.n_dampers)))
-        self._act = jax.jit(jax.vmap(lambda obs, st: lqg_action(spec, params, lqg, obs, st)))
+        self._init = jax.jit(jax.vmap(lambda _, p: control.lqg().init(p, spec.n_dampers), in_axes=(0, None)))
+        # the design's arrays as arguments, not constants compiled into the program (see vehjax.simulate.rollout)
+        self._act = jax.jit(jax.vmap(lambda obs, st, p: lqg_action(spec, params, p, obs, st), in_axes=(0, 0, None)))
         self.state = None
 
     def reset(self, n: int) -> None:
-        self.state = self._init(jnp.arange(n))
+        self.state = self._init(jnp.arange(n), self.lqg)
 
     def __call__(self, obs):
         obs = jnp.asarray(obs, jnp.float32)
         if self.state is None:
             self.reset(obs.shape[0])
-        action, self.state = self._act(obs, self.state)
+        action, self.state = self._act(obs, self.state, self.lqg)
         return np.asarray(action)
 
 

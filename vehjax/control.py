@@ -326,11 +326,11 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
 
 
 def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMPER_LAG, seat: str = "driver_seat",
-                       stroke_limit: float = 0.05, **weights) -> dict:
+                       stroke_limit: float = 0.05, output_scale: float = 1.0, **weights) -> dict:
     """:func:`lqg_design` for a model file at step ``dt`` (s): minimising the Wk-weighted vertical
-    acceleration of point ``seat`` (per 1 m/s²) and the semi-active strokes (per ``stroke_limit``,
-    m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2; ``weights``
-    overrides them). Float64 arrays."""
+    acceleration of point ``seat`` (per ``output_scale`` m/s²) and the semi-active strokes (per
+    ``stroke_limit``, m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2;
+    ``weights`` overrides them). Float64 arrays."""
     from . import comfort
     from .assembly import as_jax
     from .simulate import _system_jit
@@ -346,5 +346,5 @@ def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMP
     with jax.enable_x64(True):
         sys, disc = _system_jit(topo, as_jax(model.params), dt)
         row = np.asarray(sys.P[topo.point_names.index(seat), 2])
-        return lqg_design(sys, disc, dt, row, comfort.design_discrete("Wk", dt), output_scale=1.0, stroke_scale=stroke_limit,
+        return lqg_design(sys, disc, dt, row, comfort.design_discrete("Wk", dt), output_scale=output_scale, stroke_scale=stroke_limit,
                           damper_lag=damper_lag, **{"stroke_weight": 0.8, "force_weight": 0.2, **weights})
