@@ -28,12 +28,12 @@ from . import core
 
 
 def make_config(**kwargs) -> core.CabRideConfig:
-    """A :class:`CabRideConfig` from keyword arguments (lists become tuples), naming unknown keys."""
+    """A :class:`CabRideConfig` from keyword arguments (lists and arrays become tuples), naming unknown keys."""
     fields = {f.name for f in dataclasses.fields(core.CabRideConfig)}
     unknown = sorted(set(kwargs) - fields)
     if unknown:
         raise TypeError(f"CabRide: unknown option(s) {', '.join(unknown)} (valid: {', '.join(sorted(fields))})")
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()}
+    kwargs = {k: tuple(v.tolist() if isinstance(v, np.ndarray) else v) if isinstance(v, (list, np.ndarray)) else v for k, v in kwargs.items()}
     return core.CabRideConfig(**kwargs)
 
 

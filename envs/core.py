@@ -10,7 +10,14 @@ rest, ended by truncation (never termination).
 
 Action. ``a ∈ [-1, 1]^n`` (clipped; NaN/inf rejected by the shells), one per semi-active damper,
 mapped linearly to its range: :math:`c = c_{min} + \tfrac{a+1}{2}(c_{max} - c_{min})`, reaching the
-damper through its first-order lag (``damper_lag``, 15 ms).
+damper through its first-order lag (``damper_lag``, 15 ms). ``action="lqg_residual"`` (with
+``observation="estimated"``) makes the agent's action a residual: the applied action is
+:math:`\mathrm{clip}(a_{LQG} + a, -1, 1)`, :math:`a_{LQG}` the clipped-optimal LQG command
+(:func:`vehjax.control.lqg_command`) from the environment's own Kalman estimate, its regulator
+designed with cost weights ``lqg_weights`` (stroke, force; default 0.3/0.3, not tuned:
+``python -m train`` passes the tuned ``teacher_gains``); a zero action drives the LQG controller,
+so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
+range the residual reaches only the middle. The observation's previous-action block is the applied action.
 
 Observation (``observation="sensors"``, float32), for each semi-active damper j (file order), in
 blocks of n_dampers, each scaled to order one:
@@ -93,6 +100,7 @@ VEL_SCALE = 0.5  # m/s
 DIVERGED = 1e3  # |x| (m, rad, m/s, rad/s) beyond which a run is called diverged
 OBS_BOUND = 100.0  # observations are clipped to ±OBS_BOUND (normal values are of order one)
 OBSERVATIONS = ("sensors", "full", "privileged", "estimated")
+ACTIONS = ("damping", "lqg_residual")
 ROAD_SCALE = 0.05  # m
 
 
@@ -115,6 +123,8 @@ class CabRideConfig:
     w_pitch: float = 0.0  # m/rad
     observation: str = "sensors"
     history: int = 0  # previous steps' signal blocks appended to the observation
+    action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
+    lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
 
     @property
     def n_steps(self) -> int:
@@ -171,6 +181,10 @@ class EnvState(NamedTuple):
     estimate: tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
 
 
+def _finite_nonneg(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and bool(np.isfinite(v) and v >= 0)
+
+
 def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
     """Build an environment's static spec and arrays (validates the config, and the model: it
     needs semi-active dampers, road channels and the seat point)."""
@@ -184,6 +198,15 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})")
     if config.observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {', '.join(map(repr, OBSERVATIONS))}, got {config.observation!r}")
+    if config.action not in ACTIONS:
+        raise ValueError(f"action must be one of {', '.join(map(repr, ACTIONS))}, got {config.action!r}")
+    if config.action == "lqg_residual" and config.observation != "estimated":
+        raise ValueError(f"action='lqg_residual' adds to the LQG command, which needs observation='estimated' (its Kalman filter), "
+                         f"got observation={config.observation!r}")
+    if not (isinstance(config.lqg_weights, tuple) and len(config.lqg_weights) == 2 and all(_finite_nonneg(w) for w in config.lqg_weights)):
+        raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {config.lqg_weights!r}")
+    if not _finite_nonneg(config.stroke_penalty):
+        raise ValueError(f"stroke_penalty must be finite and >= 0, got {config.stroke_penalty!r}")
     if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
@@ -214,14 +237,11 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     return spec, params
 
 
-LQG_WEIGHTS = {"stroke_weight": 0.3, "force_weight": 0.3}  # default cost weights of design_lqg
-
-
 def design_lqg(config: CabRideConfig, model: vehjax.Model, a_ref, weights: dict | None = None) -> dict:
     """:func:`vehjax.control.lqg_design` (float64) for this environment's reward: the seat's
     Wk-weighted vertical acceleration against ``a_ref`` (m/s²), the strokes against
-    ``stroke_limit``, cost ``weights`` (default :data:`LQG_WEIGHTS`), the config's step and lag."""
-    weights = {**LQG_WEIGHTS, **(weights or {})}
+    ``stroke_limit``, cost ``weights`` (default the config's ``lqg_weights``), the config's step and lag."""
+    weights = {"stroke_weight": config.lqg_weights[0], "force_weight": config.lqg_weights[1], **(weights or {})}
     return control.lqg_default_params(model, config.dt, config.damper_lag, seat=config.seat, stroke_limit=config.stroke_limit,
                                       output_scale=float(a_ref), **{k: float(v) for k, v in weights.items()})
 
@@ -336,9 +356,14 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     """Pure: one control step. Returns ``(obs, state, reward, truncated, info)``."""
     config = spec.config
     sys = params.sys
-    command = action_to_damping(params, action)
     k = state.k
     u0, u1 = state.road[k], state.road[k + 1]
+    if config.observation == "estimated":
+        o = observe(sys, sim_config(config), state.sim, u0)  # the sensors the estimate was corrected with
+    if config.action == "lqg_residual":
+        action = damping_to_action(params, control.lqg_command(params.lqg, o, state.estimate[0])) + action
+    action = jnp.clip(action, -1.0, 1.0)
+    command = action_to_damping(params, action)
     sim = sim_step(sys, params.disc, sim_config(config), state.sim, u0, u1, command, params.mats)
     qdd = sim.qdd
     seat_acc = params.seat_rows @ qdd
@@ -362,11 +387,10 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
         history = jnp.concatenate([signals(spec, params, state)[None], history[:-1]])
     new = EnvState(
         sim=sim, road=state.road, speed=state.speed, k=k + 1, filt=(fz, fy, fr, fp),
-        last_action=jnp.clip(action, -1.0, 1.0).astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,
+        last_action=action.astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,
         estimate=state.estimate,
     )
     if config.observation == "estimated":
-        o = observe(sys, sim_config(config), state.sim, u0)  # the sensors the estimate was corrected with
         new = new._replace(estimate=control.lqg_predict(params.lqg, o, *state.estimate, command))
         new = new._replace(estimate=(_correct(spec, params, new), new.estimate[1]))
     truncated = (k + 1 >= config.n_steps) | diverged

@@ -116,9 +116,7 @@ def test_estimated_observation_is_the_kalman_filter_of_the_lqg_controller():
     The environment carries the filter of vehjax.control.lqg: the clipped-optimal command computed
     from its estimate block equals the command of the controller running its own filter
     (envs.policies.LqgPolicy) on the sensor blocks, step after step."""
-    from vehjax import control
-
-    from envs.policies import LqgPolicy, decode
+    from envs.policies import LqgPolicy
 
     plain, est = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", observation="estimated", **SHORT)
     spec, params = est.unwrapped.spec_, est.unwrapped._fn.params
@@ -132,11 +130,7 @@ def test_estimated_observation_is_the_kalman_filter_of_the_lqg_controller():
     for _ in range(40):
         np.testing.assert_allclose(obs[:24], obs_plain[:24], rtol=1e-5, atol=1e-6)
         action = policy(obs[None])[0]
-        e = obs[24:spec.frame_size]
-        X = np.concatenate([e[:n] * 0.05, e[n:2 * n] * core.VEL_SCALE, e[2 * n:2 * n + nr] * core.ROAD_SCALE,
-                            e[2 * n + nr:2 * n + 2 * nr] * core.VEL_SCALE, e[2 * n + 2 * nr:]])
-        c = control.lqg_command(params.lqg, decode(spec, params, obs), X)
-        np.testing.assert_allclose(np.asarray(core.damping_to_action(params, c)), action, rtol=0, atol=2e-4)
+        np.testing.assert_allclose(_lqg_action_from_estimate(spec, params, params.lqg, obs), action, rtol=0, atol=2e-4)
         moved = max(moved, float(np.abs(action - action.mean()).max()))
         obs, r, *_ = est.step(action)
         obs_plain, r_plain, *_ = plain.step(action)
@@ -154,6 +148,60 @@ def rollout(e, seed, actions, options=None):
         rewards.append(r)
         assert not term
     return np.array(out), np.array(rewards), trunc
+
+
+def _lqg_action_from_estimate(spec, params, lqg, obs):
+    """The LQG action computed from an "estimated" observation's estimate block (unscaled)."""
+    from vehjax import control
+
+    from envs.policies import decode
+
+    n, nr = spec.n_dof, spec.n_road
+    e = obs[6 * spec.n_dampers:spec.frame_size]
+    X = np.concatenate([e[:n] * 0.05, e[n:2 * n] * core.VEL_SCALE, e[2 * n:2 * n + nr] * core.ROAD_SCALE,
+                        e[2 * n + nr:2 * n + 2 * nr] * core.VEL_SCALE, e[2 * n + 2 * nr:]])
+    return np.asarray(core.damping_to_action(params, control.lqg_command(lqg, decode(spec, params, obs), X)))
+
+
+def test_lqg_residual_action_adds_to_the_lqg_command():
+    """``action="lqg_residual"``: the applied action (the observation's previous-action block) is the
+    LQG command at the config's ``lqg_weights`` plus the agent's action, clipped to [-1, 1]; the
+    dynamics, estimate and reward are those of the damping environment driven with that applied
+    action. Zero residual is the LQG controller (envs.policies.LqgPolicy running its own filter);
+    with a residual, the command is the LQG's from the damping environment's estimate block."""
+    from envs.policies import LqgPolicy, lqg_params
+
+    weights = (0.8, 0.2)
+    res = gym.make("CabRide-v0", observation="estimated", action="lqg_residual", lqg_weights=weights, **SHORT)
+    plain = gym.make("CabRide-v0", observation="estimated", **SHORT)
+    spec, params = res.unwrapped.spec_, res.unwrapped._fn.params
+    lqg = LqgPolicy(spec, params, lqg_params(spec, params, {"stroke_weight": weights[0], "force_weight": weights[1]}))
+    lqg.reset(1)
+    rng = np.random.default_rng(3)
+    obs, _ = res.reset(seed=5)
+    obs_plain, _ = plain.reset(seed=5)
+    clipped = 0
+    for k in range(40):
+        residual = np.zeros(spec.n_dampers, np.float32) if k < 20 else rng.uniform(-0.6, 0.6, spec.n_dampers).astype(np.float32)
+        base = lqg(obs[None])[0]  # (its filter assumes its own commands: used while the residual is zero)
+        if k >= 20:
+            base = _lqg_action_from_estimate(spec, params, lqg.lqg, obs_plain)
+        applied = np.clip(base + residual, -1.0, 1.0)
+        clipped += int(np.any(np.abs(base + residual) > 1.0))  # the sum clipped, not the LQG's own saturation
+        obs, r, *_ = res.step(residual)
+        obs_plain, r_plain, *_ = plain.step(applied)
+        last = obs[spec.frame_size:spec.frame_size + spec.n_dampers]
+        np.testing.assert_allclose(last, applied, rtol=0, atol=2e-4)
+        np.testing.assert_allclose(obs, obs_plain, rtol=2e-3, atol=2e-3)
+        assert r == pytest.approx(r_plain, rel=2e-3, abs=1e-6)
+    assert clipped > 0  # the test saw the clip act
+    with pytest.raises(ValueError, match="needs observation='estimated'"):
+        gym.make("CabRide-v0", action="lqg_residual")
+    with pytest.raises(ValueError, match="action must be one of"):
+        gym.make("CabRide-v0", action="force")
+    for bad in ((0.3, -1.0), 0.3, ("a", 1.0)):
+        with pytest.raises(ValueError, match="lqg_weights"):
+            gym.make("CabRide-v0", observation="estimated", lqg_weights=bad)
 
 
 def test_reset_and_step_are_deterministic():
@@ -249,6 +297,8 @@ def test_bad_config_and_options():
         gym.make("CabRide-v0", speeds=(1, 2))
     with pytest.raises(ValueError, match="semi-active"):
         gym.make("CabRide-v0", model=_model_without_dampers())
+    with pytest.raises(ValueError, match="stroke_penalty must be finite"):
+        gym.make("CabRide-v0", stroke_penalty=float("inf"))
     e = gym.make("CabRide-v0", **SHORT)
     with pytest.raises(ValueError, match="outside speed_range"):
         e.reset(options={"speed": 200.0})

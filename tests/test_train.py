@@ -44,6 +44,9 @@ def test_resume_on_another_environment_is_an_error(trained, capsys):
     assert train_main(TINY[:-1] + ["2", "--out", str(trained), "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("train: error: --resume: --history 2 (the run has 1)") and "\n" not in err
+    assert train_main(TINY + ["--out", str(trained), "--resume", "--action", "lqg_residual"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train: error: --resume: --action lqg_residual (the run has damping)") and "\n" not in err
 
 
 def test_bad_gamma_is_an_error(tmp_path, capsys):
@@ -79,8 +82,10 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     assert out["controllers"]["passive_nominal"]["change_vs_nominal"] == 0.0
     classes = {r["road_class"] for r in out["roads"]}
     assert set(out["max_stroke_at_max_damping"]) == classes
-    for c in out["controllers"].values():  # the largest per class is the largest over the roads
-        assert set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke"]
+    for c in out["controllers"].values():  # max stroke: per road, averaged like every figure; the worst road's too
+        per_road = c["per_road"]["max_stroke"]
+        assert c["max_stroke"] == pytest.approx(np.mean(per_road), rel=1e-6) and c["max_stroke_worst"] == max(per_road)
+        assert set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke_worst"]
 
 
 def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
@@ -118,6 +123,49 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "observation='full'" in err and "\n" not in err
+
+
+def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, capsys):
+    """``--action lqg_residual`` trains a residual on the LQG tuned for the training reward
+    (``teacher_gains``, recorded in run.json; here with ``--stroke-penalty``); train.evaluate runs the policy in that environment
+    (the others in the damping one): a zero residual there scores exactly as the tuned-weights LQG
+    controller running its own filter on the same roads."""
+    from envs import core
+    from envs.cabride import make_config
+    from envs.policies import LqgPolicy, lqg_params
+    from train.evaluate import evaluate, evaluation_roads, run_episodes
+    from train.tune_baselines import DEFAULT_OUT as baselines
+
+    out = tmp_path / "res"
+    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "-1", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == "train: error: --stroke-penalty must be finite and >= 0, got -1.0" and not out.exists()
+    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--observation", "sensors", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train: error: action='lqg_residual'") and "needs observation='estimated'" in err and "\n" not in err
+    assert not out.exists()  # nothing written
+    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
+    capsys.readouterr()
+    env = json.loads((out / "run.json").read_text())["env"]
+    assert env["stroke_penalty"] == 50.0  # the training reward's; the evaluation scores on the environment's own
+    gains = json.loads(baselines.read_text())["controllers"]["lqg"]["teacher_gains"]
+    assert env["action"] == "lqg_residual" and env["observation"] == "estimated"
+    assert env["lqg_weights"] == [gains["stroke_weight"], gains["force_weight"]]
+    plots = tmp_path / "plots"
+    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1", "--plots", str(plots)]) == 0
+    assert np.isfinite(json.loads(capsys.readouterr().out)["controllers"]["policy"]["weighted_rms"])
+    assert (plots / "bump.png").stat().st_size > 0  # the bump trace drives the policy in its own environment
+    _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=0.5)
+    policy_spec, _ = ctx[-1]
+    assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
+    config = make_config(duration=0.5, observation="estimated", action="lqg_residual", lqg_weights=tuple(env["lqg_weights"]))
+    _, spec, params = core.make_cached(config)
+    keys, gd0, speed, _ = evaluation_roads(config, [1000, 1001])
+    zero = run_episodes(spec, params, lambda obs: np.zeros((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed)
+    _, plain_spec, plain_params = core.make_cached(make_config(duration=0.5, observation="estimated"))
+    lqg = LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains))
+    ref = run_episodes(plain_spec, plain_params, lqg, keys, gd0, speed)
+    np.testing.assert_allclose(zero["action"], ref["action"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(zero["reward"], ref["reward"], rtol=1e-3, atol=1e-6)
 
 
 def test_parse_seeds():

@@ -11,6 +11,12 @@ Ctrl-C, written atomically: nothing is lost), ``progress.csv`` (SB3's log; Tenso
 installed) and ``run.json`` (the settings). ``--resume`` continues from the checkpoint in
 ``--out``, on the environment, number of environments and reward scaling recorded in its
 ``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
+
+Options of the training environment: ``--observation``, ``--history``, ``--action lqg_residual``
+(the policy's action is added to the LQG controller's command, that LQG tuned for the training
+reward; the imitation then fits the value function and a zero residual) and
+``--stroke-penalty`` (the bump-stop penalty of the training reward; train.evaluate scores every
+controller on the environment's own).
 """
 
 from __future__ import annotations
@@ -110,6 +116,14 @@ def make_algo(name: str, env, profile: dict, seed: int, out: Path):
                train_freq=1, gradient_steps=1, policy_kwargs=policy_kwargs, seed=seed, device="cpu", verbose=0)
 
 
+def teacher_lqg_weights() -> list[float]:
+    """The LQG's (stroke, force) weights tuned for the road-scaled training reward (``teacher_gains``)."""
+    from .tune_baselines import DEFAULT_OUT
+
+    gains = json.loads(DEFAULT_OUT.read_text())["controllers"]["lqg"]["teacher_gains"]
+    return [float(gains["stroke_weight"]), float(gains["force_weight"])]
+
+
 def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> None:
     """Warm start: behaviour-clone the tuned ``teacher`` controller (``train/tuned_baselines.json``)
     into the policy's mean action and fit the value function to the teacher's discounted returns,
@@ -123,7 +137,12 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     tuned = json.loads(DEFAULT_OUT.read_text())["controllers"][teacher]
     gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
-    if teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
+    residual = base.config.action == "lqg_residual"
+    if residual and teacher != "lqg":
+        raise ValueError(f"action='lqg_residual' imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}")
+    if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
+        policy = lambda obs: np.zeros((obs.shape[0], base.venv.spec_.n_dampers), np.float32)  # noqa: E731
+    elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
         spec, params = base.venv.spec_, base.venv._fn.params
         lqg = LqgPolicy(spec, params, lqg_params(spec, params, gains))
         policy = lambda obs: lqg(obs)  # noqa: E731
@@ -134,7 +153,7 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     obs = env.reset()
     observations, actions, rewards = [], [], []
     for t in range(episodes * n_steps):
-        if teacher == "lqg" and t % n_steps == 0:  # the episodes start together
+        if teacher == "lqg" and not residual and t % n_steps == 0:  # the episodes start together
             lqg.reset(env.num_envs)
         a = policy(env.get_original_obs())
         observations.append(obs)
@@ -180,6 +199,12 @@ def main(argv=None) -> int:
     parser.add_argument("--observation", choices=("sensors", "estimated", "privileged"), default=None,
                         help="CabRide observation= (default: the profile's; estimated: the sensors and a Kalman filter's state "
                              "estimate; privileged: a diagnostic that also sees the simulator's state)")
+    parser.add_argument("--action", choices=("damping", "lqg_residual"), default=None,
+                        help="CabRide action= (default: the profile's; lqg_residual: the policy's action is added to the "
+                             "LQG controller's command, the LQG tuned for the training reward, teacher_gains)")
+    parser.add_argument("--stroke-penalty", type=float, default=None,
+                        help="CabRide stroke_penalty= of the training environment (default: the profile's, else the environment's; "
+                             "train.evaluate always scores on the environment's default)")
     parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
     parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
                         help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
@@ -198,13 +223,12 @@ def main(argv=None) -> int:
         profile["gamma"] = args.gamma
     if args.reward_scale is not None:
         profile["reward_scale"] = args.reward_scale
-    profile["env"] = dict(profile.get("env", {}))
-    if args.duration is not None:
-        profile["env"]["duration"] = args.duration
-    if args.history is not None:
-        profile["env"]["history"] = args.history
-    if args.observation is not None:
-        profile["env"]["observation"] = args.observation
+    if args.stroke_penalty is not None and not (np.isfinite(args.stroke_penalty) and args.stroke_penalty >= 0):
+        print(f"train: error: --stroke-penalty must be finite and >= 0, got {args.stroke_penalty}", file=sys.stderr)
+        return 2
+    env_given = {k: v for k, v in (("duration", args.duration), ("history", args.history), ("observation", args.observation),
+                               ("action", args.action), ("stroke_penalty", args.stroke_penalty)) if v is not None}
+    profile["env"] = {**profile.get("env", {}), **env_given}
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
@@ -215,8 +239,11 @@ def main(argv=None) -> int:
         except json.JSONDecodeError as err:
             print(f"train: error: --resume: {out / 'run.json'}: not valid JSON ({err})", file=sys.stderr)
             return 2
-        env = saved.get("env", saved.get("settings", {}).get("env", {}))  # the whole environment config
-        clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in profile["env"].items() if k in env and env[k] != v]
+        from envs.core import CabRideConfig
+
+        # the whole environment config (a run.json from before an option existed: that option's default)
+        env = {**json.loads(json.dumps(dataclasses.asdict(CabRideConfig()))), **saved.get("env", saved.get("settings", {}).get("env", {}))}
+        clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in env_given.items() if env[k] != v]
         if clash:
             print(f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment", file=sys.stderr)
             return 2
@@ -228,7 +255,8 @@ def main(argv=None) -> int:
         for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale), ("gamma", args.gamma)):
             if given is None and key in saved.get("settings", {}):
                 profile[key] = saved["settings"][key]
-    out.mkdir(parents=True, exist_ok=True)
+    elif profile["env"].get("action") == "lqg_residual" and "lqg_weights" not in profile["env"]:
+        profile["env"]["lqg_weights"] = teacher_lqg_weights()
 
     import torch
     from stable_baselines3 import PPO, SAC
@@ -237,7 +265,12 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)  # more threads spin against the JAX environment on a small CPU (14 ms vs 0.3 ms per forward)
     ckpt, ckpt_norm = out / "checkpoint.zip", out / "checkpoint_vecnormalize.pkl"
-    env = make_env(profile, args.seed, ckpt_norm if args.resume else None)
+    try:
+        env = make_env(profile, args.seed, ckpt_norm if args.resume else None)
+    except (ValueError, TypeError) as err:  # the environment's options (CabRide names the bad one)
+        print(f"train: error: {err}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
     if args.resume:
         algo = (PPO if args.algo == "ppo" else SAC).load(str(ckpt), env=env, device="cpu")
     else:

@@ -5,19 +5,22 @@
 Held-out roads: seed s (never used in training, whose seeds are ≥ 10 000 or drawn at random by
 the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
 mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
-its VecNormalize statistics, in an environment with the observation options (``history``,
-``observation``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
+its VecNormalize statistics, in an environment with the observation and action options (``history``,
+``observation``, ``action``, ``lqg_weights``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
 ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned`` (the
-clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``)
-and ``bound``: the per-step damping commands optimised for that
+clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``),
+``lqg_teacher`` (that LQG with the weights tuned for the training reward: what ``python -m train``
+imitates, or adds its residual to) and ``bound``: the per-step damping commands optimised for that
 road, known in advance, by gradient descent through the differentiable simulator (warm-started
 from the best controller on the road, so it is at least as good as each), the best any
 semi-active controller could do (to the optimiser's accuracy).
 
 Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. (m/s²), its
 change against nominal passive (%), VDV (m/s^1.75), ISO 2631-1 comfort reaction, r.m.s. and max
-semi-active stroke (m; also the largest per road class, ``max_stroke_by_class``), time over the
-stroke limit (s), mean reward per step. ``max_stroke_at_max_damping``: the largest stroke per road
+semi-active stroke (m: the largest |stroke| of any semi-active mount on each road, averaged like
+the rest; also the largest over the roads, ``max_stroke_worst``, and per road class,
+``max_stroke_by_class``), time over the stroke limit (s), mean reward per step.
+``max_stroke_at_max_damping``: the largest stroke per road
 class with every damper held at its maximum, about the least a fixed setting gives (is the stroke
 limit reachable at all on those roads?). Plots (``--plots``):
 seat acceleration PSD per controller with |Wk|², a time trace over a bump, the training curve.
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -43,7 +47,7 @@ from vehjax import comfort
 
 from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
 
-CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "bound")
+CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "lqg_teacher", "bound")
 CLASSES, SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)
 
 
@@ -72,7 +76,7 @@ def evaluation_roads(config, seeds):
 def run_episodes(spec, params, act, keys, gd0, speed):
     """Run one batched episode per road with ``act(obs) -> actions`` (NumPy, batched; a controller
     with a state has ``act.reset(n)``, called first); returns per-step weighted seat accelerations,
-    strokes, rewards, raw seat accelerations and the actions."""
+    strokes, rewards, raw seat accelerations and the actions as applied."""
     reset = jax.jit(jax.vmap(lambda k, g, s: core.reset(spec, params, k, g, s)))
     step = jax.jit(jax.vmap(lambda st, a: core.step(spec, params, st, a)))
     obs, state = reset(keys, gd0, speed)
@@ -81,13 +85,12 @@ def run_episodes(spec, params, act, keys, gd0, speed):
     out = {"aw": [], "stroke": [], "reward": [], "az": [], "action": []}
     seat = jax.jit(jax.vmap(lambda st: params.seat_rows[2] @ st.sim.qdd))
     for _ in range(spec.config.n_steps):
-        a = np.asarray(act(np.asarray(obs)), np.float32)
-        obs, state, r, _, info = step(state, jnp.asarray(a))
+        obs, state, r, _, info = step(state, jnp.asarray(np.asarray(act(np.asarray(obs)), np.float32)))
         out["aw"].append(np.asarray(info.weighted_acceleration))
         out["stroke"].append(np.asarray(info.strokes))
         out["reward"].append(np.asarray(r))
         out["az"].append(np.asarray(seat(state)))
-        out["action"].append(a)
+        out["action"].append(np.asarray(state.last_action))  # as applied: clipped, the LQG's command added for lqg_residual
     return {k: np.stack(v, axis=1) for k, v in out.items()}  # (roads, steps, ...)
 
 
@@ -175,6 +178,8 @@ class LearnedPolicy:
         if observation == "full":  # the reference policies read the sensor blocks
             raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'")
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
+        # what its action means: a damping command, or a residual on the LQG of these weights
+        self.action_options = {k: env[k] for k in ("action", "lqg_weights") if k in env}
 
     def check(self, spec) -> None:
         """A clear error when the policy's observation does not match the environment's."""
@@ -200,7 +205,9 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     config = make_config(**options) if duration is None else make_config(duration=duration, **options)
     _, spec, params = core.make_cached(config)
     if learned is not None:
-        learned.check(spec)
+        learned.check(spec)  # (the action options do not change the observation)
+    # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
+    policy_env = (spec, params) if learned is None else core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))[1:]
     keys, gd0, speed, roads = evaluation_roads(config, seeds)
     tuned = json.loads(Path(baselines_path).read_text())["controllers"] if Path(baselines_path).exists() else None
     if tuned is None:
@@ -210,12 +217,14 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         acts[f"{name}_tuned"] = reference(spec, params, name, tuned[name]["gains"])
     if "lqg" in tuned:  # (absent from a baselines file written before it existed)
         acts["lqg_tuned"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["gains"]))
+        if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
+            acts["lqg_teacher"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
     if learned is not None:
         acts = {"policy": learned, **acts}
     runs = {}
     for name, act in acts.items():
         t0 = time.perf_counter()
-        runs[name] = run_episodes(spec, params, act, keys, gd0, speed)
+        runs[name] = run_episodes(*(policy_env if name == "policy" else (spec, params)), act, keys, gd0, speed)
         log(f"{name}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
     if bound_iters > 0:
         rewards = np.stack([runs[n]["reward"].mean(axis=1) for n in runs])  # (controllers, roads)
@@ -233,7 +242,7 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         change = 100 * (m["weighted_rms"] / nominal - 1)
         entry = {k: float(np.mean(v)) for k, v in m.items()}
         entry["change_vs_nominal"] = float(np.mean(change))
-        entry["max_stroke"] = float(np.max(m["max_stroke"]))
+        entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
         entry["max_stroke_by_class"] = _by_class(roads, m["max_stroke"])
         entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
@@ -245,7 +254,7 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
         c["policy"]["gap_closed"] = float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
-    return result, runs, (spec, params, keys, gd0, speed, acts)
+    return result, runs, (spec, params, keys, gd0, speed, acts, policy_env)
 
 
 def _by_class(roads, values):
@@ -260,11 +269,12 @@ def run_episodes_open_loop(spec, params, actions, keys, gd0, speed):
 
 
 def table(result) -> str:
-    rows = [f"| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] | over limit [s] | reward/step |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = [f"| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] | worst road [mm] | over limit [s] | reward/step |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for name, c in result["controllers"].items():
         rows.append(f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
-                    f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {c['time_over_limit']:.2f} | {c['mean_reward']:.4f} |")
+                    f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
+                    f"{c['time_over_limit']:.2f} | {c['mean_reward']:.4f} |")
     if "gap_closed" in result["controllers"].get("policy", {}):
         g = result["controllers"]["policy"]["gap_closed"]
         rows.append(f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else "")
@@ -282,7 +292,7 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     from matplotlib.figure import Figure
     from scipy.signal import welch
 
-    spec, params, *_, acts = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
+    spec, params, *_, acts, policy_env = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
     dt = spec.config.dt
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(8, 4.5), layout="constrained")
@@ -311,14 +321,16 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     fig = Figure(figsize=(8, 3.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    reset = jax.jit(lambda: core.reset_with_road(spec, params, bump_road, speed))
-    step = jax.jit(lambda st, a: core.step(spec, params, st, a))
     n_trace = min(300, spec.config.n_steps)  # 3 s, or the whole of a shorter episode
+    envs = {"reference": (spec, params), "policy": policy_env}  # (the policy's: its action's meaning)
+    steps = {k: jax.jit(functools.partial(core.step, *e)) for k, e in envs.items()}  # compiled when first called
     for name in ("passive_nominal", "skyhook_tuned", "lqg_tuned", "policy"):
         if name not in acts:
             continue
         act = acts[name]
-        obs, st = reset()
+        which = "policy" if name == "policy" else "reference"
+        obs, st = core.reset_with_road(*envs[which], bump_road, speed)
+        step = steps[which]
         if hasattr(act, "reset"):
             act.reset(1)
         az = []
