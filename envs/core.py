@@ -15,7 +15,8 @@ damper through its first-order lag (``damper_lag``, 15 ms). ``action="lqg_residu
 :math:`\mathrm{clip}(a_{LQG} + a, -1, 1)`, :math:`a_{LQG}` the clipped-optimal LQG command
 (:func:`vehjax.control.lqg_command`) from the environment's own Kalman estimate, its regulator
 designed with cost weights ``lqg_weights`` (stroke, force; default 0.3/0.3, not tuned:
-``python -m train`` passes the tuned ``teacher_gains``); a zero action drives the LQG controller,
+``python -m train`` passes the tuned ``teacher_gains``), or with the gain fitted to the clipped
+closed loop in the ``train.fit_gain`` file ``lqg_gain``; a zero action drives the LQG controller,
 so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
 range the residual reaches only the middle. The observation's previous-action block is the applied action.
 
@@ -125,6 +126,7 @@ class CabRideConfig:
     history: int = 0  # previous steps' signal blocks appended to the observation
     action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
+    lqg_gain: str = ""  # a train.fit_gain JSON file: its fitted K replaces the regulator's (read once per config: make_cached)
 
     @property
     def n_steps(self) -> int:
@@ -181,6 +183,20 @@ class EnvState(NamedTuple):
     estimate: tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
 
 
+def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
+    """The gain ``K`` (float64) of a ``python -m train.fit_gain`` JSON file, checked against ``shape``."""
+    import json
+    from pathlib import Path
+
+    try:
+        K = np.asarray(json.loads(Path(path).read_text())["K"], np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a train.fit_gain gain file ({type(err).__name__}: {err})") from None
+    if K.shape != tuple(shape) or not np.all(np.isfinite(K)):
+        raise ValueError(f"{path}: K must be finite with shape {tuple(shape)} (this model's LQG), got {K.shape}")
+    return K
+
+
 def _finite_nonneg(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and bool(np.isfinite(v) and v >= 0)
 
@@ -207,6 +223,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {config.lqg_weights!r}")
     if not _finite_nonneg(config.stroke_penalty):
         raise ValueError(f"stroke_penalty must be finite and >= 0, got {config.stroke_penalty!r}")
+    if config.lqg_gain and config.observation != "estimated":
+        raise ValueError(f"lqg_gain replaces the gain of the LQG, which needs observation='estimated', got observation={config.observation!r}")
     if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
@@ -223,6 +241,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
         lqg = design_lqg(config, model, a_ref) if config.observation == "estimated" else {}
+        if config.lqg_gain:
+            lqg["K"] = load_lqg_gain(config.lqg_gain, lqg["K"].shape)
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0

@@ -204,6 +204,29 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
             gym.make("CabRide-v0", observation="estimated", lqg_weights=bad)
 
 
+def test_lqg_gain_file_replaces_the_regulator_gain(tmp_path):
+    """``lqg_gain``: the K of a train.fit_gain file replaces the design's (the filter unchanged);
+    a missing file, a wrong shape or a non-estimated observation is a one-line error naming it."""
+    import json
+
+    base = gym.make("CabRide-v0", observation="estimated", **SHORT).unwrapped._fn.params.lqg
+    K = np.asarray(base["K"]) * 1.5
+    path = tmp_path / "gain.json"
+    path.write_text(json.dumps({"K": K.tolist(), "lqg_weights": [0.3, 0.3]}))
+    got = gym.make("CabRide-v0", observation="estimated", lqg_gain=str(path), **SHORT).unwrapped._fn.params.lqg
+    np.testing.assert_allclose(np.asarray(got["K"]), K, rtol=1e-6)
+    for name in ("A", "L", "Cy"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(base[name]))
+    with pytest.raises(ValueError, match="needs observation='estimated'"):
+        gym.make("CabRide-v0", lqg_gain=str(path))
+    with pytest.raises(ValueError, match="missing.json: not a train.fit_gain gain file"):
+        gym.make("CabRide-v0", observation="estimated", lqg_gain=str(tmp_path / "missing.json"), **SHORT)
+    bad = tmp_path / "narrow.json"  # (a new name: environments are cached by config, the file read once)
+    bad.write_text(json.dumps({"K": K[:, :5].tolist()}))
+    with pytest.raises(ValueError, match="narrow.json: K must be finite with shape"):
+        gym.make("CabRide-v0", observation="estimated", lqg_gain=str(bad), **SHORT)
+
+
 def test_reset_and_step_are_deterministic():
     e = gym.make("CabRide-v0", **SHORT)
     actions = np.random.default_rng(0).uniform(-1, 1, (50, 4)).astype(np.float32)

@@ -2,11 +2,13 @@
 
 import json
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from train.__main__ import main as train_main
 from train.evaluate import CONTROLLERS, main as evaluate_main, parse_seeds
+from train.fit_gain import DEFAULT_OUT as FITTED
 from train.tune_baselines import DEFAULT_OUT
 
 TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1", "--history", "1"]
@@ -24,8 +26,9 @@ def test_training_writes_everything(trained):
         assert (trained / name).exists(), name
     run = json.loads((trained / "run.json").read_text())
     assert run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and run["env"]["history"] == 1 and "train_minutes" in run
-    # the profiles train on the Kalman filter's estimates, warm-started by imitating the LQG controller
+    # the profiles train a residual on the LQG with the fitted gain, on the Kalman filter's estimates
     assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
+    assert run["env"]["action"] == "lqg_residual" and run["env"]["lqg_gain"] == str(FITTED)
     assert not list(trained.glob(".*tmp*"))  # atomic writes left no temporaries
 
 
@@ -44,9 +47,9 @@ def test_resume_on_another_environment_is_an_error(trained, capsys):
     assert train_main(TINY[:-1] + ["2", "--out", str(trained), "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("train: error: --resume: --history 2 (the run has 1)") and "\n" not in err
-    assert train_main(TINY + ["--out", str(trained), "--resume", "--action", "lqg_residual"]) == 2
+    assert train_main(TINY + ["--out", str(trained), "--resume", "--action", "damping"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("train: error: --resume: --action lqg_residual (the run has damping)") and "\n" not in err
+    assert err.startswith("train: error: --resume: --action damping (the run has lqg_residual)") and "\n" not in err
 
 
 def test_bad_gamma_is_an_error(tmp_path, capsys):
@@ -111,7 +114,7 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     """``--observation privileged`` (the diagnostic) trains (the LQG teacher reads its sensor
     blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
     out = tmp_path / "priv"
-    assert train_main(TINY[:-2] + ["--observation", "privileged", "--out", str(out)]) == 0
+    assert train_main(TINY[:-2] + ["--observation", "privileged", "--action", "damping", "--out", str(out)]) == 0
     capsys.readouterr()  # the training's output
     run = json.loads((out / "run.json").read_text())
     assert run["env"]["observation"] == "privileged"
@@ -126,10 +129,11 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
 
 
 def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, capsys):
-    """``--action lqg_residual`` trains a residual on the LQG tuned for the training reward
-    (``teacher_gains``, recorded in run.json; here with ``--stroke-penalty``); train.evaluate runs the policy in that environment
-    (the others in the damping one): a zero residual there scores exactly as the tuned-weights LQG
-    controller running its own filter on the same roads."""
+    """``--action lqg_residual`` (the profiles' default) trains a residual on the LQG with the gain
+    fitted by train.fit_gain (its file and its design weights, ``teacher_gains``, recorded in
+    run.json; here with ``--stroke-penalty``); train.evaluate runs the policy in that environment
+    (the others in the damping one): a zero residual there drives exactly the LQG controller with
+    the fitted gain running its own filter on the same roads."""
     from envs import core
     from envs.cabride import make_config
     from envs.policies import LqgPolicy, lqg_params
@@ -157,15 +161,23 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=0.5)
     policy_spec, _ = ctx[-1]
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
-    config = make_config(duration=0.5, observation="estimated", action="lqg_residual", lqg_weights=tuple(env["lqg_weights"]))
+    assert env["lqg_gain"] == str(FITTED)
+    config = make_config(duration=0.5, observation="estimated", action="lqg_residual", lqg_weights=tuple(env["lqg_weights"]),
+                         lqg_gain=env["lqg_gain"])
     _, spec, params = core.make_cached(config)
     keys, gd0, speed, _ = evaluation_roads(config, [1000, 1001])
     zero = run_episodes(spec, params, lambda obs: np.zeros((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed)
     _, plain_spec, plain_params = core.make_cached(make_config(duration=0.5, observation="estimated"))
-    lqg = LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains))
+    K = jnp.asarray(json.loads(FITTED.read_text())["K"], jnp.float32)
+    lqg = LqgPolicy(plain_spec, plain_params, {**lqg_params(plain_spec, plain_params, gains), "K": K})
     ref = run_episodes(plain_spec, plain_params, lqg, keys, gd0, speed)
-    np.testing.assert_allclose(zero["action"], ref["action"], rtol=0, atol=1e-4)
+    # two float32 programs of the same filter round differently and its recursion carries that (~3e-4 by step 30
+    # with the fitted gain); the design's own gain, which the zero residual must not be driving, is off by far more
+    np.testing.assert_allclose(zero["action"], ref["action"], rtol=0, atol=1e-3)
     np.testing.assert_allclose(zero["reward"], ref["reward"], rtol=1e-3, atol=1e-6)
+    design = run_episodes(plain_spec, plain_params, LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains)),
+                          keys, gd0, speed)
+    assert np.abs(design["action"] - zero["action"]).max() > 0.05
 
 
 def test_parse_seeds():

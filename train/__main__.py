@@ -33,12 +33,13 @@ import numpy as np
 
 PROFILES = {
     # minutes on a 2-core CPU: see the README for the measured time and result
+    # both: a residual on the LQG whose gain python -m train.fit_gain fitted (train/lqg_fitted.json)
     "quick": dict(timesteps=4_000_000, num_envs=64, n_steps=128, batch_size=1024, n_epochs=5, learning_rate=1e-4,
-                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-1.5, imitate="lqg", imitate_episodes=2,
-                  reward_scale="road", env={"observation": "estimated"}),
+                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-2.5, imitate="lqg", imitate_episodes=2,
+                  reward_scale="road", env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"}),
     "full": dict(timesteps=30_000_000, num_envs=256, n_steps=128, batch_size=4096, n_epochs=5, learning_rate=1e-4,
-                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-1.5, imitate="lqg", imitate_episodes=2,
-                 reward_scale="road", env={"observation": "estimated"}),
+                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-2.5, imitate="lqg", imitate_episodes=2,
+                 reward_scale="road", env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"}),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
 
@@ -202,6 +203,9 @@ def main(argv=None) -> int:
     parser.add_argument("--action", choices=("damping", "lqg_residual"), default=None,
                         help="CabRide action= (default: the profile's; lqg_residual: the policy's action is added to the "
                              "LQG controller's command, the LQG tuned for the training reward, teacher_gains)")
+    parser.add_argument("--lqg-gain", default=None,
+                        help="with --action lqg_residual: a python -m train.fit_gain file whose fitted gain the LQG uses "
+                             "(default: the profile's)")
     parser.add_argument("--stroke-penalty", type=float, default=None,
                         help="CabRide stroke_penalty= of the training environment (default: the profile's, else the environment's; "
                              "train.evaluate always scores on the environment's default)")
@@ -227,8 +231,15 @@ def main(argv=None) -> int:
         print(f"train: error: --stroke-penalty must be finite and >= 0, got {args.stroke_penalty}", file=sys.stderr)
         return 2
     env_given = {k: v for k, v in (("duration", args.duration), ("history", args.history), ("observation", args.observation),
-                               ("action", args.action), ("stroke_penalty", args.stroke_penalty)) if v is not None}
+                               ("action", args.action), ("stroke_penalty", args.stroke_penalty), ("lqg_gain", args.lqg_gain))
+                 if v is not None}
     profile["env"] = {**profile.get("env", {}), **env_given}
+    if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
+        profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
+    if profile["env"].get("lqg_gain") == "fitted":
+        from .fit_gain import DEFAULT_OUT as fitted
+
+        profile["env"]["lqg_gain"] = str(fitted)
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
@@ -256,7 +267,12 @@ def main(argv=None) -> int:
             if given is None and key in saved.get("settings", {}):
                 profile[key] = saved["settings"][key]
     elif profile["env"].get("action") == "lqg_residual" and "lqg_weights" not in profile["env"]:
-        profile["env"]["lqg_weights"] = teacher_lqg_weights()
+        gain = profile["env"].get("lqg_gain")
+        try:  # the weights the gain file's fit started from (its filter's design), else the teacher's
+            profile["env"]["lqg_weights"] = json.loads(Path(gain).read_text())["lqg_weights"] if gain else teacher_lqg_weights()
+        except (OSError, ValueError, KeyError) as err:
+            print(f"train: error: --lqg-gain {gain}: not a train.fit_gain file ({type(err).__name__}: {err})", file=sys.stderr)
+            return 2
 
     import torch
     from stable_baselines3 import PPO, SAC

@@ -6,11 +6,13 @@ Held-out roads: seed s (never used in training, whose seeds are ≥ 10 000 or dr
 the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
 mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
 its VecNormalize statistics, in an environment with the observation and action options (``history``,
-``observation``, ``action``, ``lqg_weights``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
+``observation``, ``action``, ``lqg_weights``, ``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
 ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned`` (the
 clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``),
 ``lqg_teacher`` (that LQG with the weights tuned for the training reward: what ``python -m train``
-imitates, or adds its residual to) and ``bound``: the per-step damping commands optimised for that
+imitates, or adds its residual to), ``lqg_fitted`` (that LQG with its gain fitted to the clipped
+closed loop through the differentiable simulator, ``python -m train.fit_gain``, when
+``train/lqg_fitted.json`` exists) and ``bound``: the per-step damping commands optimised for that
 road, known in advance, by gradient descent through the differentiable simulator (warm-started
 from the best controller on the road, so it is at least as good as each), the best any
 semi-active controller could do (to the optimiser's accuracy).
@@ -45,9 +47,10 @@ from envs.cabride import EpisodeSampler, make_config
 from envs.policies import LqgPolicy, default_gains, lqg_params, policy_action
 from vehjax import comfort
 
+from .fit_gain import DEFAULT_OUT as DEFAULT_FITTED
 from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
 
-CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "lqg_teacher", "bound")
+CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "lqg_teacher", "lqg_fitted", "bound")
 CLASSES, SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)
 
 
@@ -179,7 +182,7 @@ class LearnedPolicy:
             raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'")
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
         # what its action means: a damping command, or a residual on the LQG of these weights
-        self.action_options = {k: env[k] for k in ("action", "lqg_weights") if k in env}
+        self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain") if k in env}
 
     def check(self, spec) -> None:
         """A clear error when the policy's observation does not match the environment's."""
@@ -199,7 +202,7 @@ def reference(spec, params, name, gains):
     return lambda obs: f(jnp.asarray(obs))
 
 
-def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=200, log=print, duration=None):
+def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=200, log=print, duration=None, fitted_path=DEFAULT_FITTED):
     learned = LearnedPolicy(policy_path) if policy_path is not None else None
     options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
     config = make_config(**options) if duration is None else make_config(duration=duration, **options)
@@ -219,6 +222,11 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         acts["lqg_tuned"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["gains"]))
         if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
             acts["lqg_teacher"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
+    if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped closed loop
+        fitted = json.loads(Path(fitted_path).read_text())
+        design = lqg_params(spec, params, {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]})
+        K = jnp.asarray(core.load_lqg_gain(fitted_path, design["K"].shape), jnp.float32)
+        acts["lqg_fitted"] = LqgPolicy(spec, params, {**design, "K": K})
     if learned is not None:
         acts = {"policy": learned, **acts}
     runs = {}
@@ -372,6 +380,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--baselines", default=str(DEFAULT_BASELINES), help="tuned baselines file")
+    parser.add_argument("--fitted", default=str(DEFAULT_FITTED), help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row)")
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
@@ -379,7 +388,8 @@ def main(argv=None) -> int:
     log = (lambda msg: print(msg, file=sys.stderr))
     try:
         seeds = parse_seeds(args.seeds)
-        result, runs, ctx = evaluate(args.policy, seeds, args.baselines, args.bound_iters, log=log, duration=args.duration)
+        result, runs, ctx = evaluate(args.policy, seeds, args.baselines, args.bound_iters, log=log, duration=args.duration,
+                                     fitted_path=args.fitted)
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2

@@ -1,0 +1,78 @@
+"""python -m train.fit_gain: the LQG gain fitted to the clipped closed loop through the simulator."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import core
+from envs.cabride import make_config
+from train.evaluate import evaluation_roads
+from train.fit_gain import DEFAULT_OUT, closed_loop_cost, fit, main
+
+WEIGHTS = (0.42, 0.22)
+CONFIG = make_config(observation="estimated", action="lqg_residual", lqg_weights=WEIGHTS, duration=0.5, stroke_penalty=25.0)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    _, spec, params = core.make_cached(CONFIG)
+    keys, gd0, speed, _ = evaluation_roads(CONFIG, [20000, 20001])
+    cost = jax.jit(lambda K: closed_loop_cost(spec, params, K, keys, gd0, speed))
+    return spec, params, cost
+
+
+def test_gradient_matches_finite_differences(problem):
+    """The gradient of J(K) through the simulator, filter and clip against central differences
+    along random directions and along the gradient. J is only piecewise smooth (every switch of a
+    damper between clipped and free is a kink; at steps of 1e-3 |K| the differences already
+    straddle kinks and swing in sign), so the steps are 1e-4 |K|."""
+    spec, params, cost = problem
+    K = params.lqg["K"]
+    g = jax.jit(jax.grad(lambda K: cost(K)))(K)
+    rng = np.random.default_rng(0)
+    scale = jnp.mean(jnp.abs(K))
+    directions = [jnp.asarray(rng.standard_normal(K.shape), jnp.float32) * scale for _ in range(3)]
+    directions.append(g / jnp.linalg.norm(g) * jnp.linalg.norm(directions[0]))
+    h = 1e-4
+    for D in directions:
+        fd = (float(cost(K + h * D)) - float(cost(K - h * D))) / (2 * h)
+        assert float(jnp.sum(g * D)) == pytest.approx(fd, rel=0.02)
+
+
+def test_zero_residual_cost_is_the_lqg_episode(problem):
+    """J at the design's K is the LQG controller's road-scaled episode cost, computed here from the
+    environment's rewards step by step (the damping env driven by the LQG running its own filter)."""
+    from envs.policies import LqgPolicy, lqg_params
+    from train.evaluate import run_episodes
+
+    spec, params, cost = problem
+    plain_config = make_config(observation="estimated", duration=0.5, stroke_penalty=25.0)
+    _, pspec, pparams = core.make_cached(plain_config)
+    keys, gd0, speed, _ = evaluation_roads(CONFIG, [20000, 20001])
+    lqg = LqgPolicy(pspec, pparams, lqg_params(pspec, pparams, {"stroke_weight": WEIGHTS[0], "force_weight": WEIGHTS[1]}))
+    out = run_episodes(pspec, pparams, lqg, keys, gd0, speed)
+    sev = [float(core.road_severity(core.reset(pspec, pparams, k, g, s)[1].road, 0.01)) for k, g, s in zip(keys, gd0, speed)]
+    expected = np.mean(-out["reward"].mean(axis=1) / np.sqrt(sev))
+    assert float(cost(params.lqg["K"])) == pytest.approx(expected, rel=2e-3)
+
+
+def test_fit_lowers_the_cost_and_the_cli_writes_the_gain(tmp_path, capsys):
+    K, K0, costs = fit(CONFIG, WEIGHTS, roads=2, iters=5, log=None)
+    assert K.shape == K0.shape and min(costs) < costs[0] and not np.allclose(K, K0)
+    out = tmp_path / "fitted.json"
+    assert main(["--iters", "2", "--roads", "2", "--duration", "0.3", "--out", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    assert np.asarray(saved["K"]).shape == K.shape and saved["cost_best"] <= saved["cost_start"]
+    capsys.readouterr()
+    assert main(["--roads", "0", "--out", str(tmp_path / "bad.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fit_gain: error: --roads") and "\n" not in err and not (tmp_path / "bad.json").exists()
+
+
+def test_the_shipped_gain_fits_the_preset():
+    saved = json.loads(DEFAULT_OUT.read_text())
+    _, spec, params = core.make_cached(make_config(observation="estimated"))
+    assert np.asarray(saved["K"]).shape == params.lqg["K"].shape and saved["cost_best"] < saved["cost_start"]

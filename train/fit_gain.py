@@ -1,0 +1,123 @@
+"""Fit the LQG controller's feedback gain to the clipped closed loop, through the differentiable simulator.
+
+    python -m train.fit_gain [--iters 60] [--roads 64] [--stroke-penalty 25] [--out train/lqg_fitted.json]
+
+The clipped-optimal LQG (:func:`vehjax.control.lqg`) commands the force deviation
+:math:`g = -K\\hat X` (:math:`\\hat X` its Kalman filter's estimate), which the damper makes where it
+can, clipped to its range. Its K solves a Riccati equation for an *active* actuator: the clipped
+closed loop is not what it optimises. Here K itself is fitted to that closed loop: Adam on
+
+.. math:: J(K) = \\frac{1}{R}\\sum_{roads} \\frac{-\\bar r(K)}{\\sqrt{S_{road}}}
+
+(:math:`\\bar r` the mean CabRide reward per step of the episode driven by the LQG with gain K and
+its own filter, with bump-stop penalty ``--stroke-penalty``; :math:`S_{road}` the road's severity,
+:func:`envs.core.road_severity`: the training reward of ``python -m train``), over ``--roads``
+training roads (seeds from 20 000, class and speed by seed as ``train.evaluate`` maps its own; never
+the evaluation's seeds), the gradient taken through the simulator, the filter and the clip (zero
+where a damper is clipped). The filter and the starting K are the design at the LQG's
+``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the training roads is kept.
+``train.evaluate`` reports the result as ``lqg_fitted``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import core
+from envs.cabride import make_config
+
+DEFAULT_OUT = Path(__file__).with_name("lqg_fitted.json")
+FIRST_SEED = 20_000  # training roads: disjoint from train.evaluate's held-out 1000-1049 and python -m train's draws
+
+
+def closed_loop_cost(spec, params, K, keys, gd0, speed):
+    """Pure: J(K) of the module docstring over the roads ``(keys, gd0, speed)``; ``spec`` an
+    ``observation="estimated", action="lqg_residual"`` environment (zero residual: the LQG itself)."""
+
+    def episode(key, g, s):
+        p = params._replace(lqg={**params.lqg, "K": K})
+        _, state = core.reset(spec, p, key, g, s)
+        zero = jnp.zeros(spec.n_dampers, jnp.float32)
+
+        def body(st, _):
+            _, st, r, _, _ = core.step(spec, p, st, zero)
+            return st, r
+
+        _, rewards = jax.lax.scan(body, state, None, length=spec.config.n_steps)
+        return -rewards.mean() / jnp.sqrt(jnp.maximum(core.road_severity(state.road, spec.config.dt), 1e-12))
+
+    return jnp.mean(jax.vmap(episode)(keys, gd0, speed))
+
+
+def fit(config, weights, roads=64, iters=60, lr=0.01, log=print):
+    """Fit K from the design at ``weights`` (stroke, force) on ``roads`` training roads of ``config``
+    (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps of ``lr`` times the mean |K|
+    of the start. Returns ``(K, K0, costs)``: the best and the starting gain (float32) and J per iteration."""
+    from .evaluate import evaluation_roads
+
+    _, spec, params = core.make_cached(config)
+    keys, gd0, speed, _ = evaluation_roads(config, list(range(FIRST_SEED, FIRST_SEED + roads)))
+    value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, keys, gd0, speed)))
+    K0 = params.lqg["K"]
+    K, m, v = K0, jnp.zeros_like(K0), jnp.zeros_like(K0)
+    step = lr * jnp.mean(jnp.abs(K0))
+    best, best_K, costs = np.inf, K0, []
+    for i in range(1, iters + 1):
+        cost, g = value_grad(K)
+        costs.append(float(cost))
+        if cost < best:
+            best, best_K = float(cost), K
+        m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
+        K = K - step * (m / (1 - 0.9**i)) / (jnp.sqrt(v / (1 - 0.999**i)) + 1e-12)
+        if log is not None and (i == 1 or i % 10 == 0):
+            log(f"fit_gain: iteration {i}/{iters}, J {costs[-1]:.4f}")
+    cost = float(value_grad(K)[0])
+    costs.append(cost)
+    if cost < best:
+        best, best_K = cost, K
+    return np.asarray(best_K), np.asarray(K0), costs
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.fit_gain", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--iters", type=int, default=60)
+    parser.add_argument("--roads", type=int, default=64, help="training roads (seeds from 20000)")
+    parser.add_argument("--duration", type=float, default=10.0, help="episode length in s")
+    parser.add_argument("--stroke-penalty", type=float, default=25.0, help="bump-stop penalty of the fitted cost (the environment's is 10)")
+    parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    for name, value, ok in (("--iters", args.iters, args.iters >= 1), ("--roads", args.roads, args.roads >= 1),
+                            ("--duration", args.duration, np.isfinite(args.duration) and args.duration > 0),
+                            ("--stroke-penalty", args.stroke_penalty, np.isfinite(args.stroke_penalty) and args.stroke_penalty >= 0),
+                            ("--lr", args.lr, np.isfinite(args.lr) and args.lr > 0)):
+        if not ok:
+            print(f"fit_gain: error: {name} must be positive (a penalty may be 0), got {value}", file=sys.stderr)
+            return 2
+    from .__main__ import teacher_lqg_weights
+
+    weights = teacher_lqg_weights()
+    config = make_config(observation="estimated", action="lqg_residual", lqg_weights=tuple(weights), duration=args.duration,
+                         stroke_penalty=args.stroke_penalty)
+    t0 = time.perf_counter()
+    K, K0, costs = fit(config, weights, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr))
+    result = {"K": K.tolist(), "lqg_weights": weights, "cost_start": costs[0], "cost_best": min(costs),
+              "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr")},
+              "minutes": (time.perf_counter() - t0) / 60}
+    tmp = args.out.with_name(f".{args.out.name}.tmp")
+    tmp.write_text(json.dumps(result) + "\n")
+    tmp.replace(args.out)
+    print(f"fitted K: J {costs[0]:.4f} -> {min(costs):.4f} in {result['minutes']:.1f} min; {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
