@@ -57,9 +57,9 @@ def closed_loop_cost(spec, params, K, keys, gd0, speed):
     return jnp.mean(jax.vmap(episode)(keys, gd0, speed))
 
 
-def fit(config, weights, roads=64, iters=60, lr=0.01, log=print):
-    """Fit K from the design at ``weights`` (stroke, force) on ``roads`` training roads of ``config``
-    (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps of ``lr`` times the mean |K|
+def fit(config, roads=64, iters=60, lr=0.01, log=print):
+    """Fit K from the design at the config's ``lqg_weights`` (stroke, force) on ``roads`` training
+    roads of ``config`` (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps of ``lr`` times the mean |K|
     of the start. Returns ``(K, K0, costs)``: the best and the starting gain (float32) and J per iteration."""
     from .evaluate import evaluation_roads
 
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     config = make_config(observation="estimated", action="lqg_residual", lqg_weights=tuple(weights), duration=args.duration,
                          stroke_penalty=args.stroke_penalty)
     t0 = time.perf_counter()
-    K, K0, costs = fit(config, weights, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr))
+    K, K0, costs = fit(config, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr))
     result = {"K": K.tolist(), "lqg_weights": weights, "cost_start": costs[0], "cost_best": min(costs),
               "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr")},
               "minutes": (time.perf_counter() - t0) / 60}
