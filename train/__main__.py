@@ -12,9 +12,11 @@ installed) and ``run.json`` (the settings). ``--resume`` continues from the chec
 ``--out``, on the environment, number of environments and reward scaling recorded in its
 ``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
 
-Options of the training environment: ``--observation``, ``--history``, ``--action lqg_residual``
-(the policy's action is added to the LQG controller's command, that LQG tuned for the training
-reward; the imitation then fits the value function and a zero residual) and
+Options of the training environment: ``--observation``, ``--history``, ``--action`` (the profiles'
+``lqg_residual``: the policy's action is added to the LQG controller's command, that LQG with the
+gain of ``--lqg-gain``, by default the one ``python -m train.fit_gain`` fitted, else its design at
+``teacher_gains``; the imitation then fits the value function and a zero residual; ``damping``: the
+policy commands the dampers, warm started by imitating the LQG) and
 ``--stroke-penalty`` (the bump-stop penalty of the training reward; train.evaluate scores every
 controller on the environment's own).
 """
@@ -201,8 +203,8 @@ def main(argv=None) -> int:
                         help="CabRide observation= (default: the profile's; estimated: the sensors and a Kalman filter's state "
                              "estimate; privileged: a diagnostic that also sees the simulator's state)")
     parser.add_argument("--action", choices=("damping", "lqg_residual"), default=None,
-                        help="CabRide action= (default: the profile's; lqg_residual: the policy's action is added to the "
-                             "LQG controller's command, the LQG tuned for the training reward, teacher_gains)")
+                        help="CabRide action= (default: the profile's, lqg_residual: the policy's action is added to the "
+                             "LQG controller's command; damping: the policy commands the dampers)")
     parser.add_argument("--lqg-gain", default=None,
                         help="with --action lqg_residual: a python -m train.fit_gain file whose fitted gain the LQG uses "
                              "(default: the profile's)")
