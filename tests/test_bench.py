@@ -26,7 +26,7 @@ def quick():
 
 @pytest.mark.slow
 def test_quick_benchmark_schema(quick):
-    assert set(quick) >= {"machine", "rows", "targets"} and all(set(t) == {"target", "measured", "pass"} for t in quick["targets"])
+    assert set(quick) >= {"machine", "rows", "targets"} and all(set(t) == {"target", "measured", "pass", "limit"} for t in quick["targets"])
     m = quick["machine"]
     for key in ("cpu", "cores", "devices", "versions", "mode", "date"):
         assert key in m
@@ -96,7 +96,9 @@ def test_targets_read_the_ratios_off_the_rows():
             row("sim/jax-state-only", 1024, 4.0), row("sim/numpy-loop", 1024, 0.03), row("sim/numpy-loop-open", 1024, 0.05), row("env/make_vec", 64, 100.0),
             row("env/sb3", 64, 100.0), row("env/SyncVectorEnv", 64, 4.0), row("grad/forward", 1, 10.0), row("grad/reverse", 1, 1.5),
             row("grad/forward-unroll8", 1, 10.0), row("grad/reverse-unroll8", 1, 2.5)]
-    got = {t["target"]: (t["measured"], t["pass"]) for t in bench.targets({"machine": {}, "rows": rows})}
+    checks = bench.targets({"machine": {}, "rows": rows})
+    got = {t["target"]: (t["measured"], t["pass"]) for t in checks}
+    limit = {t["target"]: t["limit"] for t in checks}
     assert len(got) == 10  # the N = 4096 rows are missing: left out
     assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"] == (4.5, False)
     assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"] == (2.0, True)
@@ -105,6 +107,11 @@ def test_targets_read_the_ratios_off_the_rows():
     assert got["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == (pytest.approx(4.0 / 0.03), True)
     like = "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)"
     assert got[like] == (pytest.approx(4.0 / 0.05), False)
+    # the most each NumPy target can show: the bare product (storing, for a trajectory) against the loop
+    assert limit["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"] == pytest.approx(4.0 / 0.03)
+    assert limit["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == pytest.approx(9.0 / 0.03)
+    assert limit[like] == pytest.approx(9.0 / 0.05)
+    assert limit["N = 64: vector env >= 20x Gymnasium's SyncVectorEnv"] is None
     assert got["N = 64: vector env >= 20x Gymnasium's SyncVectorEnv"] == (25.0, True)
     assert got["gradient <= 5x the forward run (default SimConfig)"] == (pytest.approx(10 / 1.5), False)
     assert got["gradient <= 5x the forward run (SimConfig(unroll=8), both)"] == (pytest.approx(10 / 2.5), True)

@@ -186,10 +186,10 @@ def test_batch_equals_single_runs(truck, road_c60, batch_fn, x64):
 
 
 def test_gradient_of_time_domain_loss_matches_finite_differences(truck, road_c60, x64):
-    """d(mean seat az²)/d(cab mount kz, cz, frame mass) through the scan (with checkpointing and
-    semi-active switching), vs central differences."""
+    """d(mean seat az²)/d(cab mount kz, cz, frame mass) through the rollout (the open loop's own
+    derivative rule, with semi-active switching), vs central differences."""
     topo = truck.topology
-    cfg = SimConfig(dt=DT, checkpoint=True)
+    cfg = SimConfig(dt=DT)
     u = jnp.asarray(road_c60[:301])
     base = as_jax(truck.params)
     iz = output_names(topo).index("driver_seat.az")
@@ -284,7 +284,8 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
 def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64):
     """A controller that does not observe runs open loop (commands, lag and the step's solves first;
     no sensor signals): the same trajectory, final state (q̈ included) and gradient as the closed
-    loop on the same commands, at a damping off the nominal one (so the solves do work)."""
+    loop on the same commands, at a damping off the nominal one (so the solves do work). The closed
+    loop's gradient is also the same with each step rematerialised (``checkpoint``)."""
     from vehjax.simulate import accelerations, initial_state, rollout_from
 
     sys = linear_system(truck.topology, as_jax(truck.params))
@@ -295,16 +296,18 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
     closed_law = dataclasses.replace(open_law, observes=True)
     assert not open_law.observes
 
-    def run(scale, law):
+    def run(scale, law, cfg=cfg):
         cp = {"c": sys.c_nom * scale} if ctrl == "passive" else {}
         init = initial_state(sys, sys.c_nom * scale)
         traj, last, cstate = rollout_from(sys, disc, cfg, u, law, cp, init, law.init(cp, 4))
         return jnp.mean(outputs(sys, traj)[:, 0] ** 2), (traj, last, cstate)
 
-    value_and_grad = jax.jit(jax.value_and_grad(run, has_aux=True), static_argnums=1)
+    value_and_grad = jax.jit(jax.value_and_grad(run, has_aux=True), static_argnums=(1, 2))
     for scale in (1.7, 0.6):
         (l_open, (t_open, s_open, cs_open)), g_open = value_and_grad(scale, open_law)
         (l_closed, (t_closed, s_closed, cs_closed)), g_closed = value_and_grad(scale, closed_law)
+        g_remat = value_and_grad(scale, closed_law, dataclasses.replace(cfg, checkpoint=True))[1]
+        np.testing.assert_allclose(float(g_remat), float(g_closed), rtol=1e-12)
         x_ref = np.asarray(t_closed.x)
         assert np.abs(x_ref).max() > 1e-3
         np.testing.assert_allclose(np.asarray(t_open.x), x_ref, rtol=0, atol=1e-11 * np.abs(x_ref).max())
@@ -321,6 +324,55 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
             np.testing.assert_allclose(np.asarray(s.qdd), np.asarray(qdd), rtol=0, atol=1e-9 * float(jnp.abs(qdd).max()))
         assert np.all(np.isnan(np.asarray(s_open.a_end))) and np.all(np.isnan(np.asarray(s_open.v_est)))
         assert np.all(np.isfinite(np.asarray(s_closed.v_est)))
+
+
+def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c60, x64):
+    """The open loop's own derivative (its tangent as the same recursion, forced from outside the
+    loop) equals JAX's derivative of the loop itself, forward and reverse, in every input at once
+    (random directions), on a schedule off the nominal damping with the lag."""
+    from vehjax.simulate import _input_row, _open_loop, _open_loop_scan, _small_solve, step_matrices
+
+    sys = linear_system(truck.topology, as_jax(truck.params))
+    disc = discretize(sys, DT)
+    mats = step_matrices(sys, disc, DT, sensors=False)
+    u = jnp.asarray(road_c60[:121])
+    n_steps = u.shape[0] - 1
+    lag = np.exp(-DT / 0.015)
+    c = [np.asarray(sys.c_nom)]
+    for k in range(n_steps):  # toward alternating commands through the lag
+        cmd = np.asarray(sys.c_max if k % 7 < 3 else sys.c_min)
+        c.append(cmd + (c[-1] - cmd) * lag)
+    c = jnp.asarray(np.array(c))
+    dc0s, dc1s = c[:-1] - sys.c_nom, c[1:] - sys.c_nom
+    eye = jnp.eye(4)
+    inverses = jax.vmap(lambda d: _small_solve(eye - disc.S * d[None, :], eye))(dc1s)
+    udots = (u[1:] - u[:-1]) / DT
+    after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (u[:-1], udots, dc0s, dc1s))
+    x0 = jnp.asarray(np.random.default_rng(0).normal(size=disc.Phi.shape[0]) * 1e-3)
+    rng = np.random.default_rng(1)
+    # truck48's road does not reach its cab dampers (l = 0): a made-up l, so every term works
+    lT = jnp.asarray(rng.normal(size=mats.lT.shape))
+    v0 = _input_row(lT, x0, disc.V @ x0, u[0], udots[0], dc0s[0], dc1s[0])
+    primals = (v0, mats.big, mats.corr, lT, dc1s, inverses, after)
+    tangents = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)) * (jnp.abs(a).max() + 1e-3), primals)
+
+    def rule(*args):
+        return _open_loop(1, *args)
+
+    def plain(*args):
+        return _open_loop_scan(1, *args, rows=False)
+
+    out_r, tan_r = jax.jit(lambda p, t: jax.jvp(rule, p, t))(primals, tangents)
+    out_p, tan_p = jax.jit(lambda p, t: jax.jvp(plain, p, t))(primals, tangents)
+    assert np.abs(np.asarray(out_p[1])).max() > 1e-3
+    for a, b in zip(jax.tree_util.tree_leaves((out_r, tan_r)), jax.tree_util.tree_leaves((out_p, tan_p))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * np.abs(np.asarray(b)).max())
+    cot = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)), out_p)
+    g_r = jax.jit(lambda p: jax.vjp(rule, *p)[1](cot))(primals)
+    g_p = jax.jit(lambda p: jax.vjp(plain, *p)[1](cot))(primals)
+    for a, b in zip(jax.tree_util.tree_leaves(g_r), jax.tree_util.tree_leaves(g_p)):
+        assert np.abs(np.asarray(b)).max() > 0
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * np.abs(np.asarray(b)).max())
 
 
 def test_step_without_sensor_columns_moves_the_state_alike(truck, x64):

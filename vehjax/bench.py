@@ -666,7 +666,6 @@ def bench_grad(s: Settings) -> list[Row]:
         args = (theta, base, u, cp)
         unrolled = make_loss(unroll=GRAD_UNROLL)
         fns = {"forward": jax.jit(make_loss()), "reverse": jax.jit(jax.grad(make_loss())),
-               "reverse-checkpointed": jax.jit(jax.grad(make_loss(checkpoint=True))),
                f"forward-unroll{GRAD_UNROLL}": jax.jit(unrolled), f"reverse-unroll{GRAD_UNROLL}": jax.jit(jax.grad(unrolled))}
         compiled, tc = {}, {}
         for k, f in fns.items():
@@ -676,7 +675,6 @@ def bench_grad(s: Settings) -> list[Row]:
     fwd, fwd_u = "grad/forward@1", f"grad/forward-unroll{GRAD_UNROLL}@1"
     rows.append(Row("grad/forward", 1, t["forward"], steps, note=f"float64; mean(seat az^2) over {steps * DT:g} s: system, discretisation, rollout, outputs"))
     rows.append(Row("grad/reverse", 1, t["reverse"], steps, vs=fwd, note=f"jax.grad w.r.t. all {n_par} mount stiffnesses and dampings"))
-    rows.append(Row("grad/reverse-checkpointed", 1, t["reverse-checkpointed"], steps, vs=fwd, note="SimConfig(checkpoint=True): each step rematerialised"))
     rows.append(Row(f"grad/forward-unroll{GRAD_UNROLL}", 1, t[f"forward-unroll{GRAD_UNROLL}"], steps, vs=fwd, note=f"SimConfig(unroll={GRAD_UNROLL}): {GRAD_UNROLL} steps per loop iteration"))
     rows.append(Row(f"grad/reverse-unroll{GRAD_UNROLL}", 1, t[f"reverse-unroll{GRAD_UNROLL}"], steps, vs=fwd_u, note=f"the same gradient, SimConfig(unroll={GRAD_UNROLL})"))
     for k in fns:
@@ -744,9 +742,12 @@ def _fmt(x, digits=3):
 
 
 def targets(result: dict) -> list[dict]:
-    """The issue's targets, read off the rows of one run: ``[{"target", "measured", "pass"}]``
-    (rows missing from a partial run, e.g. ``--quick`` or ``--only``, are left out). ``measured``
-    is a time-per-unit ratio (how many times slower the first row is than the second)."""
+    """The issue's targets, read off the rows of one run: ``[{"target", "measured", "pass",
+    "limit"}]`` (rows missing from a partial run, e.g. ``--quick`` or ``--only``, are left out).
+    ``measured`` is a time-per-unit ratio (how many times slower the first row is than the second).
+    ``limit``, for a speed-up over a NumPy loop: what a simulator that cost no more than the bare
+    product (storing its trajectory, if it returns one) would measure against the same loop, the
+    most that target can show on this machine; None for the others."""
     by = {f"{r['name']}@{r['n']}": r for r in result["rows"]}
 
     def slower(a, b):  # time per unit of work of row a over that of row b
@@ -757,16 +758,18 @@ def targets(result: dict) -> list[dict]:
         for row, vs, what in (("sim/jax", "limit/bare-product", "whole trajectory returned, vs the bare product"),
                               ("sim/jax", "limit/bare-product+store", "whole trajectory returned, vs the bare product storing its trajectory"),
                               ("sim/jax-state-only", "limit/bare-product", "stepping (final state returned), vs the bare product")):
-            checks.append((f"N = {n}: simulation within 3x of the bare product ({what})", slower(f"{row}@{n}", f"{vs}@{n}"), lambda x: x <= 3.0))
-    for row, what in (("sim/jax", "whole trajectory"), ("sim/jax-state-only", "stepping")):
-        checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0))
+            checks.append((f"N = {n}: simulation within 3x of the bare product ({what})", slower(f"{row}@{n}", f"{vs}@{n}"), lambda x: x <= 3.0, None))
+    for row, bare, what in (("sim/jax", "limit/bare-product+store", "whole trajectory"), ("sim/jax-state-only", "limit/bare-product", "stepping")):
+        checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0,
+                       slower("sim/numpy-loop@1024", f"{bare}@1024")))
     checks.append(("N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)",
-                   slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"), lambda x: x >= 100.0))
-    checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0))
-    checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0))
-    checks.append(("gradient <= 5x the forward run (default SimConfig)", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0))
-    checks.append((f"gradient <= 5x the forward run (SimConfig(unroll={GRAD_UNROLL}), both)", slower(f"grad/reverse-unroll{GRAD_UNROLL}@1", f"grad/forward-unroll{GRAD_UNROLL}@1"), lambda x: x <= 5.0))
-    return [{"target": t, "measured": float(x), "pass": bool(ok(x))} for t, x, ok in checks if x is not None]
+                   slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"), lambda x: x >= 100.0, slower("sim/numpy-loop-open@1024", "limit/bare-product@1024")))
+    checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0, None))
+    checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0, None))
+    checks.append(("gradient <= 5x the forward run (default SimConfig)", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0, None))
+    checks.append((f"gradient <= 5x the forward run (SimConfig(unroll={GRAD_UNROLL}), both)", slower(f"grad/reverse-unroll{GRAD_UNROLL}@1", f"grad/forward-unroll{GRAD_UNROLL}@1"), lambda x: x <= 5.0, None))
+    return [{"target": t, "measured": float(x), "pass": bool(ok(x)), "limit": None if lim is None else float(lim)}
+            for t, x, ok, lim in checks if x is not None]
 
 
 def markdown(result: dict) -> str:
@@ -784,8 +787,9 @@ def markdown(result: dict) -> str:
                      f"{_fmt(r['ratio'])} | {r['vs'] or ''} | {r['note'] or ''} |")
     checks = result.get("targets") or targets(result)
     if checks:
-        lines += ["", "| target | measured | |", "|---|---:|---|"]
-        lines += [f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} |" for c in checks]
+        lines += ["", "| target | measured | | the most a simulator at the bare product's cost would show |", "|---|---:|---|---:|"]
+        lines += [f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} | "
+                  f"{'' if c.get('limit') is None else format(c['limit'], '.3g') + 'x'} |" for c in checks]
     return "\n".join(lines)
 
 

@@ -37,6 +37,7 @@ Everything is pure JAX: ``jit``, ``vmap`` over (parameters, roads, controller pa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, NamedTuple
 
@@ -213,13 +214,15 @@ class SimConfig:
     from command to damping coefficient, 0 for none. ``velocity_tau`` (s): leak time constant of the
     integrators that estimate each damper end's absolute velocity from its accelerometer (what a
     real controller has), 0 to give controllers the true velocities. ``checkpoint``: rematerialise
-    each step in reverse mode (less memory for long gradients). ``unroll``: steps per iteration of
-    the rollout's loop (``lax.scan``'s ``unroll``); 4-8 make reverse-mode gradients faster (the
-    cotangents of the step's matrices, the same at every step, are summed once per iteration
-    instead of once per step: 1.2-1.3x with 8 on truck48, `python -m vehjax.bench`'s ``grad``
-    rows) at up to 1.8x the compile time; the same results to rounding. Forward runs, in a trial:
-    batched ones gain a little (N = 1024: 10-15 % with 2), a single environment loses (N = 1:
-    8-40 % slower)."""
+    each step of the closed loop (a controller that observes) in reverse mode (less memory for long
+    gradients); the open loop (:func:`_open_loop`) keeps its rows, about the trajectory's size,
+    either way. ``unroll``: steps per iteration of the rollout's loops (``lax.scan``'s ``unroll``):
+    the same results to rounding at up to 1.8x the compile time. In the closed loop 4-8 make
+    reverse-mode gradients faster (the cotangents of the step's matrices, the same at every step,
+    are summed once per iteration instead of once per step); the open loop's derivative holds them
+    constant anyway (`python -m vehjax.bench`'s ``grad`` rows: 8 makes its gradient a little faster,
+    its forward run slower). Forward runs, in a trial: batched ones gain a little (N = 1024: 10-15 %
+    with 2), a single environment loses (N = 1: 8-40 % slower)."""
 
     dt: float = 0.01
     damper_lag: float = DEFAULT_DAMPER_LAG
@@ -422,9 +425,9 @@ def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, 
     return _advance(sys, disc, config, state, u0, u1, c0, c1, mats)
 
 
-def _input_row(mats, x, vx, u0, udot, dc0, dc1):
-    """The row ``v = [x, u0, u̇, g0, dc1 l u̇]`` that multiplies ``mats.big`` (see :class:`StepMatrices`)."""
-    road_v = _thin_product(udot, mats.lT)
+def _input_row(lT, x, vx, u0, udot, dc0, dc1):
+    """The row ``v = [x, u0, u̇, g0, dc1 l u̇]`` that multiplies ``StepMatrices.big`` (``lT``: its ``lT``)."""
+    road_v = _thin_product(udot, lT)
     return jnp.concatenate([x, u0, udot, dc0 * (vx - road_v), dc1 * road_v])
 
 
@@ -438,7 +441,7 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     udot = (u1 - u0) / dt
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
     road_v = _thin_product(udot, mats.lT)
-    yy = _input_row(mats, state.x, state.vx, u0, udot, dc0, dc1) @ mats.big
+    yy = _input_row(mats.lT, state.x, state.vx, u0, udot, dc0, dc1) @ mats.big
     vy = yy[m + n_end :]
     z = _small_solve(jnp.eye(ns, dtype=yy.dtype) - disc.S * dc1[None, :], vy)  # = V x1
     w = dc1 * z
@@ -523,12 +526,13 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     """:func:`rollout_from` for a controller whose commands do not depend on the state. Its
     commands, the damper lag and the inverse of every step's ns × ns matrix are computed first, for
     all steps at once (once for a whole batch that shares the commands); the loop over the states
-    then carries the product's input row ``v`` (:class:`StepMatrices`), the next one written in
-    the same pass that completes :math:`x_{k+1}` (the next step's road and coefficients being known),
-    and the step's matrices leave out the sensor columns. The arithmetic of :func:`step`, but for
-    a product with each step's precomputed inverse in place of its solve (equal to rounding)."""
+    (:func:`_open_loop`) then carries the product's input row ``v`` (:class:`StepMatrices`), the
+    next one written in the same pass that completes :math:`x_{k+1}` (the next step's road and
+    coefficients being known), and the step's matrices leave out the sensor columns. The arithmetic
+    of :func:`step`, but for a product with each step's precomputed inverse in place of its solve
+    (equal to rounding)."""
     mats = step_matrices(sys, disc, config.dt, sensors=False)
-    n_steps, ns, m = road.shape[0] - 1, sys.b.shape[0], disc.Phi.shape[0]
+    n_steps, ns = road.shape[0] - 1, sys.b.shape[0]
     blind = Observation(*(jnp.full((ns,), jnp.nan, sys.M.dtype),) * 6, c_min=sys.c_min, c_max=sys.c_max)
 
     def schedule(carry, _):
@@ -543,24 +547,78 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     inverses = jax.vmap(lambda dc1: _small_solve(eye - disc.S * dc1[None, :], eye))(dc1s)
     udots = (road[1:] - road[:-1]) / config.dt
     after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s))  # step k+1's (the last: a copy)
-
-    def body(v, xs):
-        dc1, inverse, next_inputs = xs
-        yy = v @ mats.big
-        z = _thin_product(yy[m:], inverse.T)  # = V x1
-        x1 = yy[:m] + _thin_product(dc1 * z, mats.corr)
-        return _input_row(mats, x1, z, *next_inputs), v[:m]
-
-    if config.checkpoint:
-        body = jax.checkpoint(body)
-    v0 = _input_row(mats, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
-    v_last, xs = jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=config.unroll)
-    x_last = v_last[:m]
+    v0 = _input_row(mats.lT, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
+    v_last, xs = _open_loop(config.unroll, v0, mats.big, mats.corr, mats.lT, dc1s, inverses, after)
+    x_last = v_last[: disc.Phi.shape[0]]
     nan = jnp.full_like(state.a_end, jnp.nan)
     # V x of the last state from x (equal to the loop's z to rounding: carrying z out of the loop
     # beside the row made the passive stepping 45 % slower in a trial)
     last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
     return (*_trajectory(sys, road, xs, c0s, udots, last), cstate)
+
+
+def _open_step(big, corr, v, dc1, inverse):
+    """One open-loop step's state and ``z = V x1`` from its input row ``v``: ``x1 = y + E1 (dc1 z)``."""
+    m = corr.shape[1]
+    yy = v @ big
+    z = _thin_product(yy[m:], inverse.T)  # = V x1
+    return yy[:m] + _thin_product(dc1 * z, corr), z
+
+
+def _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows):
+    """The open loop's scan: the last row and, per step, the state x_k (``rows`` False) or the whole
+    row v_k (True)."""
+    m = corr.shape[1]
+
+    def body(v, xs):
+        dc1, inverse, next_inputs = xs
+        x1, z = _open_step(big, corr, v, dc1, inverse)
+        return _input_row(lT, x1, z, *next_inputs), (v if rows else v[:m])
+
+    return jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=unroll)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _open_loop(unroll, v0, big, corr, lT, dc1s, inverses, after):
+    r"""The loop of :func:`_rollout_open_loop`: ``(v_N, x_0..x_{N-1})``.
+
+    Its derivative is a rule of its own (:func:`_open_loop_jvp`): the step is linear in the row,
+    :math:`v_{k+1} = L_k v_k + c_k`, so a tangent obeys the same recursion,
+    :math:`\dot v_{k+1} = L_k \dot v_k + f_k`, where the forcing :math:`f_k` (the tangents of the
+    step's matrices, inverses and inputs, applied to the primal rows) is computed for all steps at
+    once, outside the loop: the tangent loop then holds the step's matrices constant. Reverse mode
+    transposes that loop, so it never sums the cotangent of the (2n + 2 n_road + 2 ns) × (2n + ns)
+    map in its carry step by step (what differentiating the scan did): one product over all steps
+    after it instead."""
+    return _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows=False)
+
+
+@_open_loop.defjvp
+def _open_loop_jvp(unroll, primals, tangents):
+    v0, big, corr, lT, dc1s, inverses, after = primals
+    dv0, dbig, dcorr, dlT, ddc1s, dinverses, dafter = tangents
+    m, n_road = corr.shape[1], lT.shape[0]
+    v_last, vs = _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows=True)  # vs: v_0..v_{N-1}
+    # the primal step, for all steps at once (as _open_step and _input_row)
+    yy = vs @ big
+    z = jnp.einsum("kij,kj->ki", inverses, yy[:, m:])
+    u0a, udota, dc0a, dc1a = after
+    du0a, dudota, ddc0a, ddc1a = dafter
+    # the forcing: every term of the step's tangent but L_k applied to the row's
+    e = vs @ dbig
+    ez = jnp.einsum("kij,kj->ki", inverses, e[:, m:]) + jnp.einsum("kij,kj->ki", dinverses, yy[:, m:])
+    dx1 = e[:, :m] + (ddc1s * z + dc1s * ez) @ corr + (dc1s * z) @ dcorr
+    r, dr = udota @ lT, dudota @ lT + udota @ dlT
+    forcing = jnp.concatenate([dx1, du0a, dudota, ddc0a * (z - r) + dc0a * (ez - dr), ddc1a * r + dc1a * dr], axis=1)
+    zeros = jnp.zeros(2 * n_road, forcing.dtype)
+
+    def body(dv, xs):  # dv_{k+1} = L_k dv_k + f_k, L_k: the step with the road's terms left out
+        dc1, inverse, dc0_next, f = xs
+        dx1_, dz = _open_step(big, corr, dv, dc1, inverse)
+        return jnp.concatenate([dx1_, zeros, dc0_next * dz, jnp.zeros_like(dz)]) + f, dv[:m]
+
+    dv_last, dxs = jax.lax.scan(body, dv0, (dc1s, inverses, dc0a, forcing), unroll=unroll)
+    return (v_last, vs[:, :m]), (dv_last, dxs)
 
 
 def trajectory_accelerations(sys: LinearSystem, traj: Trajectory):
