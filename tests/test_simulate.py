@@ -327,10 +327,11 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
 
 
 def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c60, x64):
-    """The open loop's own derivative (its tangent as the same recursion, forced from outside the
-    loop) equals JAX's derivative of the loop itself, forward and reverse, in every input at once
-    (random directions), on a schedule off the nominal damping with the lag."""
-    from vehjax.simulate import _input_row, _open_loop, _open_loop_scan, _small_solve, step_matrices
+    """The open loop (its states written in place) and its own derivative (its tangent as the same
+    recursion, forced from outside the loop) equal the loop with the states stacked by the scan and
+    JAX's derivative of it, forward and reverse, in every input at once (random directions), on a
+    schedule off the nominal damping with the lag."""
+    from vehjax.simulate import _input_row, _open_loop, _open_loop_rows, _small_solve, step_matrices
 
     sys = linear_system(truck.topology, as_jax(truck.params))
     disc = discretize(sys, DT)
@@ -359,8 +360,10 @@ def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c
     def rule(*args):
         return _open_loop(1, *args)
 
-    def plain(*args):
-        return _open_loop_scan(1, *args, rows=False)
+    def plain(*args):  # the states stacked by the scan: JAX differentiates it
+        v_last, vs = _open_loop_rows(1, *args)
+        m = mats.corr.shape[1]
+        return v_last, jnp.concatenate([vs[:, :m], v_last[None, :m]])
 
     out_r, tan_r = jax.jit(lambda p, t: jax.jvp(rule, p, t))(primals, tangents)
     out_p, tan_p = jax.jit(lambda p, t: jax.jvp(plain, p, t))(primals, tangents)

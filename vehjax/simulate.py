@@ -506,15 +506,16 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
     if config.checkpoint:
         body = jax.checkpoint(body)
     (last, cstate), (xs, cs, udots) = jax.lax.scan(body, (state, cstate), (road[:-1], road[1:]), unroll=config.unroll)
-    return (*_trajectory(sys, road, xs, cs, udots, last), cstate)
+    return (*_trajectory(sys, road, jnp.concatenate([xs, last.x[None]]), cs, udots, last), cstate)
 
 
 def _trajectory(sys, road, xs, cs, udots, last):
-    """The :class:`Trajectory` of a rollout from its per-step outputs and last state, and that state
-    with its q̈ (not carried through the loop: computed here, once)."""
+    """The :class:`Trajectory` of a rollout from its states xs (N+1, 2n), per-step coefficients and
+    slopes and last state, and that state with its q̈ (not carried through the loop: computed here,
+    once)."""
     last = last._replace(qdd=accelerations(sys, last.x, road[-1], last.udot, last.c))
     traj = Trajectory(
-        x=jnp.concatenate([xs, last.x[None]]),
+        x=xs,
         u=road,
         udot=jnp.concatenate([udots, udots[-1:]]),
         c=jnp.concatenate([cs, last.c[None]]),
@@ -565,32 +566,48 @@ def _open_step(big, corr, v, dc1, inverse):
     return yy[:m] + _thin_product(dc1 * z, corr), z
 
 
-def _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows):
-    """The open loop's scan: the last row and, per step, the state x_k (``rows`` False) or the whole
-    row v_k (True)."""
-    m = corr.shape[1]
+def _open_loop_rows(unroll, v0, big, corr, lT, dc1s, inverses, after):
+    """The open loop as a scan: the last row v_N and every row before it, v_0..v_{N-1}."""
 
     def body(v, xs):
         dc1, inverse, next_inputs = xs
         x1, z = _open_step(big, corr, v, dc1, inverse)
-        return _input_row(lT, x1, z, *next_inputs), (v if rows else v[:m])
+        return _input_row(lT, x1, z, *next_inputs), v
 
     return jax.lax.scan(body, v0, (dc1s, inverses, after), unroll=unroll)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _open_loop(unroll, v0, big, corr, lT, dc1s, inverses, after):
-    r"""The loop of :func:`_rollout_open_loop`: ``(v_N, x_0..x_{N-1})``.
+    r"""The loop of :func:`_rollout_open_loop`: the last row v_N and the states x_0..x_N.
 
-    Its derivative is a rule of its own (:func:`_open_loop_jvp`): the step is linear in the row,
-    :math:`v_{k+1} = L_k v_k + c_k`, so a tangent obeys the same recursion,
+    Each state is written into the trajectory in place, as the loop makes it: stacked as the
+    scan's outputs instead, a batch's states were written time-major, then transposed to the
+    batch's layout and copied again to append the last one (a passive truck48 batch at N = 1024,
+    394 MB of float32 states: 0.53 s against 0.42 s, the stepping alone 0.16 s; 2-core Xeon, trial).
+
+    Its derivative is a rule of its own (:func:`_open_loop_jvp`), which also keeps that in-place
+    write out of differentiation (reverse mode copied the cotangent buffer at every step): the step
+    is linear in the row, :math:`v_{k+1} = L_k v_k + c_k`, so a tangent obeys the same recursion,
     :math:`\dot v_{k+1} = L_k \dot v_k + f_k`, where the forcing :math:`f_k` (the tangents of the
     step's matrices, inverses and inputs, applied to the primal rows) is computed for all steps at
-    once, outside the loop: the tangent loop then holds the step's matrices constant. Reverse mode
-    transposes that loop, so it never sums the cotangent of the (2n + 2 n_road + 2 ns) × (2n + ns)
-    map in its carry step by step (what differentiating the scan did): one product over all steps
+    once, outside the loop. The tangent loop so holds the step's matrices constant, and reverse
+    mode, transposing it, never sums the cotangent of the (2n + 2 n_road + 2 ns) × (2n + ns) map
+    in its carry step by step (what differentiating the scan did): one product over all steps
     after it instead."""
-    return _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows=False)
+    m = corr.shape[1]
+
+    def body(carry, xs):
+        v, traj = carry
+        k, dc1, inverse, next_inputs = xs
+        x1, z = _open_step(big, corr, v, dc1, inverse)
+        traj = jax.lax.dynamic_update_slice(traj, x1[None], (k + 1, 0))
+        return (_input_row(lT, x1, z, *next_inputs), traj), None
+
+    n_steps = dc1s.shape[0]
+    traj = jnp.zeros((n_steps + 1, m), v0.dtype).at[0].set(v0[:m])
+    (v_last, traj), _ = jax.lax.scan(body, (v0, traj), (jnp.arange(n_steps), dc1s, inverses, after), unroll=unroll)
+    return v_last, traj
 
 
 @_open_loop.defjvp
@@ -598,7 +615,7 @@ def _open_loop_jvp(unroll, primals, tangents):
     v0, big, corr, lT, dc1s, inverses, after = primals
     dv0, dbig, dcorr, dlT, ddc1s, dinverses, dafter = tangents
     m, n_road = corr.shape[1], lT.shape[0]
-    v_last, vs = _open_loop_scan(unroll, v0, big, corr, lT, dc1s, inverses, after, rows=True)  # vs: v_0..v_{N-1}
+    v_last, vs = _open_loop_rows(unroll, v0, big, corr, lT, dc1s, inverses, after)  # vs: v_0..v_{N-1}
     # the primal step, for all steps at once (as _open_step and _input_row)
     yy = vs @ big
     z = jnp.einsum("kij,kj->ki", inverses, yy[:, m:])
@@ -618,7 +635,8 @@ def _open_loop_jvp(unroll, primals, tangents):
         return jnp.concatenate([dx1_, zeros, dc0_next * dz, jnp.zeros_like(dz)]) + f, dv[:m]
 
     dv_last, dxs = jax.lax.scan(body, dv0, (dc1s, inverses, dc0a, forcing), unroll=unroll)
-    return (v_last, vs[:, :m]), (dv_last, dxs)
+    states = jnp.concatenate([vs[:, :m], v_last[None, :m]])
+    return (v_last, states), (dv_last, jnp.concatenate([dxs, dv_last[None, :m]]))
 
 
 def trajectory_accelerations(sys: LinearSystem, traj: Trajectory):
