@@ -365,6 +365,10 @@ def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c
         m = mats.corr.shape[1]
         return v_last, jnp.concatenate([vs[:, :m], v_last[None, :m]])
 
+    # not differentiated, the loop writes its states in place (under differentiation the rule's
+    # stacked loop gives the primal): the same to the last bit
+    for a, b in zip(jax.tree_util.tree_leaves(jax.jit(rule)(*primals)), jax.tree_util.tree_leaves(jax.jit(plain)(*primals))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     out_r, tan_r = jax.jit(lambda p, t: jax.jvp(rule, p, t))(primals, tangents)
     out_p, tan_p = jax.jit(lambda p, t: jax.jvp(plain, p, t))(primals, tangents)
     assert np.abs(np.asarray(out_p[1])).max() > 1e-3

@@ -220,9 +220,10 @@ class SimConfig:
     the same results to rounding at up to 1.8x the compile time. In the closed loop 4-8 make
     reverse-mode gradients faster (the cotangents of the step's matrices, the same at every step,
     are summed once per iteration instead of once per step); the open loop's derivative holds them
-    constant anyway (`python -m vehjax.bench`'s ``grad`` rows: 8 makes its gradient a little faster,
-    its forward run slower). Forward runs, in a trial: batched ones gain a little (N = 1024: 10-15 %
-    with 2), a single environment loses (N = 1: 8-40 % slower)."""
+    constant anyway, and 8 gains nothing there (`python -m vehjax.bench`'s ``grad`` rows: its
+    gradient 5-8 % slower in two runs, its forward run 15 % slower in one, the same in the other).
+    Forward runs, in a trial: batched ones gain a little (N = 1024: 10-15 % with 2), a single
+    environment loses (N = 1: 8-40 % slower)."""
 
     dt: float = 0.01
     damper_lag: float = DEFAULT_DAMPER_LAG
