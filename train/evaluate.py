@@ -48,6 +48,7 @@ from envs.policies import LqgPolicy, default_gains, lqg_params, policy_action
 from vehjax import comfort
 
 from .fit_gain import DEFAULT_OUT as DEFAULT_FITTED
+from .optim import adam_keep_best
 from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
 
 CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "lqg_teacher", "lqg_fitted", "bound")
@@ -115,21 +116,12 @@ def optimise_bound(spec, params, keys, gd0, speed, init_actions, iters=200, lr=0
     worse than the start."""
     vg = jax.jit(jax.vmap(jax.value_and_grad(lambda z, k, g, s: episode_cost(spec, params, z, k, g, s))))
     z = jnp.arctanh(jnp.clip(jnp.asarray(init_actions, jnp.float32), -0.995, 0.995))
-    m, v = jnp.zeros_like(z), jnp.zeros_like(z)
-    best_z, best = z, None
-    b1, b2, eps = 0.9, 0.999, 1e-8
-    for i in range(1, iters + 1):
-        cost, g = vg(z, keys, gd0, speed)
-        better = cost < best if best is not None else jnp.ones_like(cost, bool)
-        best = cost if best is None else jnp.minimum(cost, best)
-        best_z = jnp.where(better[:, None, None], z, best_z)
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        z = z - lr * (m / (1 - b1**i)) / (jnp.sqrt(v / (1 - b2**i)) + eps)
+
+    def progress(i, cost, best):
         if log is not None and (i % 25 == 0 or i == 1):
             log(f"bound: iteration {i}/{iters}, mean cost {float(jnp.mean(best)):.4f}")
-    cost, _ = vg(z, keys, gd0, speed)
-    best_z = jnp.where((cost < best)[:, None, None], z, best_z)
+
+    best_z, _ = adam_keep_best(lambda z: vg(z, keys, gd0, speed), z, iters, lr, 1e-8, progress)
     return np.asarray(jnp.tanh(best_z))
 
 

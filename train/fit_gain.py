@@ -34,6 +34,8 @@ import numpy as np
 from envs import core
 from envs.cabride import make_config
 
+from .optim import adam_keep_best
+
 DEFAULT_OUT = Path(__file__).with_name("lqg_fitted.json")
 FIRST_SEED = 20_000  # training roads: disjoint from train.evaluate's held-out 1000-1049 and python -m train's draws
 
@@ -67,23 +69,13 @@ def fit(config, roads=64, iters=60, lr=0.01, log=print):
     keys, gd0, speed, _ = evaluation_roads(config, list(range(FIRST_SEED, FIRST_SEED + roads)))
     value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, keys, gd0, speed)))
     K0 = params.lqg["K"]
-    K, m, v = K0, jnp.zeros_like(K0), jnp.zeros_like(K0)
-    step = lr * jnp.mean(jnp.abs(K0))
-    best, best_K, costs = np.inf, K0, []
-    for i in range(1, iters + 1):
-        cost, g = value_grad(K)
-        costs.append(float(cost))
-        if cost < best:
-            best, best_K = float(cost), K
-        m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
-        K = K - step * (m / (1 - 0.9**i)) / (jnp.sqrt(v / (1 - 0.999**i)) + 1e-12)
+
+    def progress(i, cost, best):
         if log is not None and (i == 1 or i % 10 == 0):
-            log(f"fit_gain: iteration {i}/{iters}, J {costs[-1]:.4f}")
-    cost = float(value_grad(K)[0])
-    costs.append(cost)
-    if cost < best:
-        best, best_K = cost, K
-    return np.asarray(best_K), np.asarray(K0), costs
+            log(f"fit_gain: iteration {i}/{iters}, J {float(cost):.4f}")
+
+    best_K, costs = adam_keep_best(value_grad, K0, iters, lr * jnp.mean(jnp.abs(K0)), 1e-12, progress)
+    return np.asarray(best_K), np.asarray(K0), [float(c) for c in costs]
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,30 @@
+"""Adam that keeps its best iterate: the gradient-descent loop of ``train.evaluate``'s bound and of
+``train.fit_gain``."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def adam_keep_best(value_and_grad, x, iters: int, lr, eps: float, log=None):
+    """``iters`` Adam steps (β = 0.9, 0.999) of size ``lr`` from ``x`` on ``value_and_grad(x) ->
+    (cost, grad)``, then one more evaluation. Returns ``(best_x, costs)``: the best iterate seen,
+    the final one included (per entry of a vector cost: ``cost`` of shape (B,) scores ``x[b]``), and
+    each evaluation's cost (``iters + 1`` of them). ``log(i, cost, best)`` after evaluation i of the
+    ``iters``, if given."""
+    m, v = jnp.zeros_like(x), jnp.zeros_like(x)
+    best_x, best, costs = x, None, []
+    for i in range(1, iters + 2):
+        cost, g = value_and_grad(x)
+        better = jnp.ones_like(cost, bool) if best is None else cost < best
+        best = cost if best is None else jnp.where(better, cost, best)
+        best_x = jnp.where(better.reshape(better.shape + (1,) * (x.ndim - better.ndim)), x, best_x)
+        costs.append(cost)
+        if i > iters:
+            break
+        if log is not None:
+            log(i, cost, best)
+        m = 0.9 * m + 0.1 * g
+        v = 0.999 * v + 0.001 * g * g
+        x = x - lr * (m / (1 - 0.9**i)) / (jnp.sqrt(v / (1 - 0.999**i)) + eps)
+    return best_x, costs
