@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from vehjax import road as road_mod
@@ -33,7 +33,10 @@ def make_config(**kwargs) -> core.CabRideConfig:
     unknown = sorted(set(kwargs) - fields)
     if unknown:
         raise TypeError(f"CabRide: unknown option(s) {', '.join(unknown)} (valid: {', '.join(sorted(fields))})")
-    kwargs = {k: tuple(v.tolist() if isinstance(v, np.ndarray) else v) if isinstance(v, (list, np.ndarray)) else v for k, v in kwargs.items()}
+    kwargs = {
+        k: tuple(v.tolist() if isinstance(v, np.ndarray) else v) if isinstance(v, (list, np.ndarray)) else v
+        for k, v in kwargs.items()
+    }
     return core.CabRideConfig(**kwargs)
 
 
@@ -64,7 +67,9 @@ class EpisodeSampler:
         options = dict(options or {})
         unknown = set(options) - {"road_class", "speed", "road_seed"}
         if unknown:
-            raise ValueError(f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: road_class, speed, road_seed)")
+            raise ValueError(
+                f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: road_class, speed, road_seed)"
+            )
         cls = self.config.road_classes[int(rng.integers(len(self.config.road_classes)))]
         speed = float(rng.uniform(*self.config.speed_range))
         seed = int(rng.integers(2**31 - 1))

@@ -81,7 +81,6 @@ import vehjax
 from vehjax import comfort, control, frf
 from vehjax import road as road_mod
 from vehjax.assembly import as_jax
-from vehjax.simulate import _system_jit as system_jit
 from vehjax.simulate import (
     Discrete,
     LinearSystem,
@@ -90,9 +89,10 @@ from vehjax.simulate import (
     StepMatrices,
     initial_state,
     observe,
-    step as sim_step,
     step_matrices,
 )
+from vehjax.simulate import _system_jit as system_jit
+from vehjax.simulate import step as sim_step
 
 KMH = 1 / 3.6
 SPEED_SCALE = 25.0  # m/s
@@ -126,7 +126,9 @@ class CabRideConfig:
     history: int = 0  # previous steps' signal blocks appended to the observation
     action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
-    lqg_gain: str = ""  # a train.fit_gain JSON file: its fitted K replaces the regulator's (read once per config: make_cached)
+    lqg_gain: str = (
+        ""  # a train.fit_gain JSON file: its fitted K replaces the regulator's (read once per config: make_cached)
+    )
 
     @property
     def n_steps(self) -> int:
@@ -150,7 +152,9 @@ class EnvSpec:
         """Length of the signal blocks (the part of the observation that ``history`` repeats)."""
         sensors, state = 6 * self.n_dampers, 2 * self.n_dof
         everything = sensors + state + 2 * self.n_road + self.n_filter_states
-        return {"full": state, "sensors": sensors, "privileged": everything, "estimated": everything}[self.config.observation]
+        return {"full": state, "sensors": sensors, "privileged": everything, "estimated": everything}[
+            self.config.observation
+        ]
 
     @property
     def obs_size(self) -> int:
@@ -180,7 +184,9 @@ class EnvState(NamedTuple):
     sum_aw2: jnp.ndarray  # () running Σ a_wz² (for the running weighted r.m.s.)
     diverged: jnp.ndarray  # () bool
     history: jnp.ndarray  # (config.history, frame_size) previous steps' signal blocks, newest first
-    estimate: tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
+    estimate: (
+        tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
+    )
 
 
 def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
@@ -198,7 +204,11 @@ def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
 
 
 def _finite_nonneg(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and bool(np.isfinite(v) and v >= 0)
+    return (
+        isinstance(v, (int, float, np.integer, np.floating))
+        and not isinstance(v, bool)
+        and bool(np.isfinite(v) and v >= 0)
+    )
 
 
 def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
@@ -211,20 +221,30 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     if not topo.road_channels:
         raise ValueError(f"{model.source}: CabRide needs road channels (a ground mount with road = ...)")
     if config.seat not in topo.point_names:
-        raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})")
+        raise ValueError(
+            f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})"
+        )
     if config.observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {', '.join(map(repr, OBSERVATIONS))}, got {config.observation!r}")
     if config.action not in ACTIONS:
         raise ValueError(f"action must be one of {', '.join(map(repr, ACTIONS))}, got {config.action!r}")
     if config.action == "lqg_residual" and config.observation != "estimated":
-        raise ValueError(f"action='lqg_residual' adds to the LQG command, which needs observation='estimated' (its Kalman filter), "
-                         f"got observation={config.observation!r}")
-    if not (isinstance(config.lqg_weights, tuple) and len(config.lqg_weights) == 2 and all(_finite_nonneg(w) for w in config.lqg_weights)):
+        raise ValueError(
+            f"action='lqg_residual' adds to the LQG command, which needs observation='estimated' (its Kalman filter), "
+            f"got observation={config.observation!r}"
+        )
+    if not (
+        isinstance(config.lqg_weights, tuple)
+        and len(config.lqg_weights) == 2
+        and all(_finite_nonneg(w) for w in config.lqg_weights)
+    ):
         raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {config.lqg_weights!r}")
     if not _finite_nonneg(config.stroke_penalty):
         raise ValueError(f"stroke_penalty must be finite and >= 0, got {config.stroke_penalty!r}")
     if config.lqg_gain and config.observation != "estimated":
-        raise ValueError(f"lqg_gain replaces the gain of the LQG, which needs observation='estimated', got observation={config.observation!r}")
+        raise ValueError(
+            f"lqg_gain replaces the gain of the LQG, which needs observation='estimated', got observation={config.observation!r}"
+        )
     if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
     for c in config.road_classes:
@@ -237,7 +257,9 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     body = topo.point_body[seat]
     with jax.enable_x64(True):
         sys64, disc64 = system_jit(topo, as_jax(model.params), config.dt)
-        a_ref = frf.road_weighted_rms(model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500))
+        a_ref = frf.road_weighted_rms(
+            model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500)
+        )
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
         lqg = design_lqg(config, model, a_ref) if config.observation == "estimated" else {}
@@ -248,11 +270,24 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
     to32 = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
     filters = tuple(to32(comfort.design_discrete(w, config.dt)) for w in ("Wk", "Wd", "We"))
-    spec = EnvSpec(config, tuple(map(float, x)), tuple(map(float, y)), n, len(topo.semi_active), n_road=len(x),
-                   n_filter_states=int(np.prod(comfort.filter_init(filters[0]).shape)))
+    spec = EnvSpec(
+        config,
+        tuple(map(float, x)),
+        tuple(map(float, y)),
+        n,
+        len(topo.semi_active),
+        n_road=len(x),
+        n_filter_states=int(np.prod(comfort.filter_init(filters[0]).shape)),
+    )
     params = EnvParams(
-        sys=to32(sys64), disc=to32(disc64), mats=to32(mats64), seat_rows=jnp.asarray(seat_rows, jnp.float32),
-        rot_rows=jnp.asarray(rot, jnp.float32), a_ref=jnp.asarray(a_ref, jnp.float32), filters=filters, lqg=to32(lqg),
+        sys=to32(sys64),
+        disc=to32(disc64),
+        mats=to32(mats64),
+        seat_rows=jnp.asarray(seat_rows, jnp.float32),
+        rot_rows=jnp.asarray(rot, jnp.float32),
+        a_ref=jnp.asarray(a_ref, jnp.float32),
+        filters=filters,
+        lqg=to32(lqg),
     )
     return spec, params
 
@@ -262,8 +297,15 @@ def design_lqg(config: CabRideConfig, model: vehjax.Model, a_ref, weights: dict 
     Wk-weighted vertical acceleration against ``a_ref`` (m/s²), the strokes against
     ``stroke_limit``, cost ``weights`` (default the config's ``lqg_weights``), the config's step and lag."""
     weights = {"stroke_weight": config.lqg_weights[0], "force_weight": config.lqg_weights[1], **(weights or {})}
-    return control.lqg_default_params(model, config.dt, config.damper_lag, seat=config.seat, stroke_limit=config.stroke_limit,
-                                      output_scale=float(a_ref), **{k: float(v) for k, v in weights.items()})
+    return control.lqg_default_params(
+        model,
+        config.dt,
+        config.damper_lag,
+        seat=config.seat,
+        stroke_limit=config.stroke_limit,
+        output_scale=float(a_ref),
+        **{k: float(v) for k, v in weights.items()},
+    )
 
 
 @functools.lru_cache(maxsize=16)
@@ -302,7 +344,13 @@ def reset(spec: EnvSpec, params: EnvParams, key, gd0, speed):
     (m/s), from rest. Returns ``(obs, state)``."""
     config = spec.config
     road = road_mod.iso8608_channels(
-        key, gd0, speed, config.dt, config.n_steps, np.asarray(spec.x_tyre), np.asarray(spec.y_tyre),
+        key,
+        gd0,
+        speed,
+        config.dt,
+        config.n_steps,
+        np.asarray(spec.x_tyre),
+        np.asarray(spec.y_tyre),
         max_speed=config.speed_range[1] * KMH,
     )
     return reset_with_road(spec, params, road, speed)
@@ -313,11 +361,21 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
     ``speed`` (m/s), e.g. a deterministic bump. Returns ``(obs, state)``."""
     road = jnp.asarray(road, jnp.float32)
     sys = params.sys
-    filt = tuple(comfort.filter_init(f, (), jnp.float32) for f in (params.filters[0], params.filters[1], params.filters[2], params.filters[2]))
+    filt = tuple(
+        comfort.filter_init(f, (), jnp.float32)
+        for f in (params.filters[0], params.filters[1], params.filters[2], params.filters[2])
+    )
     state = EnvState(
-        sim=initial_state(sys), road=road, speed=jnp.asarray(speed, jnp.float32), k=jnp.zeros((), jnp.int32), filt=filt,
-        last_action=damping_to_action(params, sys.c_nom), sum_aw2=jnp.zeros((), jnp.float32), diverged=jnp.zeros((), bool),
-        history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32), estimate=(),
+        sim=initial_state(sys),
+        road=road,
+        speed=jnp.asarray(speed, jnp.float32),
+        k=jnp.zeros((), jnp.int32),
+        filt=filt,
+        last_action=damping_to_action(params, sys.c_nom),
+        sum_aw2=jnp.zeros((), jnp.float32),
+        diverged=jnp.zeros((), bool),
+        history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32),
+        estimate=(),
     )
     if spec.config.observation == "estimated":
         X0, c0 = control.lqg().init(params.lqg, spec.n_dampers)
@@ -341,16 +399,33 @@ def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
         return jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE])
     u = state.road[state.k]
     o = observe(params.sys, sim_config(config), state.sim, u)
-    blocks = [o.a_body / ACC_SCALE, o.a_to / ACC_SCALE, o.d_rel / config.stroke_limit, o.v_rel / VEL_SCALE,
-              o.v_body / VEL_SCALE, o.v_to / VEL_SCALE]
+    blocks = [
+        o.a_body / ACC_SCALE,
+        o.a_to / ACC_SCALE,
+        o.d_rel / config.stroke_limit,
+        o.v_rel / VEL_SCALE,
+        o.v_body / VEL_SCALE,
+        o.v_to / VEL_SCALE,
+    ]
     n, nr = params.sys.M.shape[0], spec.n_road
     if config.observation == "privileged":
         x = state.sim.x
-        blocks += [x[:n] / 0.05, x[n:] / VEL_SCALE, u / ROAD_SCALE, state.sim.udot / VEL_SCALE, state.filt[0].reshape(-1)]
+        blocks += [
+            x[:n] / 0.05,
+            x[n:] / VEL_SCALE,
+            u / ROAD_SCALE,
+            state.sim.udot / VEL_SCALE,
+            state.filt[0].reshape(-1),
+        ]
     elif config.observation == "estimated":  # the same quantities, as the Kalman filter estimates them
         X = state.estimate[0]
-        blocks += [X[:n] / 0.05, X[n:2 * n] / VEL_SCALE, X[2 * n:2 * n + nr] / ROAD_SCALE, X[2 * n + nr:2 * n + 2 * nr] / VEL_SCALE,
-                   X[2 * n + 2 * nr:]]
+        blocks += [
+            X[:n] / 0.05,
+            X[n : 2 * n] / VEL_SCALE,
+            X[2 * n : 2 * n + nr] / ROAD_SCALE,
+            X[2 * n + nr : 2 * n + 2 * nr] / VEL_SCALE,
+            X[2 * n + 2 * nr :],
+        ]
     return jnp.concatenate(blocks)
 
 
@@ -396,7 +471,9 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     n = sys.M.shape[0]
     stroke = sys.b @ sim.x[:n] - sys.l @ u1
     force = sim.c * (sys.b @ sim.x[n:] - sys.l @ sim.udot)
-    comfort_cost = (az**2 + config.w_lateral * ay**2 + (config.w_roll * ar) ** 2 + (config.w_pitch * ap) ** 2) / params.a_ref**2
+    comfort_cost = (
+        az**2 + config.w_lateral * ay**2 + (config.w_roll * ar) ** 2 + (config.w_pitch * ap) ** 2
+    ) / params.a_ref**2
     over = jnp.maximum(jnp.abs(stroke) / config.stroke_limit - 1.0, 0.0)
     reward = -(comfort_cost + config.stroke_penalty * jnp.sum(over**2))
     diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
@@ -406,8 +483,15 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     if config.history > 0:
         history = jnp.concatenate([signals(spec, params, state)[None], history[:-1]])
     new = EnvState(
-        sim=sim, road=state.road, speed=state.speed, k=k + 1, filt=(fz, fy, fr, fp),
-        last_action=action.astype(jnp.float32), sum_aw2=sum_aw2, diverged=diverged, history=history,
+        sim=sim,
+        road=state.road,
+        speed=state.speed,
+        k=k + 1,
+        filt=(fz, fy, fr, fp),
+        last_action=action.astype(jnp.float32),
+        sum_aw2=sum_aw2,
+        diverged=diverged,
+        history=history,
         estimate=state.estimate,
     )
     if config.observation == "estimated":

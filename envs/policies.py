@@ -24,14 +24,20 @@ def decode(spec: core.EnvSpec, params: core.EnvParams, obs) -> Observation:
     """The controller observation encoded in a CabRide ``"sensors"``, ``"privileged"`` or
     ``"estimated"`` observation (…, obs_size): its first six blocks."""
     if spec.config.observation == "full":
-        raise ValueError("reference policies need observation='sensors', 'privileged' or 'estimated' (they use the sensor signals)")
+        raise ValueError(
+            "reference policies need observation='sensors', 'privileged' or 'estimated' (they use the sensor signals)"
+        )
     n = spec.n_dampers
-    block = lambda j: obs[..., j * n:(j + 1) * n]  # noqa: E731
+    block = lambda j: obs[..., j * n : (j + 1) * n]  # noqa: E731
     return Observation(
-        a_body=block(0) * core.ACC_SCALE, a_to=block(1) * core.ACC_SCALE,
-        d_rel=block(2) * spec.config.stroke_limit, v_rel=block(3) * core.VEL_SCALE,
-        v_body=block(4) * core.VEL_SCALE, v_to=block(5) * core.VEL_SCALE,
-        c_min=params.sys.c_min, c_max=params.sys.c_max,
+        a_body=block(0) * core.ACC_SCALE,
+        a_to=block(1) * core.ACC_SCALE,
+        d_rel=block(2) * spec.config.stroke_limit,
+        v_rel=block(3) * core.VEL_SCALE,
+        v_body=block(4) * core.VEL_SCALE,
+        v_to=block(5) * core.VEL_SCALE,
+        c_min=params.sys.c_min,
+        c_max=params.sys.c_max,
     )
 
 
@@ -50,7 +56,11 @@ def default_gains(spec, params, name: str) -> dict:
         "passive": {"c": np.asarray(sys.c_nom)},
         "skyhook": {"c_sky": np.asarray(sys.c_max)},
         "groundhook": {"c_gnd": np.asarray(sys.c_max)},
-        "hybrid": {"c_sky": np.asarray(sys.c_max), "c_gnd": np.asarray(sys.c_max), "alpha": np.full(spec.n_dampers, 0.5)},
+        "hybrid": {
+            "c_sky": np.asarray(sys.c_max),
+            "c_gnd": np.asarray(sys.c_max),
+            "alpha": np.full(spec.n_dampers, 0.5),
+        },
     }[name]
 
 
@@ -60,7 +70,9 @@ def lqg_params(spec: core.EnvSpec, params: core.EnvParams, weights: dict | None 
     import vehjax
 
     model = vehjax.load_model(spec.config.model) if model is None else model  # a preset or a file path
-    return {k: jnp.asarray(v, jnp.float32) for k, v in core.design_lqg(spec.config, model, params.a_ref, weights).items()}
+    return {
+        k: jnp.asarray(v, jnp.float32) for k, v in core.design_lqg(spec.config, model, params.a_ref, weights).items()
+    }
 
 
 def lqg_action(spec, params, lqg: dict, obs, state):

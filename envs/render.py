@@ -42,7 +42,7 @@ class Renderer:
 
     def _point(self, q, body, at):
         """Displaced (x, z) of point ``at`` on ``body`` (exaggerated small motion)."""
-        t, th = q[6 * body: 6 * body + 3], q[6 * body + 3: 6 * body + 6]
+        t, th = q[6 * body : 6 * body + 3], q[6 * body + 3 : 6 * body + 6]
         r = at - self.cg[body]
         u = EXAGGERATION * (t + np.cross(th, r))
         return at[0] + u[0], at[2] + u[2]
@@ -67,7 +67,9 @@ class Renderer:
             x_front = max(self.spec.x_tyre)
             xs = np.linspace(*self.xlim, 200)
             t_idx = np.clip(k + (xs - x_front) / (v * self.spec.config.dt), 0, road.shape[0] - 1)
-            ax.fill_between(xs, -0.6, EXAGGERATION * np.interp(t_idx, np.arange(road.shape[0]), road[:, 0]), color="0.75")
+            ax.fill_between(
+                xs, -0.6, EXAGGERATION * np.interp(t_idx, np.arange(road.shape[0]), road[:, 0]), color="0.75"
+            )
         for b in range(topo.n_bodies):
             c = self.cg[b]
             if b in self.wheels:
@@ -76,7 +78,9 @@ class Renderer:
                 continue
             lx, lz = self.sizes[b]
             corners = [c + np.array([sx * lx / 2, 0.0, sz * lz / 2]) for sx, sz in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-            ax.add_patch(Polygon([self._point(q, b, pt) for pt in corners], closed=True, fc=f"C{b % 10}", ec="k", alpha=0.6))
+            ax.add_patch(
+                Polygon([self._point(q, b, pt) for pt in corners], closed=True, fc=f"C{b % 10}", ec="k", alpha=0.6)
+            )
             ax.text(*self._point(q, b, c), topo.body_names[b], ha="center", va="center", fontsize=7)
         for m in range(len(topo.mount_names)):
             at = p["mount"]["at"][m]

@@ -31,7 +31,9 @@ class CabRideVecEnv(VecEnv):
     def reset(self):
         seeds = self._seeds
         if any(s is not None for s in seeds):
-            self.venv._rngs = [seeding.np_random(s)[0] if s is not None else rng for s, rng in zip(seeds, self.venv._rngs)]
+            self.venv._rngs = [
+                seeding.np_random(s)[0] if s is not None else rng for s, rng in zip(seeds, self.venv._rngs)
+            ]
         options = self._options[0] if self._options and self._options[0] else None
         obs, info = self.venv.reset(options=options)
         self.reset_infos = [{k: v[i] for k, v in info.items()} for i in range(self.num_envs)]
@@ -52,8 +54,12 @@ class CabRideVecEnv(VecEnv):
             diverged = np.asarray(info.diverged)
             rms = np.asarray(info.running_weighted_rms)
             for i in ended:
-                infos[i] = {"terminal_observation": obs[i].copy(), "TimeLimit.truncated": True,
-                            "diverged": bool(diverged[i]), "episode_weighted_rms": float(rms[i])}
+                infos[i] = {
+                    "terminal_observation": obs[i].copy(),
+                    "TimeLimit.truncated": True,
+                    "diverged": bool(diverged[i]),
+                    "episode_weighted_rms": float(rms[i]),
+                }
             keys, gd0, speed, _ = v._draw(ended)
             obs_r, state_r = v._fn.vreset(keys, gd0, speed)
             state = v._fn.select(done, state_r, state)
@@ -65,7 +71,11 @@ class CabRideVecEnv(VecEnv):
         pass
 
     def _indices(self, indices):
-        return list(range(self.num_envs)) if indices is None else ([indices] if isinstance(indices, int) else list(indices))
+        return (
+            list(range(self.num_envs))
+            if indices is None
+            else ([indices] if isinstance(indices, int) else list(indices))
+        )
 
     def get_attr(self, attr_name, indices=None):
         return [getattr(self.venv, attr_name)] * len(self._indices(indices))
@@ -81,9 +91,9 @@ class CabRideVecEnv(VecEnv):
         return [False] * len(self._indices(indices))
 
     def get_images(self):
-        from .render import Renderer
-
         import jax
+
+        from .render import Renderer
 
         renderer = Renderer(self.venv.model, self.venv.spec_, self.venv._fn.params)
         return [renderer.draw(jax.tree_util.tree_map(lambda a: a[i], self.venv._state)) for i in range(self.num_envs)]

@@ -26,12 +26,23 @@ def model_from(doc: dict, tmp_path=None, name="model.toml") -> vehjax.Model:
 
 
 def body(name, mass, cg, inertia):
-    return {"name": name, "mass": float(mass), "cg": [float(v) for v in cg], "inertia": np.asarray(inertia, float).tolist()}
+    return {
+        "name": name,
+        "mass": float(mass),
+        "cg": [float(v) for v in cg],
+        "inertia": np.asarray(inertia, float).tolist(),
+    }
 
 
 def mount(name, body_, to, at, k, c=(0.0, 0.0, 0.0), **extra):
-    out = {"name": name, "body": body_, "to": to, "at": [float(v) for v in at],
-           "stiffness": [float(v) for v in k], "damping": [float(v) for v in c]}
+    out = {
+        "name": name,
+        "body": body_,
+        "to": to,
+        "at": [float(v) for v in at],
+        "stiffness": [float(v) for v in k],
+        "damping": [float(v) for v in c],
+    }
     out.update(extra)
     return out
 
@@ -67,8 +78,16 @@ def random_model(rng, n_bodies=3, n_mounts=8, ground_mounts=3, with_axes=True, r
             extra["axes"] = random_rotation(rng).tolist()
         if road and to == "ground":
             extra["road"] = f"r{j % 2}"
-        mounts.append(mount(f"m{j}", f"b{a}", to, rng.uniform(-2, 2, 3), rng.uniform(1e3, 1e5, 3), rng.uniform(10, 1e3, 3), **extra))
-    return {"body": bodies, "mount": mounts, "point": [{"name": "p0", "body": "b0", "at": rng.uniform(-2, 2, 3).tolist()}]}
+        mounts.append(
+            mount(
+                f"m{j}", f"b{a}", to, rng.uniform(-2, 2, 3), rng.uniform(1e3, 1e5, 3), rng.uniform(10, 1e3, 3), **extra
+            )
+        )
+    return {
+        "body": bodies,
+        "mount": mounts,
+        "point": [{"name": "p0", "body": "b0", "at": rng.uniform(-2, 2, 3).tolist()}],
+    }
 
 
 @pytest.fixture(scope="session")

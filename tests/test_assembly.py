@@ -4,12 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import body, model_from, mount, random_model, random_rotation
 from scipy.spatial.transform import Rotation
 
 import vehjax
 from vehjax.assembly import as_jax, assemble, batched_matrices, matrices, matrices_jit, road_input_matrices
-
-from conftest import body, model_from, mount, random_model, random_rotation
 
 STANDARD_GRAVITY = 9.80665
 
@@ -73,7 +72,9 @@ def test_kinetic_energy_from_point_masses():
     w = rng.uniform(1, 3, 40)
     cg = (w[:, None] * pts).sum(0) / w.sum()
     r = pts - cg
-    J = np.einsum("k,kij->ij", w, np.einsum("ki,ki->k", r, r)[:, None, None] * np.eye(3) - np.einsum("ki,kj->kij", r, r))
+    J = np.einsum(
+        "k,kij->ij", w, np.einsum("ki,ki->k", r, r)[:, None, None] * np.eye(3) - np.einsum("ki,kj->kij", r, r)
+    )
     doc = {"body": [body("b", w.sum(), cg, J)], "mount": [mount("m", "b", "ground", cg, (1, 1, 1))]}
     M = assemble(model_from(doc))[0]
     for _ in range(3):
@@ -100,8 +101,14 @@ def test_random_models_symmetric_psd():
 
 
 def free_free_doc(rng):
-    bodies = [body("a", 500, (0, 0, 0), np.diag([100, 200, 250])), body("b", 300, (1.5, 0.2, 0.4), np.diag([50, 80, 90]))]
-    mounts = [mount(f"m{i}", "b", "a", rng.uniform(-1, 2, 3), rng.uniform(1e4, 1e5, 3), axes=random_rotation(rng).tolist()) for i in range(3)]
+    bodies = [
+        body("a", 500, (0, 0, 0), np.diag([100, 200, 250])),
+        body("b", 300, (1.5, 0.2, 0.4), np.diag([50, 80, 90])),
+    ]
+    mounts = [
+        mount(f"m{i}", "b", "a", rng.uniform(-1, 2, 3), rng.uniform(1e4, 1e5, 3), axes=random_rotation(rng).tolist())
+        for i in range(3)
+    ]
     return {"body": bodies, "mount": mounts}
 
 
@@ -159,8 +166,10 @@ def test_rotation_transforms_consistently():
 
 def symmetric_cab(h=0.0, a=0.9, b=0.6, c=0.75, d=0.65, k=(5e4, 3e4, 3.3e4)):
     at = [(a, c, h), (a, -d, h), (-b, c, h), (-b, -d, h)]
-    return {"body": [body("cab", 1300, (0, 0, 0), np.diag([900, 1100, 950]))],
-            "mount": [mount(f"m{i}", "cab", "ground", at[i], k, (1e3, 1e3, 2e3)) for i in range(4)]}
+    return {
+        "body": [body("cab", 1300, (0, 0, 0), np.diag([900, 1100, 950]))],
+        "mount": [mount(f"m{i}", "cab", "ground", at[i], k, (1e3, 1e3, 2e3)) for i in range(4)],
+    }
 
 
 def test_decoupling_into_two_three_dof_sets_holds_in_the_cg_plane_and_breaks_with_z_arms():
@@ -180,8 +189,16 @@ def test_analytic_frequencies_of_a_symmetric_cab():
     kx, ky, kz = 5e4, 3e4, 3.3e4
     m, (Ixx, Iyy, Izz) = 1300.0, (900.0, 1100.0, 950.0)
     result = vehjax.modes(model_from(symmetric_cab(0.0, a, b, c, d, (kx, ky, kz))))
-    expected = np.sqrt([4 * kx / m, 4 * ky / m, 4 * kz / m, 4 * kz * c**2 / Ixx, 4 * kz * a**2 / Iyy,
-                        (4 * ky * a**2 + 4 * kx * c**2) / Izz]) / (2 * np.pi)
+    expected = np.sqrt(
+        [
+            4 * kx / m,
+            4 * ky / m,
+            4 * kz / m,
+            4 * kz * c**2 / Ixx,
+            4 * kz * a**2 / Iyy,
+            (4 * ky * a**2 + 4 * kx * c**2) / Izz,
+        ]
+    ) / (2 * np.pi)
     np.testing.assert_allclose(result.natural_frequency_hz, np.sort(expected), rtol=1e-12)
     # a vertical-only damper set: bounce damping ratio c/(2 sqrt(k m)) for the decoupled bounce mode
     j = int(np.argmin(np.abs(result.natural_frequency_hz - np.sqrt(4 * kz / m) / (2 * np.pi))))
@@ -213,7 +230,10 @@ def test_gravity_stiffness_is_the_hessian_of_the_preloaded_energy():
     f_g = np.zeros(K_el.shape[0])
     f_g[2::6] = [-b["mass"] * STANDARD_GRAVITY for b in doc["body"]]
     q0 = np.linalg.solve(K_el, f_g)
-    e0 = [np.asarray(m.get("axes", np.eye(3))) @ (ua - ub) for m, (ua, ub) in zip(doc["mount"], end_displacements(doc, q0, False))]
+    e0 = [
+        np.asarray(m.get("axes", np.eye(3))) @ (ua - ub)
+        for m, (ua, ub) in zip(doc["mount"], end_displacements(doc, q0, False))
+    ]
 
     def V(q):  # gravity's own potential Σ m g z_cg is linear in q: no Hessian
         return mount_energy(doc, q, exact=True, preload=e0)
@@ -242,20 +262,29 @@ def test_road_inputs_move_ground_ends(presets):
     # one channel only pushes its own tyre's wheel: FL's force lands on wheel_FL.z
     dofs = model.dofs
     assert np.isclose(Kr[dofs.index("wheel_FL.z"), 0], 0.9e6)
-    assert np.allclose(np.delete(Kr[:, 0], [dofs.index("wheel_FL.z"), dofs.index("wheel_FL.roll"), dofs.index("wheel_FL.pitch")]), 0)
+    assert np.allclose(
+        np.delete(Kr[:, 0], [dofs.index("wheel_FL.z"), dofs.index("wheel_FL.roll"), dofs.index("wheel_FL.pitch")]), 0
+    )
 
 
 def perturbed_params(params, rng, n, spread=0.2):
     """n parameter variants: every stiffness, damping and mass scaled by random factors."""
+
     def vary(x):
         return x[None] * rng.uniform(1 - spread, 1 + spread, (n,) + x.shape)
 
     return {
-        "body": {"mass": vary(params["body"]["mass"]), "cg": np.broadcast_to(params["body"]["cg"], (n,) + params["body"]["cg"].shape).copy(),
-                 "inertia": np.broadcast_to(params["body"]["inertia"], (n,) + params["body"]["inertia"].shape).copy()},
-        "mount": {"at": np.broadcast_to(params["mount"]["at"], (n,) + params["mount"]["at"].shape).copy(),
-                  "axes": np.broadcast_to(params["mount"]["axes"], (n,) + params["mount"]["axes"].shape).copy(),
-                  "stiffness": vary(params["mount"]["stiffness"]), "damping": vary(params["mount"]["damping"])},
+        "body": {
+            "mass": vary(params["body"]["mass"]),
+            "cg": np.broadcast_to(params["body"]["cg"], (n,) + params["body"]["cg"].shape).copy(),
+            "inertia": np.broadcast_to(params["body"]["inertia"], (n,) + params["body"]["inertia"].shape).copy(),
+        },
+        "mount": {
+            "at": np.broadcast_to(params["mount"]["at"], (n,) + params["mount"]["at"].shape).copy(),
+            "axes": np.broadcast_to(params["mount"]["axes"], (n,) + params["mount"]["axes"].shape).copy(),
+            "stiffness": vary(params["mount"]["stiffness"]),
+            "damping": vary(params["mount"]["damping"]),
+        },
         "point": {"at": np.broadcast_to(params["point"]["at"], (n,) + params["point"]["at"].shape).copy()},
         "semi_active": {k: np.broadcast_to(v, (n,) + v.shape).copy() for k, v in params["semi_active"].items()},
     }

@@ -19,14 +19,18 @@ GROUPS = ("assembly/", "sim/", "limit/", "env/", "grad/", "compile/")
 
 @pytest.fixture(scope="module")
 def quick():
-    proc = subprocess.run([sys.executable, "-m", "vehjax.bench", "--quick", "--json"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehjax.bench", "--quick", "--json"], capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout)
 
 
 @pytest.mark.slow
 def test_quick_benchmark_schema(quick):
-    assert set(quick) >= {"machine", "rows", "targets"} and all(set(t) == {"target", "measured", "pass", "limit"} for t in quick["targets"])
+    assert set(quick) >= {"machine", "rows", "targets"} and all(
+        set(t) == {"target", "measured", "pass", "limit"} for t in quick["targets"]
+    )
     m = quick["machine"]
     for key in ("cpu", "cores", "devices", "versions", "mode", "date"):
         assert key in m
@@ -55,11 +59,25 @@ def test_quick_ratios_are_consistent(quick):
         if r["vs"] is None:
             continue
         other = by_key[r["vs"]]
-        expected = other["steps_per_s"] / r["steps_per_s"] if r["steps_per_s"] is not None else r["seconds"] / other["seconds"]
+        expected = (
+            other["steps_per_s"] / r["steps_per_s"] if r["steps_per_s"] is not None else r["seconds"] / other["seconds"]
+        )
         assert np.isclose(r["ratio"], expected, rtol=1e-9)
     names = {r["name"] for r in quick["rows"]}
-    assert {"sim/jax", "sim/jax-state-only", "sim/numpy-loop", "sim/solve_ivp", "limit/bare-product", "env/make_vec", "env/sb3",
-            "env/SyncVectorEnv", "grad/forward", "grad/reverse", "assembly/jax-vmap", "assembly/numpy-loop"} <= names
+    assert {
+        "sim/jax",
+        "sim/jax-state-only",
+        "sim/numpy-loop",
+        "sim/solve_ivp",
+        "limit/bare-product",
+        "env/make_vec",
+        "env/sb3",
+        "env/SyncVectorEnv",
+        "grad/forward",
+        "grad/reverse",
+        "assembly/jax-vmap",
+        "assembly/numpy-loop",
+    } <= names
     md = bench.markdown(quick)
     rows_md, _, targets_md = md.partition("\n\n| target")
     assert rows_md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in rows_md
@@ -84,7 +102,9 @@ def test_measure_interleaves_and_takes_the_best():
 
 
 def test_unknown_group_is_an_error():
-    proc = subprocess.run([sys.executable, "-m", "vehjax.bench", "--only", "nope"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehjax.bench", "--only", "nope"], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 2 and "unknown benchmark group" in proc.stderr
 
 
@@ -92,17 +112,34 @@ def test_targets_read_the_ratios_off_the_rows():
     def row(name, n, rate):
         return {"name": name, "n": n, "seconds": 1.0, "steps_per_s": rate, "ratio": None, "vs": None, "note": ""}
 
-    rows = [row("limit/bare-product", 1024, 9.0), row("limit/bare-product+store", 1024, 4.0), row("sim/jax", 1024, 2.0),
-            row("sim/jax-state-only", 1024, 4.0), row("sim/numpy-loop", 1024, 0.03), row("sim/numpy-loop-open", 1024, 0.05), row("env/make_vec", 64, 100.0),
-            row("env/sb3", 64, 100.0), row("env/SyncVectorEnv", 64, 4.0), row("grad/forward", 1, 10.0), row("grad/reverse", 1, 1.5),
-            row("grad/forward-unroll8", 1, 10.0), row("grad/reverse-unroll8", 1, 2.5)]
+    rows = [
+        row("limit/bare-product", 1024, 9.0),
+        row("limit/bare-product+store", 1024, 4.0),
+        row("sim/jax", 1024, 2.0),
+        row("sim/jax-state-only", 1024, 4.0),
+        row("sim/numpy-loop", 1024, 0.03),
+        row("sim/numpy-loop-open", 1024, 0.05),
+        row("env/make_vec", 64, 100.0),
+        row("env/sb3", 64, 100.0),
+        row("env/SyncVectorEnv", 64, 4.0),
+        row("grad/forward", 1, 10.0),
+        row("grad/reverse", 1, 1.5),
+        row("grad/forward-unroll8", 1, 10.0),
+        row("grad/reverse-unroll8", 1, 2.5),
+    ]
     checks = bench.targets({"machine": {}, "rows": rows})
     got = {t["target"]: (t["measured"], t["pass"]) for t in checks}
     limit = {t["target"]: t["limit"] for t in checks}
     assert len(got) == 10  # the N = 4096 rows are missing: left out
-    assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"] == (4.5, False)
-    assert got["N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"] == (2.0, True)
-    assert got["N = 1024: simulation within 3x of the bare product (stepping (final state returned), vs the bare product)"] == (2.25, True)
+    assert got[
+        "N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"
+    ] == (4.5, False)
+    assert got[
+        "N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"
+    ] == (2.0, True)
+    assert got[
+        "N = 1024: simulation within 3x of the bare product (stepping (final state returned), vs the bare product)"
+    ] == (2.25, True)
     assert got["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"][1] is False
     assert got["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == (pytest.approx(4.0 / 0.03), True)
     like = "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)"

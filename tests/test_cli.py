@@ -67,5 +67,7 @@ def test_console_script_runs_modes_truck48():
     proc = subprocess.run(["vehjax", "modes", "truck48"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "rigid-body mode" in proc.stdout and len(proc.stdout.splitlines()) == 49
-    proc = subprocess.run([sys.executable, "-m", "vehjax", "modes", "no_such_model"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehjax", "modes", "no_such_model"], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr

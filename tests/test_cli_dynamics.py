@@ -38,10 +38,29 @@ def test_frf_errors(capsys):
 
 def test_simulate_csv_round_trip_and_noise(tmp_path, capsys):
     out = tmp_path / "run.csv"
-    assert main(["simulate", "cabframe12", "--road", "C", "--duration", "3", "--out", str(out)]) == 2  # no road channels
+    assert (
+        main(["simulate", "cabframe12", "--road", "C", "--duration", "3", "--out", str(out)]) == 2
+    )  # no road channels
     assert "no road channels" in capsys.readouterr().err
-    assert main(["simulate", "truck48", "--road", "C", "--duration", "4", "--seed", "2", "--out", str(out),
-                 "--outputs", "driver_seat.az,cab.z,cab_FL.strokez"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "truck48",
+                "--road",
+                "C",
+                "--duration",
+                "4",
+                "--seed",
+                "2",
+                "--out",
+                str(out),
+                "--outputs",
+                "driver_seat.az,cab.z,cab_FL.strokez",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "driver_seat.az" in text and "uncomfortable" in text  # every ISO label ends so
     cols, values = read_csv(out)
@@ -51,11 +70,41 @@ def test_simulate_csv_round_trip_and_noise(tmp_path, capsys):
     inp = tmp_path / "input.csv"
     inp.write_text("\n".join([",".join(cols[:5])] + [",".join(f"{x:.10g}" for x in row[:5]) for row in values]))
     out2 = tmp_path / "replay.csv"
-    assert main(["simulate", "truck48", "--input", str(inp), "--out", str(out2), "--outputs", "driver_seat.az,cab.z,cab_FL.strokez"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "truck48",
+                "--input",
+                str(inp),
+                "--out",
+                str(out2),
+                "--outputs",
+                "driver_seat.az,cab.z,cab_FL.strokez",
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(read_csv(out2)[1][:, 5:], values[:, 5:], rtol=1e-6, atol=1e-9)
     # noise at 20 dB: the noise r.m.s. is a tenth of each channel's r.m.s.
     out3 = tmp_path / "noisy.csv"
-    assert main(["simulate", "truck48", "--input", str(inp), "--out", str(out3), "--outputs", "driver_seat.az", "--noise", "20"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "truck48",
+                "--input",
+                str(inp),
+                "--out",
+                str(out3),
+                "--outputs",
+                "driver_seat.az",
+                "--noise",
+                "20",
+            ]
+        )
+        == 0
+    )
     noisy = read_csv(out3)[1][:, 5]
     clean = values[:, 5]
     ratio = np.sqrt(np.mean((noisy - clean) ** 2)) / np.sqrt(np.mean(clean**2))
@@ -65,7 +114,23 @@ def test_simulate_csv_round_trip_and_noise(tmp_path, capsys):
 def test_simulate_controllers_change_the_ride(capsys):
     rms = {}
     for ctrl in ("passive", "skyhook", "lqg"):
-        assert main(["simulate", "truck48", "--road", "C", "--duration", "8", "--controller", ctrl, "--outputs", "driver_seat.az"]) == 0
+        assert (
+            main(
+                [
+                    "simulate",
+                    "truck48",
+                    "--road",
+                    "C",
+                    "--duration",
+                    "8",
+                    "--controller",
+                    ctrl,
+                    "--outputs",
+                    "driver_seat.az",
+                ]
+            )
+            == 0
+        )
         line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("driver_seat.az")][0]
         rms[ctrl] = float(line.split()[1])
     assert rms["skyhook"] != rms["passive"]
@@ -75,7 +140,11 @@ def test_simulate_controllers_change_the_ride(capsys):
 def test_simulate_lqg_needs_a_seat(tmp_path, capsys):
     """``--controller lqg`` minimises the driver seat's acceleration: a model without that point is
     a one-line error naming it, exit status 2."""
-    text = (Path(vehjax.__file__).parent / "presets" / "truck48.toml").read_text().replace('"driver_seat"', '"passenger_seat"')
+    text = (
+        (Path(vehjax.__file__).parent / "presets" / "truck48.toml")
+        .read_text()
+        .replace('"driver_seat"', '"passenger_seat"')
+    )
     assert '"passenger_seat"' in text
     path = tmp_path / "noseat.toml"
     path.write_text(text)
@@ -109,7 +178,10 @@ def test_simulate_bad_input_csv(tmp_path, capsys, content, message):
 
 def test_plots_are_written(tmp_path):
     pytest.importorskip("matplotlib")
-    assert main(["frf", "cab6", "--from", "driver_seat.fz", "--to", "driver_seat.az", "--plot", str(tmp_path / "f.png")]) == 0
+    assert (
+        main(["frf", "cab6", "--from", "driver_seat.fz", "--to", "driver_seat.az", "--plot", str(tmp_path / "f.png")])
+        == 0
+    )
     assert main(["simulate", "truck48", "--road", "B", "--duration", "3", "--plot", str(tmp_path / "s.png")]) == 0
     for name in ("f.png", "s.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

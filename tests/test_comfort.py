@@ -14,12 +14,81 @@ from vehjax import comfort
 # ISO 2631-1:1997 Table 3, weighting factors × 1000 at the nominal one-third-octave centres.
 # Transcribed from two independent public reproductions (a C# ride-comfort tool and a Python
 # aw-value script, both giving the full Wk/Wd columns); they agree with each other entry by entry.
-TABLE_F = [0.5, 0.63, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.15, 4.0, 5.0, 6.3, 8.0, 10.0, 12.5,
-           16.0, 20.0, 25.0, 31.5, 40.0, 50.0, 63.0, 80.0]
-TABLE_WK = [418, 459, 477, 482, 484, 494, 531, 631, 804, 967, 1039, 1054, 1036, 988, 902,
-            768, 636, 513, 405, 314, 246, 186, 132]
-TABLE_WD = [853, 944, 992, 1011, 1008, 968, 890, 776, 642, 512, 409, 323, 253, 212, 161,
-            125, 100, 80.0, 63.2, 49.4, 38.8, 29.5, 21.1]
+TABLE_F = [
+    0.5,
+    0.63,
+    0.8,
+    1.0,
+    1.25,
+    1.6,
+    2.0,
+    2.5,
+    3.15,
+    4.0,
+    5.0,
+    6.3,
+    8.0,
+    10.0,
+    12.5,
+    16.0,
+    20.0,
+    25.0,
+    31.5,
+    40.0,
+    50.0,
+    63.0,
+    80.0,
+]
+TABLE_WK = [
+    418,
+    459,
+    477,
+    482,
+    484,
+    494,
+    531,
+    631,
+    804,
+    967,
+    1039,
+    1054,
+    1036,
+    988,
+    902,
+    768,
+    636,
+    513,
+    405,
+    314,
+    246,
+    186,
+    132,
+]
+TABLE_WD = [
+    853,
+    944,
+    992,
+    1011,
+    1008,
+    968,
+    890,
+    776,
+    642,
+    512,
+    409,
+    323,
+    253,
+    212,
+    161,
+    125,
+    100,
+    80.0,
+    63.2,
+    49.4,
+    38.8,
+    29.5,
+    21.1,
+]
 # Wd at 10 Hz is printed 212; the formula and the neighbours (253, 161) say 202 (see below).
 WD_MISPRINT_F = 10.0
 
@@ -230,8 +299,9 @@ def _control_loop_scan_equals_filter_signal():
         fstate, aw = comfort.filter_step(filt, fstate, accel(k))
         return (fstate, acc_sq + aw * aw), aw
 
-    (_, acc_sq), aw_loop = jax.jit(lambda: jax.lax.scan(
-        step, (comfort.filter_init(filt), jnp.float64(0.0)), jnp.arange(n)))()
+    (_, acc_sq), aw_loop = jax.jit(
+        lambda: jax.lax.scan(step, (comfort.filter_init(filt), jnp.float64(0.0)), jnp.arange(n))
+    )()
     x = jax.vmap(accel)(jnp.arange(n))
     aw_sig = comfort.filter_signal(filt, x)
     assert aw_loop.dtype == jnp.float64
@@ -279,8 +349,7 @@ def test_weighted_rms_of_sine():
     t = np.arange(2000) * dt  # 10 whole periods
     x = amp * np.sin(2 * np.pi * f0 * t + 0.4)
     batch = np.stack([x, 0.5 * x])
-    np.testing.assert_allclose(comfort.weighted_rms(batch), [amp / math.sqrt(2), amp / math.sqrt(8)],
-                               rtol=1e-5)
+    np.testing.assert_allclose(comfort.weighted_rms(batch), [amp / math.sqrt(2), amp / math.sqrt(8)], rtol=1e-5)
     assert float(comfort.weighted_rms(batch.T, axis=0)[1]) == pytest.approx(amp / math.sqrt(8), rel=1e-5)
 
 
@@ -293,8 +362,7 @@ def test_vdv_of_sine():
     T = n * dt
     assert float(comfort.vdv(x, dt)) == pytest.approx(amp * (3 * T / 8) ** 0.25, rel=1e-5)
     v = comfort.vdv(np.stack([x, 2 * x]), dt)
-    np.testing.assert_allclose(v, [amp * (3 * T / 8) ** 0.25, 2 * amp * (3 * T / 8) ** 0.25],
-                               rtol=1e-5)
+    np.testing.assert_allclose(v, [amp * (3 * T / 8) ** 0.25, 2 * amp * (3 * T / 8) ** 0.25], rtol=1e-5)
 
 
 def test_running_rms_and_mtvv():
@@ -389,5 +457,10 @@ def test_we_rotational_weighting_formula():
     s = 2j * np.pi * f
     w1, w2, w4 = 2 * np.pi * 0.4, 2 * np.pi * 100.0, 2 * np.pi * 1.0
     q = 1 / np.sqrt(2)
-    expected = (s**2 / (s**2 + s * w1 / q + w1**2)) * (w2**2 / (s**2 + s * w2 / q + w2**2)) * (1 + s / w4) / (1 + s / (0.63 * w4) + s**2 / w4**2)
+    expected = (
+        (s**2 / (s**2 + s * w1 / q + w1**2))
+        * (w2**2 / (s**2 + s * w2 / q + w2**2))
+        * (1 + s / w4)
+        / (1 + s / (0.63 * w4) + s**2 / w4**2)
+    )
     np.testing.assert_allclose(np.asarray(weighting("We", f)), expected, rtol=1e-6)

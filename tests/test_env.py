@@ -48,7 +48,9 @@ def test_spaces_and_documented_observation(env):
     np.testing.assert_allclose(obs[8:12] * spec.config.stroke_limit, stroke, rtol=1e-4, atol=1e-7)
     # blocks 0-1: the accelerometers along each damper, = the ends' rows times q̈ (float32 paths)
     qdd = np.asarray(state.sim.qdd, np.float64)
-    ends = np.stack([np.asarray(params.sys.b + params.sys.b_to, np.float64) @ qdd, np.asarray(params.sys.b_to, np.float64) @ qdd])
+    ends = np.stack(
+        [np.asarray(params.sys.b + params.sys.b_to, np.float64) @ qdd, np.asarray(params.sys.b_to, np.float64) @ qdd]
+    )
     assert np.abs(ends).max() > 0.05
     np.testing.assert_allclose(obs[:8] * core.ACC_SCALE, ends.reshape(-1), rtol=0, atol=1e-4 * np.abs(ends).max())
 
@@ -97,15 +99,23 @@ def test_privileged_observation_is_the_sensors_then_the_state_road_and_filter():
     k = int(state.k)
     last = obs_v[-1]
     assert np.abs(x).max() > 1e-4
-    np.testing.assert_allclose(last[24:24 + n] * 0.05, x[:n], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(last[24 + n:24 + 2 * n] * core.VEL_SCALE, x[n:], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(last[24 : 24 + n] * 0.05, x[:n], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(last[24 + n : 24 + 2 * n] * core.VEL_SCALE, x[n:], rtol=1e-6, atol=1e-9)
     road = np.asarray(state.road)
-    np.testing.assert_allclose(last[24 + 2 * n:28 + 2 * n] * core.ROAD_SCALE, road[k], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(last[28 + 2 * n:32 + 2 * n] * core.VEL_SCALE, (road[k] - road[k - 1]) / 0.01, rtol=1e-3, atol=1e-6)
-    np.testing.assert_allclose(last[32 + 2 * n:32 + 2 * n + n_f], np.asarray(state.filt[0]).reshape(-1), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(last[24 + 2 * n : 28 + 2 * n] * core.ROAD_SCALE, road[k], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(
+        last[28 + 2 * n : 32 + 2 * n] * core.VEL_SCALE, (road[k] - road[k - 1]) / 0.01, rtol=1e-3, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        last[32 + 2 * n : 32 + 2 * n + n_f], np.asarray(state.filt[0]).reshape(-1), rtol=1e-6, atol=1e-9
+    )
     sky = {"c_sky": 4000.0}
-    np.testing.assert_allclose(ReferencePolicy("skyhook", priv, sky).predict(obs_v)[0],
-                               ReferencePolicy("skyhook", plain, sky).predict(obs_p)[0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        ReferencePolicy("skyhook", priv, sky).predict(obs_v)[0],
+        ReferencePolicy("skyhook", plain, sky).predict(obs_p)[0],
+        rtol=1e-4,
+        atol=1e-4,
+    )
     with pytest.raises(ValueError, match="observation must be one of"):
         gym.make("CabRide-v0", observation="camera")
 
@@ -152,14 +162,20 @@ def rollout(e, seed, actions, options=None):
 
 def _lqg_action_from_estimate(spec, params, lqg, obs):
     """The LQG action computed from an "estimated" observation's estimate block (unscaled)."""
+    from envs.policies import decode
     from vehjax import control
 
-    from envs.policies import decode
-
     n, nr = spec.n_dof, spec.n_road
-    e = obs[6 * spec.n_dampers:spec.frame_size]
-    X = np.concatenate([e[:n] * 0.05, e[n:2 * n] * core.VEL_SCALE, e[2 * n:2 * n + nr] * core.ROAD_SCALE,
-                        e[2 * n + nr:2 * n + 2 * nr] * core.VEL_SCALE, e[2 * n + 2 * nr:]])
+    e = obs[6 * spec.n_dampers : spec.frame_size]
+    X = np.concatenate(
+        [
+            e[:n] * 0.05,
+            e[n : 2 * n] * core.VEL_SCALE,
+            e[2 * n : 2 * n + nr] * core.ROAD_SCALE,
+            e[2 * n + nr : 2 * n + 2 * nr] * core.VEL_SCALE,
+            e[2 * n + 2 * nr :],
+        ]
+    )
     return np.asarray(core.damping_to_action(params, control.lqg_command(lqg, decode(spec, params, obs), X)))
 
 
@@ -182,7 +198,11 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
     obs_plain, _ = plain.reset(seed=5)
     clipped = 0
     for k in range(40):
-        residual = np.zeros(spec.n_dampers, np.float32) if k < 20 else rng.uniform(-0.6, 0.6, spec.n_dampers).astype(np.float32)
+        residual = (
+            np.zeros(spec.n_dampers, np.float32)
+            if k < 20
+            else rng.uniform(-0.6, 0.6, spec.n_dampers).astype(np.float32)
+        )
         base = lqg(obs[None])[0]  # (its filter assumes its own commands: used while the residual is zero)
         if k >= 20:
             base = _lqg_action_from_estimate(spec, params, lqg.lqg, obs_plain)
@@ -190,7 +210,7 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
         clipped += int(np.any(np.abs(base + residual) > 1.0))  # the sum clipped, not the LQG's own saturation
         obs, r, *_ = res.step(residual)
         obs_plain, r_plain, *_ = plain.step(applied)
-        last = obs[spec.frame_size:spec.frame_size + spec.n_dampers]
+        last = obs[spec.frame_size : spec.frame_size + spec.n_dampers]
         np.testing.assert_allclose(last, applied, rtol=0, atol=2e-4)
         np.testing.assert_allclose(obs, obs_plain, rtol=2e-3, atol=2e-3)
         assert r == pytest.approx(r_plain, rel=2e-3, abs=1e-6)
@@ -346,7 +366,8 @@ def test_divergence_is_truncated_never_nan(tmp_path):
     """An unstable model (a body balanced on soft springs 0.5 m below its CG with gravity on:
     roll stiffness minus m g h < 0, an inverted pendulum growing as e^{4 t}) runs away; the
     episode ends with diverged, finite obs, zero reward."""
-    text = """
+    text = (
+        """
 gravity = true
 [[body]]
 name = "cab"
@@ -358,7 +379,9 @@ name = "base"
 mass = 100.0
 cg = [0.0, 0.0, 0.2]
 inertia = [10.0, 10.0, 10.0]
-""" + "".join(f"""
+"""
+        + "".join(
+            f"""
 [[mount]]
 name = "cab_{n}"
 body = "cab"
@@ -367,7 +390,11 @@ at = [{x}, {y}, 0.5]
 stiffness = [100.0, 100.0, 100.0]
 damping = [10.0, 10.0, 50.0]
 semi_active = {{ axis = "z", min = 10.0, max = 100.0 }}
-""" for n, x, y in (("FL", 0.5, 0.5), ("FR", 0.5, -0.5), ("RL", -0.5, 0.5), ("RR", -0.5, -0.5))) + "".join(f"""
+"""
+            for n, x, y in (("FL", 0.5, 0.5), ("FR", 0.5, -0.5), ("RL", -0.5, 0.5), ("RR", -0.5, -0.5))
+        )
+        + "".join(
+            f"""
 [[mount]]
 name = "tyre_{n}"
 body = "base"
@@ -375,12 +402,16 @@ to = "ground"
 at = [{x}, {y}, 0.0]
 stiffness = [1.0e6, 1.0e6, 1.0e6]
 road = "{n}"
-""" for n, x, y in (("FL", 0.5, 0.5), ("FR", 0.5, -0.5), ("RL", -0.5, 0.5), ("RR", -0.5, -0.5))) + """
+"""
+            for n, x, y in (("FL", 0.5, 0.5), ("FR", 0.5, -0.5), ("RL", -0.5, 0.5), ("RR", -0.5, -0.5))
+        )
+        + """
 [[point]]
 name = "driver_seat"
 body = "cab"
 at = [0.0, 0.0, 1.0]
 """
+    )
     path = tmp_path / "unstable.toml"
     path.write_text(text)
     e = gym.make("CabRide-v0", model=str(path), duration=10.0)

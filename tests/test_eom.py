@@ -11,16 +11,15 @@ import jax
 import numpy as np
 import pytest
 import sympy as sp
+from conftest import body, model_from, mount, random_model
 from matplotlib import mathtext
+from test_paper import eq2_coefficients
 
 import vehjax
 from vehjax import eom
 from vehjax.assembly import as_jax, matrices, road_input_matrices
 from vehjax.cli import main
 from vehjax.model import DOF_SUFFIXES
-
-from conftest import body, model_from, mount, random_model
-from test_paper import eq2_coefficients
 
 S = sp.Symbol
 PAPER_NAMES = ("x", "y", "z", "phi", "theta", "psi")  # the paper's x, y, z, φ, θ, ψ
@@ -66,20 +65,26 @@ def test_symbolic_matrices_equal_the_jax_assembly_at_random_values(name):
     assert set().union(*(sp.sympify(e).free_symbols for f in MATRICES for e in getattr(eqs, f).ravel())) <= set(values)
     # at the model's own values: the model's matrices
     for f, A in zip(MATRICES, jax_equations(model, model.params)):
-        np.testing.assert_allclose(evaluate(getattr(eqs, f), eqs.values), A, rtol=1e-12, atol=1e-9 * np.abs(A).max(initial=1))
+        np.testing.assert_allclose(
+            evaluate(getattr(eqs, f), eqs.values), A, rtol=1e-12, atol=1e-9 * np.abs(A).max(initial=1)
+        )
     # at random values (any sign: the entries are polynomials): the assembly of those values
     rng = np.random.default_rng(5)
     rand = {s: rng.uniform(-2, 2) for s in values}
     numeric = jax.tree_util.tree_map(lambda leaf: evaluate(leaf, rand), params)
     for f, A in zip(MATRICES, jax_equations(model, numeric)):
-        np.testing.assert_allclose(evaluate(getattr(eqs, f), rand), A, rtol=1e-11, atol=1e-11 * np.abs(A).max(initial=1))
+        np.testing.assert_allclose(
+            evaluate(getattr(eqs, f), rand), A, rtol=1e-11, atol=1e-11 * np.abs(A).max(initial=1)
+        )
 
 
 def test_zero_and_identity_parameters_stay_numbers():
     cab = symbolic("cab6")
     names = {str(s) for s in cab.values}
     assert "m_{cab}" in names and "I_{cab,yy}" in names and "z_{cab_FL}" in names and "c_{cab_RR,z}" in names
-    assert not any(n.startswith(("R_", "I_{cab,xy")) or n.endswith(",G}") for n in names)  # identity axes, no products, CG at 0
+    assert not any(
+        n.startswith(("R_", "I_{cab,xy")) or n.endswith(",G}") for n in names
+    )  # identity axes, no products, CG at 0
     truck = symbolic("truck48")
     names = {str(s) for s in truck.values}
     assert "x_{frame,G}" in names and "y_{frame,G}" not in names  # the truck's CGs lie on y = 0
@@ -134,8 +139,11 @@ EQ2_PRINTED = [
 
 def coordinates():
     """The paper's coordinate names (x, xd, xdd, …, psidd) -> the symbols of vehjax's cab6 rows."""
-    return {p + dots: S(eom.coordinate_name(f"cab.{dof}", order))
-            for dof, p in zip(DOF_SUFFIXES, PAPER_NAMES) for order, dots in enumerate(("", "d", "dd"))}
+    return {
+        p + dots: S(eom.coordinate_name(f"cab.{dof}", order))
+        for dof, p in zip(DOF_SUFFIXES, PAPER_NAMES)
+        for order, dots in enumerate(("", "d", "dd"))
+    }
 
 
 def paper(text: str):
@@ -143,7 +151,10 @@ def paper(text: str):
 
 
 def eq2_corrected():
-    return [paper(f"{i} + " + row.format(k="k", q="") + " + " + row.format(k="c", q="d")) for i, row in zip(INERTIA, EQ2_CORRECTED)]
+    return [
+        paper(f"{i} + " + row.format(k="k", q="") + " + " + row.format(k="c", q="d"))
+        for i, row in zip(INERTIA, EQ2_CORRECTED)
+    ]
 
 
 def cab6_in_paper_symbols():
@@ -190,7 +201,10 @@ def test_docs_show_the_generated_rows():
 
 
 def differing_entries(rows, printed, order, subs=None):
-    A, B = coefficients([r.subs(subs or {}) for r in rows], order), coefficients([p.subs(subs or {}) for p in printed], order)
+    A, B = (
+        coefficients([r.subs(subs or {}) for r in rows], order),
+        coefficients([p.subs(subs or {}) for p in printed], order),
+    )
     sym = ("x", "y", "z", "φ", "θ", "ψ")
     return {(sym[i], sym[j]) for i in range(6) for j in range(6) if sp.expand(A[i, j] - B[i, j]) != 0}
 
@@ -240,14 +254,17 @@ def render(row: str) -> None:
     _MATHTEXT.parse("$" + row + "$")
 
 
-@pytest.mark.parametrize("name, in_symbols, dofs", [
-    ("cab6", True, None),
-    ("cab6", False, None),
-    ("cabframe12", True, ["cab.x", "frame.pitch"]),
-    ("truck48", False, None),
-    ("truck48", True, ["wheel_RR.z"]),
-    ("small", True, ["b0.z"]),
-])
+@pytest.mark.parametrize(
+    "name, in_symbols, dofs",
+    [
+        ("cab6", True, None),
+        ("cab6", False, None),
+        ("cabframe12", True, ["cab.x", "frame.pitch"]),
+        ("truck48", False, None),
+        ("truck48", True, ["wheel_RR.z"]),
+        ("small", True, ["b0.z"]),
+    ],
+)
 def test_latex_output_typesets(name, in_symbols, dofs):
     model = load(name)
     eqs = symbolic(name) if in_symbols else eom.numeric(model)
@@ -276,7 +293,9 @@ def parse_numeric_rows(text: str, eqs) -> list[np.ndarray]:
                     continue
                 n, order = names[coord]
                 value = float(coef or 1) * (-1 if sign.strip() == "-" else 1)
-                field = {("lhs", 2): "M", ("lhs", 1): "C", ("lhs", 0): "K", ("rhs", 0): "Kr", ("rhs", 1): "Cr"}[side, order]
+                field = {("lhs", 2): "M", ("lhs", 1): "C", ("lhs", 0): "K", ("rhs", 0): "Kr", ("rhs", 1): "Cr"}[
+                    side, order
+                ]
                 j = (eqs.dofs if side == "lhs" else eqs.road_channels).index(n)
                 out[field][i, j] = value
     return [out[f] for f in MATRICES]
@@ -295,7 +314,11 @@ def test_symbolic_text_rows_parse_back_to_the_equations():
     eqs = symbolic("cab6")
     text = eom.to_text(eqs)
     # symbol and coordinate names -> identifiers, then the text is Python: "·" "²" -> "*" "**2"
-    names = sorted([str(s) for s in eqs.values] + [eom.coordinate_name(n, o) for n in eqs.dofs for o in range(3)], key=len, reverse=True)
+    names = sorted(
+        [str(s) for s in eqs.values] + [eom.coordinate_name(n, o) for n in eqs.dofs for o in range(3)],
+        key=len,
+        reverse=True,
+    )
     table = {}
     for j, n in enumerate(names):
         text = text.replace(n, f"_s{j}_")
@@ -336,10 +359,16 @@ def test_cli_symbolic_and_latex(capsys):
     render(rows[0])
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["eom", "cab6", "--dof", "cab.q"], "unknown DOF 'cab.q' (DOFs are <body>.<x|y|z|roll|pitch|yaw>, bodies: cab)"),
-    (["eom", "nope"], "no such model file or preset"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["eom", "cab6", "--dof", "cab.q"],
+            "unknown DOF 'cab.q' (DOFs are <body>.<x|y|z|roll|pitch|yaw>, bodies: cab)",
+        ),
+        (["eom", "nope"], "no such model file or preset"),
+    ],
+)
 def test_cli_errors_are_one_line(capsys, argv, message):
     assert main(argv) == 2
     captured = capsys.readouterr()

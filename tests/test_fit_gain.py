@@ -13,7 +13,9 @@ from train.evaluate import evaluation_roads
 from train.fit_gain import DEFAULT_OUT, closed_loop_cost, fit, main
 
 WEIGHTS = (0.42, 0.22)
-CONFIG = make_config(observation="estimated", action="lqg_residual", lqg_weights=WEIGHTS, duration=0.5, stroke_penalty=25.0)
+CONFIG = make_config(
+    observation="estimated", action="lqg_residual", lqg_weights=WEIGHTS, duration=0.5, stroke_penalty=25.0
+)
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +54,14 @@ def test_zero_residual_cost_is_the_lqg_episode(problem):
     plain_config = make_config(observation="estimated", duration=0.5, stroke_penalty=25.0)
     _, pspec, pparams = core.make_cached(plain_config)
     keys, gd0, speed, _ = evaluation_roads(CONFIG, [20000, 20001])
-    lqg = LqgPolicy(pspec, pparams, lqg_params(pspec, pparams, {"stroke_weight": WEIGHTS[0], "force_weight": WEIGHTS[1]}))
+    lqg = LqgPolicy(
+        pspec, pparams, lqg_params(pspec, pparams, {"stroke_weight": WEIGHTS[0], "force_weight": WEIGHTS[1]})
+    )
     out = run_episodes(pspec, pparams, lqg, keys, gd0, speed)
-    sev = [float(core.road_severity(core.reset(pspec, pparams, k, g, s)[1].road, 0.01)) for k, g, s in zip(keys, gd0, speed)]
+    sev = [
+        float(core.road_severity(core.reset(pspec, pparams, k, g, s)[1].road, 0.01))
+        for k, g, s in zip(keys, gd0, speed)
+    ]
     expected = np.mean(-out["reward"].mean(axis=1) / np.sqrt(sev))
     assert float(cost(params.lqg["K"])) == pytest.approx(expected, rel=2e-3)
 

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import body, model_from, mount
 from scipy import signal
 
 import vehjax
@@ -11,14 +12,19 @@ from vehjax import comfort, frf, road
 from vehjax.assembly import as_jax
 from vehjax.simulate import SimConfig, simulate
 
-from conftest import body, model_from, mount
-
 
 def quarter_body(m=400.0, k=4e4, c=1.5e3):
     """A body on one vertical spring-damper to a road channel (rotations held by stiff x/y arms)."""
     mounts = [mount("tyre", "b", "ground", (0, 0, 0), (0, 0, k), (0, 0, c), road="R")]
-    mounts += [mount(f"guide{i}", "b", "ground", p, (1e6, 1e6, 0), (0, 0, 0)) for i, p in enumerate([(1, 0, 1), (-1, 0, 1), (0, 1, 1)])]
-    return {"body": [body("b", m, (0, 0, 0), np.diag([50, 50, 50]))], "mount": mounts, "point": [{"name": "p", "body": "b", "at": [0, 0, 0]}]}
+    mounts += [
+        mount(f"guide{i}", "b", "ground", p, (1e6, 1e6, 0), (0, 0, 0))
+        for i, p in enumerate([(1, 0, 1), (-1, 0, 1), (0, 1, 1)])
+    ]
+    return {
+        "body": [body("b", m, (0, 0, 0), np.diag([50, 50, 50]))],
+        "mount": mounts,
+        "point": [{"name": "p", "body": "b", "at": [0, 0, 0]}],
+    }
 
 
 def test_base_excitation_transmissibility_is_analytic():
@@ -138,7 +144,9 @@ def test_batched_and_differentiable(presets, x64):
         np.testing.assert_allclose(np.asarray(batch[i]), np.asarray(gain(k)), rtol=1e-12)
     g = jax.jit(jax.jacfwd(gain))(3.3e4)
     h = 1.0
-    np.testing.assert_allclose(np.asarray(g), (np.asarray(gain(3.3e4 + h)) - np.asarray(gain(3.3e4 - h))) / (2 * h), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(g), (np.asarray(gain(3.3e4 + h)) - np.asarray(gain(3.3e4 - h))) / (2 * h), rtol=1e-5
+    )
 
 
 def test_unknown_channel_names_raise(presets):

@@ -68,7 +68,7 @@ def test_model_is_the_simulators_step_and_the_filter(truck):
             X.append(np.concatenate([st.x, road[k], st.udot, np.asarray(z).reshape(-1)]))
         X, aw = np.array(X), np.array(aw)
         w = np.diff(road, axis=0) / DT
-        g_minus = (c - sys.c_nom) * y[:, -sys.b.shape[0]:]
+        g_minus = (c - sys.c_nom) * y[:, -sys.b.shape[0] :]
         assert np.allclose(X[:-1] @ m["Cy"].T + g_minus @ m["Dy"].T, y, rtol=0, atol=1e-9 * np.abs(y).max())
         if check_dynamics:
             pred = X[:-1] @ m["A"].T + w @ m["W"].T
@@ -89,7 +89,9 @@ def test_gain_minimises_the_discounted_cost(truck):
     p = control.lqg_design(sys, disc, DT, seat, wk, **kw)
     m = control.lqg_model(sys, disc, DT, seat, wk)
     ns = sys.b.shape[0]
-    scale = np.concatenate([[1 / kw["output_scale"]], np.full(ns, np.sqrt(kw["stroke_weight"]) / kw["stroke_scale"])])[:, None]
+    scale = np.concatenate([[1 / kw["output_scale"]], np.full(ns, np.sqrt(kw["stroke_weight"]) / kw["stroke_scale"])])[
+        :, None
+    ]
     H, G = scale * m["H"], scale * m["G"]
     R = G.T @ G + kw["force_weight"] / 1000.0**2 * np.eye(ns)
 
@@ -152,8 +154,12 @@ def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agree
     tuned = json.loads(DEFAULT_OUT.read_text())["controllers"]
     keys, gd0, speed, _ = evaluation_roads(config, [1001, 1004, 1008])
     lqg = lqg_params(spec, params, tuned["lqg"]["gains"], model)
-    runs = {"lqg": run_episodes(spec, params, LqgPolicy(spec, params, lqg), keys, gd0, speed),
-            "skyhook": run_episodes(spec, params, reference(spec, params, "skyhook", tuned["skyhook"]["gains"]), keys, gd0, speed)}
+    runs = {
+        "lqg": run_episodes(spec, params, LqgPolicy(spec, params, lqg), keys, gd0, speed),
+        "skyhook": run_episodes(
+            spec, params, reference(spec, params, "skyhook", tuned["skyhook"]["gains"]), keys, gd0, speed
+        ),
+    }
     rms = {k: summarise(v, config, config.dt)["weighted_rms"] for k, v in runs.items()}
     assert np.all(rms["lqg"] < 0.97 * rms["skyhook"]), rms
     # the library's rollout, in float64, on the first road
@@ -164,7 +170,9 @@ def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agree
         lqg64 = {k: jnp.asarray(v, jnp.float64) for k, v in lqg.items()}
         sim = SimConfig(dt=config.dt, damper_lag=config.damper_lag, velocity_tau=config.velocity_tau)
         traj = vehjax.simulate.rollout(sys, disc, sim, jnp.asarray(road), control.lqg(), lqg64)
-        qdd = jax.vmap(lambda x, u, ud, c: vehjax.simulate.accelerations(sys, x, u, ud, c))(traj.x[1:], traj.u[1:], traj.udot[:-1], traj.c[1:])
+        qdd = jax.vmap(lambda x, u, ud, c: vehjax.simulate.accelerations(sys, x, u, ud, c))(
+            traj.x[1:], traj.u[1:], traj.udot[:-1], traj.c[1:]
+        )
         seat = model.topology.point_names.index(config.seat)
         aw = comfort.filter_signal(comfort.design_discrete("Wk", config.dt), qdd @ sys.P[seat, 2])
     assert np.sqrt(np.mean(np.asarray(aw) ** 2)) == pytest.approx(rms["lqg"][0], rel=2e-3)

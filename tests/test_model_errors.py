@@ -46,12 +46,21 @@ def base_doc() -> dict:
         ],
         "mount": [
             {
-                "name": "m1", "body": "frame", "to": "ground", "at": [0.0, 0.5, 0.7],
-                "stiffness": [1.0e6, 5.0e5, 2.5e5], "damping": [2.0e3, 2.0e3, 8.0e3], "road": "FL",
+                "name": "m1",
+                "body": "frame",
+                "to": "ground",
+                "at": [0.0, 0.5, 0.7],
+                "stiffness": [1.0e6, 5.0e5, 2.5e5],
+                "damping": [2.0e3, 2.0e3, 8.0e3],
+                "road": "FL",
             },
             {
-                "name": "m2", "body": "cab", "to": "frame", "at": [0.9, 0.0, 1.3],
-                "stiffness": [5.0e4, 3.0e4, 3.3e4], "damping": [1.0e3, 1.0e3, 1.8e3],
+                "name": "m2",
+                "body": "cab",
+                "to": "frame",
+                "at": [0.9, 0.0, 1.3],
+                "stiffness": [5.0e4, 3.0e4, 3.3e4],
+                "damping": [1.0e3, 1.0e3, 1.8e3],
                 "axes": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
                 "semi_active": {"axis": "z", "min": 200.0, "max": 8000.0},
             },
@@ -143,12 +152,30 @@ BAD_DOCS = [
     # -- unknown keys --------------------------------------------------------------------------
     case("unknown-key-top", put("colour", "red"), "top level", "unknown key 'colour'", "allowed: body"),
     case("unknown-key-top-table", put("solver", {"dt": 0.01}), "top level", "unknown key 'solver'"),
-    case("unknown-key-body", put("body", 1, "colour", "red"), "body[1]", "unknown key 'colour'", "allowed: cg, inertia, mass, name"),
+    case(
+        "unknown-key-body",
+        put("body", 1, "colour", "red"),
+        "body[1]",
+        "unknown key 'colour'",
+        "allowed: cg, inertia, mass, name",
+    ),
     case("unknown-key-body-typo", rename("body", 0, "inertia", "inertial"), "body[0]", "unknown key 'inertial'"),
-    case("unknown-key-mount", put("mount", 1, "stifness", [1.0, 1.0, 1.0]), "mount[1]", "unknown key 'stifness'", "semi_active"),
+    case(
+        "unknown-key-mount",
+        put("mount", 1, "stifness", [1.0, 1.0, 1.0]),
+        "mount[1]",
+        "unknown key 'stifness'",
+        "semi_active",
+    ),
     case("unknown-key-point", put("point", 0, "on", "cab"), "point[0]", "unknown key 'on'", "allowed: at, body, name"),
-    case("unknown-key-semi-active", put("mount", 1, "semi_active", "mode", "skyhook"), "mount[1] 'm2'",
-         "field 'semi_active'", "unknown key 'mode'", "allowed: axis, max, min"),
+    case(
+        "unknown-key-semi-active",
+        put("mount", 1, "semi_active", "mode", "skyhook"),
+        "mount[1] 'm2'",
+        "field 'semi_active'",
+        "unknown key 'mode'",
+        "allowed: axis, max, min",
+    ),
     # -- missing required fields ---------------------------------------------------------------
     *[
         case(f"missing-{kind}-{field}", drop(kind, i, field), f"{kind}[{i}]", f"missing required field '{field}'")
@@ -156,8 +183,13 @@ BAD_DOCS = [
         for field in fields
     ],
     *[
-        case(f"missing-semi-active-{field}", drop("mount", 1, "semi_active", field), "mount[1] 'm2'",
-             "field 'semi_active'", f"missing required field '{field}'")
+        case(
+            f"missing-semi-active-{field}",
+            drop("mount", 1, "semi_active", field),
+            "mount[1] 'm2'",
+            "field 'semi_active'",
+            f"missing required field '{field}'",
+        )
         for field in ("axis", "min", "max")
     ],
     # -- wrong types ---------------------------------------------------------------------------
@@ -166,9 +198,27 @@ BAD_DOCS = [
     case("mass-list", put("body", 1, "mass", [9000.0]), "body[1] 'frame'", "field 'mass'", "must be a number"),
     case("cg-scalar", put("body", 1, "cg", 0.0), "body[1] 'frame'", "field 'cg'", "list of 3 numbers", "0.0"),
     case("cg-string", put("body", 1, "cg", "0 0 0"), "body[1] 'frame'", "field 'cg'", "list of 3 numbers"),
-    case("at-element-string", put("mount", 1, "at", [0.9, "0", 1.3]), "mount[1] 'm2'", "field 'at[1]'", "must be a number"),
-    case("stiffness-element-bool", put("mount", 1, "stiffness", [True, 1.0, 1.0]), "mount[1] 'm2'", "field 'stiffness[0]'", "must be a number"),
-    case("stiffness-scalar", put("mount", 2, "stiffness", 1.0e6), "mount[2] 'm3'", "field 'stiffness'", "list of 3 numbers"),
+    case(
+        "at-element-string",
+        put("mount", 1, "at", [0.9, "0", 1.3]),
+        "mount[1] 'm2'",
+        "field 'at[1]'",
+        "must be a number",
+    ),
+    case(
+        "stiffness-element-bool",
+        put("mount", 1, "stiffness", [True, 1.0, 1.0]),
+        "mount[1] 'm2'",
+        "field 'stiffness[0]'",
+        "must be a number",
+    ),
+    case(
+        "stiffness-scalar",
+        put("mount", 2, "stiffness", 1.0e6),
+        "mount[2] 'm3'",
+        "field 'stiffness'",
+        "list of 3 numbers",
+    ),
     case("damping-scalar", put("mount", 0, "damping", 5.0), "mount[0] 'm1'", "field 'damping'", "list of 3 numbers"),
     case("inertia-string", put("body", 0, "inertia", "900"), "body[0] 'cab'", "field 'inertia'"),
     case("inertia-scalar", put("body", 0, "inertia", 900.0), "body[0] 'cab'", "field 'inertia'"),
@@ -180,11 +230,27 @@ BAD_DOCS = [
     case("mount-to-bool", put("mount", 1, "to", True), "mount[1] 'm2'", "field 'to'", "must be a string"),
     case("point-body-list", put("point", 0, "body", ["cab"]), "point[0] 'seat'", "field 'body'", "must be a string"),
     case("road-int", put("mount", 0, "road", 1), "mount[0] 'm1'", "field 'road'", "must be a string"),
-    case("semi-active-string", put("mount", 1, "semi_active", "z"), "mount[1] 'm2'", "field 'semi_active'", "must be a table"),
-    case("semi-active-min-string", put("mount", 1, "semi_active", "min", "200"), "mount[1] 'm2'",
-         "field 'semi_active.min'", "must be a number"),
-    case("semi-active-max-bool", put("mount", 1, "semi_active", "max", True), "mount[1] 'm2'",
-         "field 'semi_active.max'", "must be a number"),
+    case(
+        "semi-active-string",
+        put("mount", 1, "semi_active", "z"),
+        "mount[1] 'm2'",
+        "field 'semi_active'",
+        "must be a table",
+    ),
+    case(
+        "semi-active-min-string",
+        put("mount", 1, "semi_active", "min", "200"),
+        "mount[1] 'm2'",
+        "field 'semi_active.min'",
+        "must be a number",
+    ),
+    case(
+        "semi-active-max-bool",
+        put("mount", 1, "semi_active", "max", True),
+        "mount[1] 'm2'",
+        "field 'semi_active.max'",
+        "must be a number",
+    ),
     case("top-name-int", put("name", 5), "top level", "field 'name'", "must be a string"),
     case("top-description-list", put("description", ["x"]), "top level", "field 'description'", "must be a string"),
     case("gravity-yes", put("gravity", "yes"), "top level", "field 'gravity'", "true or false", "'yes'"),
@@ -196,73 +262,256 @@ BAD_DOCS = [
     case("mount-string", put("mount", "m1"), "mount", "array of tables", "[[mount]]"),
     case("point-list-of-numbers", put("point", [1, 2]), "point", "array of tables", "[[point]]"),
     # -- wrong shapes --------------------------------------------------------------------------
-    case("cg-2-vector", put("body", 0, "cg", [0.3, 0.0]), "body[0] 'cab'", "field 'cg'", "list of 3 numbers", "[0.3, 0.0]"),
+    case(
+        "cg-2-vector",
+        put("body", 0, "cg", [0.3, 0.0]),
+        "body[0] 'cab'",
+        "field 'cg'",
+        "list of 3 numbers",
+        "[0.3, 0.0]",
+    ),
     case("cg-4-vector", put("body", 0, "cg", [0.3, 0.0, 2.0, 1.0]), "body[0] 'cab'", "field 'cg'", "list of 3 numbers"),
     case("at-2-vector", put("mount", 1, "at", [0.9, 0.0]), "mount[1] 'm2'", "field 'at'", "list of 3 numbers"),
-    case("stiffness-2-vector", put("mount", 1, "stiffness", [1.0, 1.0]), "mount[1] 'm2'", "field 'stiffness'", "list of 3 numbers"),
-    case("damping-nested", put("mount", 1, "damping", [[1.0], [1.0], [1.0]]), "mount[1] 'm2'", "field 'damping[0]'", "must be a number"),
+    case(
+        "stiffness-2-vector",
+        put("mount", 1, "stiffness", [1.0, 1.0]),
+        "mount[1] 'm2'",
+        "field 'stiffness'",
+        "list of 3 numbers",
+    ),
+    case(
+        "damping-nested",
+        put("mount", 1, "damping", [[1.0], [1.0], [1.0]]),
+        "mount[1] 'm2'",
+        "field 'damping[0]'",
+        "must be a number",
+    ),
     case("point-at-2-vector", put("point", 0, "at", [0.0, 0.0]), "point[0] 'seat'", "field 'at'", "list of 3 numbers"),
     case("inertia-2-vector", put("body", 0, "inertia", [900.0, 1100.0]), "body[0] 'cab'", "field 'inertia'"),
-    case("inertia-4-vector", put("body", 0, "inertia", [900.0, 1100.0, 950.0, 0.0]), "body[0] 'cab'", "field 'inertia'"),
-    case("inertia-3x2", put("body", 0, "inertia", [[900.0, 0.0], [0.0, 1100.0], [0.0, 0.0]]), "body[0] 'cab'",
-         "field 'inertia[0]'", "list of 3 numbers"),
-    case("inertia-2x3", put("body", 0, "inertia", [[900.0, 0.0, 0.0], [0.0, 1100.0, 0.0]]), "body[0] 'cab'",
-         "field 'inertia'", "3x3"),
-    case("inertia-mixed", put("body", 0, "inertia", [900.0, [0.0, 1100.0, 0.0], 950.0]), "body[0] 'cab'", "field 'inertia[0]'"),
-    case("axes-vector", put("mount", 1, "axes", [1.0, 0.0, 0.0]), "mount[1] 'm2'", "field 'axes[0]'", "list of 3 numbers"),
+    case(
+        "inertia-4-vector", put("body", 0, "inertia", [900.0, 1100.0, 950.0, 0.0]), "body[0] 'cab'", "field 'inertia'"
+    ),
+    case(
+        "inertia-3x2",
+        put("body", 0, "inertia", [[900.0, 0.0], [0.0, 1100.0], [0.0, 0.0]]),
+        "body[0] 'cab'",
+        "field 'inertia[0]'",
+        "list of 3 numbers",
+    ),
+    case(
+        "inertia-2x3",
+        put("body", 0, "inertia", [[900.0, 0.0, 0.0], [0.0, 1100.0, 0.0]]),
+        "body[0] 'cab'",
+        "field 'inertia'",
+        "3x3",
+    ),
+    case(
+        "inertia-mixed",
+        put("body", 0, "inertia", [900.0, [0.0, 1100.0, 0.0], 950.0]),
+        "body[0] 'cab'",
+        "field 'inertia[0]'",
+    ),
+    case(
+        "axes-vector", put("mount", 1, "axes", [1.0, 0.0, 0.0]), "mount[1] 'm2'", "field 'axes[0]'", "list of 3 numbers"
+    ),
     case("axes-3x2", put("mount", 1, "axes", [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), "mount[1] 'm2'", "field 'axes[0]'"),
-    case("axes-2x3", put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), "mount[1] 'm2'", "field 'axes'", "3x3"),
+    case(
+        "axes-2x3", put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), "mount[1] 'm2'", "field 'axes'", "3x3"
+    ),
     # -- non-finite numbers (TOML nan / inf) and numbers too large for a float -----------------
     case("mass-nan", put("body", 0, "mass", math.nan), "body[0] 'cab'", "field 'mass'", "must be finite", "nan"),
     case("mass-inf", put("body", 1, "mass", math.inf), "body[1] 'frame'", "field 'mass'", "must be finite", "inf"),
-    case("cg-minus-inf", put("body", 0, "cg", [0.3, 0.0, -math.inf]), "body[0] 'cab'", "field 'cg[2]'", "must be finite"),
-    case("inertia-nan", put("body", 0, "inertia", [900.0, math.nan, 950.0]), "body[0] 'cab'", "field 'inertia[1]'", "must be finite"),
-    case("inertia-tensor-inf", put("body", 0, "inertia", [[900.0, 0.0, 0.0], [0.0, math.inf, 0.0], [0.0, 0.0, 950.0]]),
-         "body[0] 'cab'", "field 'inertia[1][1]'", "must be finite"),
+    case(
+        "cg-minus-inf", put("body", 0, "cg", [0.3, 0.0, -math.inf]), "body[0] 'cab'", "field 'cg[2]'", "must be finite"
+    ),
+    case(
+        "inertia-nan",
+        put("body", 0, "inertia", [900.0, math.nan, 950.0]),
+        "body[0] 'cab'",
+        "field 'inertia[1]'",
+        "must be finite",
+    ),
+    case(
+        "inertia-tensor-inf",
+        put("body", 0, "inertia", [[900.0, 0.0, 0.0], [0.0, math.inf, 0.0], [0.0, 0.0, 950.0]]),
+        "body[0] 'cab'",
+        "field 'inertia[1][1]'",
+        "must be finite",
+    ),
     case("at-nan", put("mount", 1, "at", [math.nan, 0.0, 1.3]), "mount[1] 'm2'", "field 'at[0]'", "must be finite"),
-    case("stiffness-nan", put("mount", 1, "stiffness", [5.0e4, math.nan, 3.3e4]), "mount[1] 'm2'", "field 'stiffness[1]'", "must be finite"),
-    case("damping-inf", put("mount", 0, "damping", [2.0e3, 2.0e3, math.inf]), "mount[0] 'm1'", "field 'damping[2]'", "must be finite"),
-    case("axes-nan", put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, math.nan, 0.0], [0.0, 0.0, 1.0]]), "mount[1] 'm2'",
-         "field 'axes[1][1]'", "must be finite"),
-    case("semi-active-max-inf", put("mount", 1, "semi_active", "max", math.inf), "mount[1] 'm2'",
-         "field 'semi_active.max'", "must be finite"),
-    case("point-at-inf", put("point", 0, "at", [0.4, math.inf, 2.1]), "point[0] 'seat'", "field 'at[1]'", "must be finite"),
+    case(
+        "stiffness-nan",
+        put("mount", 1, "stiffness", [5.0e4, math.nan, 3.3e4]),
+        "mount[1] 'm2'",
+        "field 'stiffness[1]'",
+        "must be finite",
+    ),
+    case(
+        "damping-inf",
+        put("mount", 0, "damping", [2.0e3, 2.0e3, math.inf]),
+        "mount[0] 'm1'",
+        "field 'damping[2]'",
+        "must be finite",
+    ),
+    case(
+        "axes-nan",
+        put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, math.nan, 0.0], [0.0, 0.0, 1.0]]),
+        "mount[1] 'm2'",
+        "field 'axes[1][1]'",
+        "must be finite",
+    ),
+    case(
+        "semi-active-max-inf",
+        put("mount", 1, "semi_active", "max", math.inf),
+        "mount[1] 'm2'",
+        "field 'semi_active.max'",
+        "must be finite",
+    ),
+    case(
+        "point-at-inf",
+        put("point", 0, "at", [0.4, math.inf, 2.1]),
+        "point[0] 'seat'",
+        "field 'at[1]'",
+        "must be finite",
+    ),
     case("mass-huge-integer", put("body", 0, "mass", 10**400), "body[0] 'cab'", "field 'mass'", "must be finite"),
-    case("stiffness-huge-integer", put("mount", 1, "stiffness", [1, -(10**400), 1]), "mount[1] 'm2'",
-         "field 'stiffness[1]'", "must be finite"),
+    case(
+        "stiffness-huge-integer",
+        put("mount", 1, "stiffness", [1, -(10**400), 1]),
+        "mount[1] 'm2'",
+        "field 'stiffness[1]'",
+        "must be finite",
+    ),
     # -- out-of-range values -------------------------------------------------------------------
     case("mass-zero", put("body", 0, "mass", 0.0), "body[0] 'cab'", "field 'mass'", "must be > 0"),
     case("mass-zero-int", put("body", 1, "mass", 0), "body[1] 'frame'", "field 'mass'", "must be > 0"),
     case("mass-negative-zero", put("body", 0, "mass", -0.0), "body[0] 'cab'", "field 'mass'", "must be > 0"),
     case("mass-negative", put("body", 1, "mass", -9000.0), "body[1] 'frame'", "field 'mass'", "must be > 0", "-9000"),
-    case("stiffness-negative", put("mount", 1, "stiffness", [5.0e4, -3.0e4, 3.3e4]), "mount[1] 'm2'", "field 'stiffness[1]'", ">= 0", "-30000"),
-    case("damping-negative", put("mount", 2, "damping", [0.0, 0.0, -1.0]), "mount[2] 'm3'", "field 'damping[2]'", ">= 0"),
+    case(
+        "stiffness-negative",
+        put("mount", 1, "stiffness", [5.0e4, -3.0e4, 3.3e4]),
+        "mount[1] 'm2'",
+        "field 'stiffness[1]'",
+        ">= 0",
+        "-30000",
+    ),
+    case(
+        "damping-negative", put("mount", 2, "damping", [0.0, 0.0, -1.0]), "mount[2] 'm3'", "field 'damping[2]'", ">= 0"
+    ),
     # -- names ---------------------------------------------------------------------------------
-    case("mount-body-unknown", put("mount", 1, "body", "cabb"), "mount[1] 'm2'", "field 'body'", "unknown body 'cabb'", "cab, frame"),
-    case("mount-body-ground", put("mount", 1, "body", "ground"), "mount[1] 'm2'", "field 'body'", "unknown body 'ground'"),
+    case(
+        "mount-body-unknown",
+        put("mount", 1, "body", "cabb"),
+        "mount[1] 'm2'",
+        "field 'body'",
+        "unknown body 'cabb'",
+        "cab, frame",
+    ),
+    case(
+        "mount-body-ground", put("mount", 1, "body", "ground"), "mount[1] 'm2'", "field 'body'", "unknown body 'ground'"
+    ),
     case("mount-body-is-mount", put("mount", 1, "body", "m1"), "mount[1] 'm2'", "field 'body'", "unknown body 'm1'"),
-    case("mount-to-unknown", put("mount", 1, "to", "grnd"), "mount[1] 'm2'", "field 'to'", "unknown body 'grnd'", "ground"),
+    case(
+        "mount-to-unknown",
+        put("mount", 1, "to", "grnd"),
+        "mount[1] 'm2'",
+        "field 'to'",
+        "unknown body 'grnd'",
+        "ground",
+    ),
     case("mount-to-Ground", put("mount", 0, "to", "Ground"), "mount[0] 'm1'", "field 'to'", "unknown body 'Ground'"),
-    case("point-body-unknown", put("point", 0, "body", "seat_frame"), "point[0] 'seat'", "field 'body'", "unknown body 'seat_frame'"),
-    case("point-body-ground", put("point", 0, "body", "ground"), "point[0] 'seat'", "field 'body'", "unknown body 'ground'"),
-    case("duplicate-body-body", put("body", 1, "name", "cab"), "body[1] 'cab'", "field 'name'", "duplicate name 'cab'",
-         "already used by body[0] 'cab'"),
-    case("duplicate-mount-mount", put("mount", 2, "name", "m1"), "mount[2] 'm1'", "field 'name'", "duplicate name 'm1'",
-         "already used by mount[0] 'm1'"),
-    case("duplicate-body-mount", put("mount", 1, "name", "cab"), "mount[1] 'cab'", "field 'name'", "duplicate name 'cab'",
-         "already used by body[0] 'cab'"),
-    case("duplicate-point-body", put("point", 0, "name", "frame"), "point[0] 'frame'", "field 'name'", "duplicate name 'frame'",
-         "already used by body[1] 'frame'"),
-    case("duplicate-point-mount", put("point", 0, "name", "m3"), "point[0] 'm3'", "field 'name'", "duplicate name 'm3'",
-         "already used by mount[2] 'm3'"),
-    case("duplicate-point-point", append("point", {"name": "seat", "body": "frame", "at": [0.0, 0.0, 0.0]}), "point[1] 'seat'",
-         "field 'name'", "duplicate name 'seat'", "already used by point[0] 'seat'"),
-    case("reserved-body-ground", put("body", 0, "name", "ground"), "body[0] 'ground'", "field 'name'", "'ground' is reserved"),
+    case(
+        "point-body-unknown",
+        put("point", 0, "body", "seat_frame"),
+        "point[0] 'seat'",
+        "field 'body'",
+        "unknown body 'seat_frame'",
+    ),
+    case(
+        "point-body-ground",
+        put("point", 0, "body", "ground"),
+        "point[0] 'seat'",
+        "field 'body'",
+        "unknown body 'ground'",
+    ),
+    case(
+        "duplicate-body-body",
+        put("body", 1, "name", "cab"),
+        "body[1] 'cab'",
+        "field 'name'",
+        "duplicate name 'cab'",
+        "already used by body[0] 'cab'",
+    ),
+    case(
+        "duplicate-mount-mount",
+        put("mount", 2, "name", "m1"),
+        "mount[2] 'm1'",
+        "field 'name'",
+        "duplicate name 'm1'",
+        "already used by mount[0] 'm1'",
+    ),
+    case(
+        "duplicate-body-mount",
+        put("mount", 1, "name", "cab"),
+        "mount[1] 'cab'",
+        "field 'name'",
+        "duplicate name 'cab'",
+        "already used by body[0] 'cab'",
+    ),
+    case(
+        "duplicate-point-body",
+        put("point", 0, "name", "frame"),
+        "point[0] 'frame'",
+        "field 'name'",
+        "duplicate name 'frame'",
+        "already used by body[1] 'frame'",
+    ),
+    case(
+        "duplicate-point-mount",
+        put("point", 0, "name", "m3"),
+        "point[0] 'm3'",
+        "field 'name'",
+        "duplicate name 'm3'",
+        "already used by mount[2] 'm3'",
+    ),
+    case(
+        "duplicate-point-point",
+        append("point", {"name": "seat", "body": "frame", "at": [0.0, 0.0, 0.0]}),
+        "point[1] 'seat'",
+        "field 'name'",
+        "duplicate name 'seat'",
+        "already used by point[0] 'seat'",
+    ),
+    case(
+        "reserved-body-ground",
+        put("body", 0, "name", "ground"),
+        "body[0] 'ground'",
+        "field 'name'",
+        "'ground' is reserved",
+    ),
     case("reserved-body-road", put("body", 0, "name", "road"), "body[0] 'road'", "field 'name'", "'road' is reserved"),
-    case("reserved-mount-ground", put("mount", 1, "name", "ground"), "mount[1] 'ground'", "field 'name'", "'ground' is reserved"),
-    case("reserved-point-ground", put("point", 0, "name", "ground"), "point[0] 'ground'", "field 'name'", "'ground' is reserved"),
+    case(
+        "reserved-mount-ground",
+        put("mount", 1, "name", "ground"),
+        "mount[1] 'ground'",
+        "field 'name'",
+        "'ground' is reserved",
+    ),
+    case(
+        "reserved-point-ground",
+        put("point", 0, "name", "ground"),
+        "point[0] 'ground'",
+        "field 'name'",
+        "'ground' is reserved",
+    ),
     *[
-        case(f"bad-name-{kind}-{label}", put(kind, i, "name", bad), f"{kind}[{i}] '{shown}'", "field 'name'", "must start with a letter")
+        case(
+            f"bad-name-{kind}-{label}",
+            put(kind, i, "name", bad),
+            f"{kind}[{i}] '{shown}'",
+            "field 'name'",
+            "must start with a letter",
+        )
         for kind, i in (("body", 0), ("mount", 1), ("point", 0))
         for label, bad, shown in (
             ("dot", "a.b", "a.b"),
@@ -275,61 +524,192 @@ BAD_DOCS = [
     ],
     # A trailing newline must not slip through the name check (re "$" matches before a final "\n"),
     # and a name with a newline must still give a one-line message (the newline shown as \n).
-    case("bad-name-trailing-newline", put("body", 0, "name", "cab\n"), "body[0] 'cab\\n'", "field 'name'", "must start with a letter"),
-    case("bad-name-inner-newline", put("mount", 1, "name", "m\n2"), "mount[1] 'm\\n2'", "field 'name'", "must start with a letter"),
+    case(
+        "bad-name-trailing-newline",
+        put("body", 0, "name", "cab\n"),
+        "body[0] 'cab\\n'",
+        "field 'name'",
+        "must start with a letter",
+    ),
+    case(
+        "bad-name-inner-newline",
+        put("mount", 1, "name", "m\n2"),
+        "mount[1] 'm\\n2'",
+        "field 'name'",
+        "must start with a letter",
+    ),
     case("bad-name-tab", put("point", 0, "name", "se\tat"), "point[0] 'se\\tat'", "field 'name'"),
     case("unknown-key-with-newline", put("bad\nkey", 1), "top level", "unknown key 'bad\\nkey'"),
     case("bad-road-space", put("mount", 0, "road", "F L"), "mount[0] 'm1'", "field 'road'", "'F L'"),
     case("bad-road-trailing-newline", put("mount", 0, "road", "FL\n"), "mount[0] 'm1'", "field 'road'"),
-    case("mount-joins-itself", put("mount", 1, "to", "cab"), "mount[1] 'm2'", "field 'to'", "cannot join body 'cab' to itself"),
+    case(
+        "mount-joins-itself",
+        put("mount", 1, "to", "cab"),
+        "mount[1] 'm2'",
+        "field 'to'",
+        "cannot join body 'cab' to itself",
+    ),
     # -- mount axes ----------------------------------------------------------------------------
-    case("axes-not-unit", put("mount", 1, "axes", [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), "mount[1] 'm2'",
-         "field 'axes'", "orthonormal"),
-    case("axes-not-orthogonal", put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]), "mount[1] 'm2'",
-         "field 'axes'", "orthonormal"),
-    case("axes-4-digits", put("mount", 1, "axes", [[0.7071, -0.7071, 0.0], [0.7071, 0.7071, 0.0], [0.0, 0.0, 1.0]]),
-         "mount[1] 'm2'", "field 'axes'", "orthonormal", "significant digits"),
+    case(
+        "axes-not-unit",
+        put("mount", 1, "axes", [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+        "mount[1] 'm2'",
+        "field 'axes'",
+        "orthonormal",
+    ),
+    case(
+        "axes-not-orthogonal",
+        put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]),
+        "mount[1] 'm2'",
+        "field 'axes'",
+        "orthonormal",
+    ),
+    case(
+        "axes-4-digits",
+        put("mount", 1, "axes", [[0.7071, -0.7071, 0.0], [0.7071, 0.7071, 0.0], [0.0, 0.0, 1.0]]),
+        "mount[1] 'm2'",
+        "field 'axes'",
+        "orthonormal",
+        "significant digits",
+    ),
     case("axes-zero", put("mount", 1, "axes", [[0.0] * 3] * 3), "mount[1] 'm2'", "field 'axes'", "orthonormal"),
-    case("axes-left-handed-flip", put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]), "mount[1] 'm2'",
-         "field 'axes'", "right-handed"),
-    case("axes-left-handed-swap", put("mount", 2, "axes", [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), "mount[2] 'm3'",
-         "field 'axes'", "right-handed"),
+    case(
+        "axes-left-handed-flip",
+        put("mount", 1, "axes", [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]),
+        "mount[1] 'm2'",
+        "field 'axes'",
+        "right-handed",
+    ),
+    case(
+        "axes-left-handed-swap",
+        put("mount", 2, "axes", [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+        "mount[2] 'm3'",
+        "field 'axes'",
+        "right-handed",
+    ),
     # -- inertia -------------------------------------------------------------------------------
-    case("inertia-not-symmetric", put("body", 0, "inertia", [[900.0, 10.0, 0.0], [0.0, 1100.0, 0.0], [0.0, 0.0, 950.0]]),
-         "body[0] 'cab'", "field 'inertia'", "symmetric"),
-    case("inertia-negative-moment", put("body", 0, "inertia", [900.0, 1100.0, -950.0]), "body[0] 'cab'", "field 'inertia'",
-         "positive definite"),
-    case("inertia-zero-moment", put("body", 1, "inertia", [0.0, 35000.0, 37000.0]), "body[1] 'frame'", "field 'inertia'",
-         "positive definite"),
-    case("inertia-tensor-indefinite", put("body", 0, "inertia", [[900.0, 1000.0, 0.0], [1000.0, 900.0, 0.0], [0.0, 0.0, 950.0]]),
-         "body[0] 'cab'", "field 'inertia'", "positive definite"),
-    case("inertia-triangle", put("body", 0, "inertia", [100.0, 100.0, 1000.0]), "body[0] 'cab'", "field 'inertia'",
-         "triangle inequality"),
-    case("inertia-triangle-rotated-tensor", put("body", 1, "inertia", rotated(ROT45_Z, [100.0, 1000.0, 100.0])),
-         "body[1] 'frame'", "field 'inertia'", "triangle inequality"),
+    case(
+        "inertia-not-symmetric",
+        put("body", 0, "inertia", [[900.0, 10.0, 0.0], [0.0, 1100.0, 0.0], [0.0, 0.0, 950.0]]),
+        "body[0] 'cab'",
+        "field 'inertia'",
+        "symmetric",
+    ),
+    case(
+        "inertia-negative-moment",
+        put("body", 0, "inertia", [900.0, 1100.0, -950.0]),
+        "body[0] 'cab'",
+        "field 'inertia'",
+        "positive definite",
+    ),
+    case(
+        "inertia-zero-moment",
+        put("body", 1, "inertia", [0.0, 35000.0, 37000.0]),
+        "body[1] 'frame'",
+        "field 'inertia'",
+        "positive definite",
+    ),
+    case(
+        "inertia-tensor-indefinite",
+        put("body", 0, "inertia", [[900.0, 1000.0, 0.0], [1000.0, 900.0, 0.0], [0.0, 0.0, 950.0]]),
+        "body[0] 'cab'",
+        "field 'inertia'",
+        "positive definite",
+    ),
+    case(
+        "inertia-triangle",
+        put("body", 0, "inertia", [100.0, 100.0, 1000.0]),
+        "body[0] 'cab'",
+        "field 'inertia'",
+        "triangle inequality",
+    ),
+    case(
+        "inertia-triangle-rotated-tensor",
+        put("body", 1, "inertia", rotated(ROT45_Z, [100.0, 1000.0, 100.0])),
+        "body[1] 'frame'",
+        "field 'inertia'",
+        "triangle inequality",
+    ),
     # -- connectivity --------------------------------------------------------------------------
-    case("body-nothing-attached", append("body", LONELY), re.compile(r"body(\[2\])? 'lonely': "), "nothing is attached"),
-    case("body-only-a-point", both(append("body", LONELY), append("point", {"name": "p", "body": "lonely", "at": [0.0] * 3})),
-         re.compile(r"body(\[2\])? 'lonely': "), "nothing is attached"),
+    case(
+        "body-nothing-attached", append("body", LONELY), re.compile(r"body(\[2\])? 'lonely': "), "nothing is attached"
+    ),
+    case(
+        "body-only-a-point",
+        both(append("body", LONELY), append("point", {"name": "p", "body": "lonely", "at": [0.0] * 3})),
+        re.compile(r"body(\[2\])? 'lonely': "),
+        "nothing is attached",
+    ),
     case("road-on-body-body-mount", put("mount", 1, "road", "FL"), "mount[1] 'm2'", "field 'road'", 'to = "ground"'),
     # -- semi-active ---------------------------------------------------------------------------
-    case("semi-active-axis-w", put("mount", 1, "semi_active", "axis", "w"), "mount[1] 'm2'", "field 'semi_active.axis'",
-         "one of x, y, z", "'w'"),
-    case("semi-active-axis-upper", put("mount", 1, "semi_active", "axis", "Z"), "mount[1] 'm2'", "field 'semi_active.axis'"),
-    case("semi-active-axis-int", put("mount", 1, "semi_active", "axis", 2), "mount[1] 'm2'", "field 'semi_active.axis'"),
-    case("semi-active-axis-list", put("mount", 1, "semi_active", "axis", ["z"]), "mount[1] 'm2'", "field 'semi_active.axis'"),
-    case("semi-active-min-gt-max", put("mount", 1, "semi_active", "min", 9000.0), "mount[1] 'm2'", "field 'semi_active'",
-         "min <= max", "min=9000", "max=8000"),
-    case("semi-active-min-negative", put("mount", 1, "semi_active", "min", -1.0), "mount[1] 'm2'", "field 'semi_active'",
-         "0 <= min"),
-    case("semi-active-passive-below", put("mount", 1, "damping", [1.0e3, 1.0e3, 100.0]), "mount[1] 'm2'", "field 'damping'",
-         "semi_active", "[200.0, 8000.0]"),
-    case("semi-active-passive-above", put("mount", 1, "damping", [1.0e3, 1.0e3, 9000.0]), "mount[1] 'm2'", "field 'damping'",
-         "semi_active"),
-    case("semi-active-default-damping", put("mount", 2, "semi_active", {"axis": "z", "min": 200.0, "max": 8000.0}),
-         "mount[2] 'm3'", "field 'damping'", "semi_active"),
-    case("semi-active-wrong-axis-damping", put("mount", 1, "semi_active", {"axis": "x", "min": 1500.0, "max": 8000.0}),
-         "mount[1] 'm2'", "field 'damping'", "along x"),
+    case(
+        "semi-active-axis-w",
+        put("mount", 1, "semi_active", "axis", "w"),
+        "mount[1] 'm2'",
+        "field 'semi_active.axis'",
+        "one of x, y, z",
+        "'w'",
+    ),
+    case(
+        "semi-active-axis-upper",
+        put("mount", 1, "semi_active", "axis", "Z"),
+        "mount[1] 'm2'",
+        "field 'semi_active.axis'",
+    ),
+    case(
+        "semi-active-axis-int", put("mount", 1, "semi_active", "axis", 2), "mount[1] 'm2'", "field 'semi_active.axis'"
+    ),
+    case(
+        "semi-active-axis-list",
+        put("mount", 1, "semi_active", "axis", ["z"]),
+        "mount[1] 'm2'",
+        "field 'semi_active.axis'",
+    ),
+    case(
+        "semi-active-min-gt-max",
+        put("mount", 1, "semi_active", "min", 9000.0),
+        "mount[1] 'm2'",
+        "field 'semi_active'",
+        "min <= max",
+        "min=9000",
+        "max=8000",
+    ),
+    case(
+        "semi-active-min-negative",
+        put("mount", 1, "semi_active", "min", -1.0),
+        "mount[1] 'm2'",
+        "field 'semi_active'",
+        "0 <= min",
+    ),
+    case(
+        "semi-active-passive-below",
+        put("mount", 1, "damping", [1.0e3, 1.0e3, 100.0]),
+        "mount[1] 'm2'",
+        "field 'damping'",
+        "semi_active",
+        "[200.0, 8000.0]",
+    ),
+    case(
+        "semi-active-passive-above",
+        put("mount", 1, "damping", [1.0e3, 1.0e3, 9000.0]),
+        "mount[1] 'm2'",
+        "field 'damping'",
+        "semi_active",
+    ),
+    case(
+        "semi-active-default-damping",
+        put("mount", 2, "semi_active", {"axis": "z", "min": 200.0, "max": 8000.0}),
+        "mount[2] 'm3'",
+        "field 'damping'",
+        "semi_active",
+    ),
+    case(
+        "semi-active-wrong-axis-damping",
+        put("mount", 1, "semi_active", {"axis": "x", "min": 1500.0, "max": 8000.0}),
+        "mount[1] 'm2'",
+        "field 'damping'",
+        "along x",
+    ),
     # -- no bodies -----------------------------------------------------------------------------
     case("no-bodies-empty-list", put("body", []), "top level", "at least one [[body]]"),
     case("no-bodies-key-missing", drop("body"), "top level", "at least one [[body]]"),
@@ -344,7 +724,7 @@ BAD_FILES = [
     pytest.param("cg = [0.0, 0.0,\n", "invalid TOML", (), id="toml-unclosed-array"),
     pytest.param("mass = " + "1" * 5000 + "\n", "invalid TOML", ("4300",), id="toml-integer-5000-digits"),
     pytest.param("cg = " + "[" * 50_000 + "]" * 50_000 + "\n", "invalid TOML", (), id="toml-deep-nesting"),
-    pytest.param(b"name = \"cab\xff\"\n", "cannot read", (), id="not-utf8"),
+    pytest.param(b'name = "cab\xff"\n', "cannot read", (), id="not-utf8"),
     pytest.param("", "top level", ("at least one [[body]]",), id="empty-file"),
     pytest.param("# only a comment\nschema = 1\n", "top level", ("at least one [[body]]",), id="comment-only"),
 ]
@@ -394,7 +774,7 @@ def check_message(message: str, source: str, entry, needles):
     assert len(message.splitlines()) == 1, message
     prefix = f"{source}: "
     assert message.startswith(prefix), message
-    rest = message[len(prefix):]
+    rest = message[len(prefix) :]
     if isinstance(entry, re.Pattern):
         match = entry.match(rest)
     else:
@@ -402,7 +782,7 @@ def check_message(message: str, source: str, entry, needles):
         optional_name = "( '[^']*')?" if entry.endswith("]") else ""
         match = re.match(re.escape(entry) + optional_name + ": ", rest)
     assert match, f"entry {entry!r} not at the start of {rest!r}"
-    tail = rest[match.end():]
+    tail = rest[match.end() :]
     for needle in needles:
         assert needle in tail, f"{needle!r} not in {tail!r}"
 
@@ -600,9 +980,14 @@ def test_gravity_with_vertical_support_loads(tmp_path):
     [
         pytest.param(four_mount_doc(gravity=True, kz=0.0), "cab.z", id="horizontal-springs-only"),
         # Only the first axis's springs: the cab is free along y, yaw (no gravity work) and z (weight).
-        pytest.param({**four_mount_doc(gravity=True, kz=0.0), "mount": [
-            {**m, "stiffness": [5.0e4, 0.0, 0.0]} for m in four_mount_doc(gravity=True, kz=0.0)["mount"]]},
-            "cab.z", id="longitudinal-springs-only"),
+        pytest.param(
+            {
+                **four_mount_doc(gravity=True, kz=0.0),
+                "mount": [{**m, "stiffness": [5.0e4, 0.0, 0.0]} for m in four_mount_doc(gravity=True, kz=0.0)["mount"]],
+            },
+            "cab.z",
+            id="longitudinal-springs-only",
+        ),
     ],
 )
 def test_gravity_on_model_that_cannot_carry_its_weight(tmp_path, doc, dof):
@@ -622,7 +1007,7 @@ def test_cli_bad_document(tmp_path, capsys, edit, entry, needles):
     expected = str(load_error(path))
     rc, out, err = run_cli(capsys, "matrices", str(path))
     check_cli_error(rc, out, err, "matrices", expected)
-    check_message(err[len("vehjax matrices: error: "):-1], str(path), entry, needles)
+    check_message(err[len("vehjax matrices: error: ") : -1], str(path), entry, needles)
 
 
 @pytest.mark.parametrize("content, entry, needles", BAD_FILES)
@@ -660,7 +1045,9 @@ def test_console_script_prints_one_line_no_traceback(tmp_path):
     path = write_bad(tmp_path, put("mount", 1, "stiffness", [5.0e4, -3.0e4, 3.3e4]))
     proc = subprocess.run(
         [script, "modes", str(path)],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True,
+        text=True,
+        timeout=120,
         env={**os.environ, "JAX_PLATFORMS": "cpu"},
     )
     assert proc.returncode == 2, proc.stderr

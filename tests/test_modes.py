@@ -4,12 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import body, model_from, mount
 
 import vehjax
 from vehjax.assembly import as_jax, assemble
 from vehjax.modes import natural_frequencies
-
-from conftest import body, model_from, mount
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +50,16 @@ def dominant_frequency(result, dof):
 
 @pytest.mark.parametrize(
     "dof, lo, hi",
-    [("cab.z", 1, 3), ("cab.pitch", 1, 3), ("cab.roll", 1, 3),
-     ("frame.z", 1.5, 3), ("frame.pitch", 1.5, 3), ("frame.roll", 1.5, 3),
-     ("front_axle.z", 8, 15), ("rear_axle.z", 8, 15)],
+    [
+        ("cab.z", 1, 3),
+        ("cab.pitch", 1, 3),
+        ("cab.roll", 1, 3),
+        ("frame.z", 1.5, 3),
+        ("frame.pitch", 1.5, 3),
+        ("frame.roll", 1.5, 3),
+        ("front_axle.z", 8, 15),
+        ("rear_axle.z", 8, 15),
+    ],
 )
 def test_truck48_frequencies_in_the_usual_ranges(truck, dof, lo, hi):
     assert lo <= dominant_frequency(truck, dof) <= hi
@@ -64,7 +70,9 @@ def test_wheel_hop_and_axle_roll_in_range(truck):
     mostly axle bounce or axle roll is a wheel-hop mode at 8-15 Hz, and there are four of them."""
     hop = []
     for j in np.flatnonzero(truck.natural_frequency_hz < 50):
-        share = sum(truck.energy[j, truck.dofs.index(f"{a}.{d}")] for a in ("front_axle", "rear_axle") for d in ("z", "roll"))
+        share = sum(
+            truck.energy[j, truck.dofs.index(f"{a}.{d}")] for a in ("front_axle", "rear_axle") for d in ("z", "roll")
+        )
         if share > 0.3:
             hop.append(truck.natural_frequency_hz[j])
     assert len(hop) == 4 and all(8 <= f <= 15 for f in hop), hop
@@ -72,7 +80,10 @@ def test_wheel_hop_and_axle_roll_in_range(truck):
 
 def one_body(k, c, m=100.0):
     """A point-supported body: translations are independent oscillators, rotations are free."""
-    return {"body": [body("b", m, (0, 0, 0), np.diag([1, 1, 1]))], "mount": [mount("m", "b", "ground", (0, 0, 0), k, c)]}
+    return {
+        "body": [body("b", m, (0, 0, 0), np.diag([1, 1, 1]))],
+        "mount": [mount("m", "b", "ground", (0, 0, 0), k, c)],
+    }
 
 
 def test_damped_poles_of_single_dof_oscillators():
@@ -112,6 +123,8 @@ def test_natural_frequencies_pure_function_grad_and_vmap(presets, x64):
     np.testing.assert_allclose(np.asarray(f(kz)), ref, rtol=1e-10)
     g = jax.jacfwd(f)(kz)
     h = 1.0
-    np.testing.assert_allclose(np.asarray(g), (np.asarray(f(kz + h)) - np.asarray(f(kz - h))) / (2 * h), rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(g), (np.asarray(f(kz + h)) - np.asarray(f(kz - h))) / (2 * h), rtol=1e-5, atol=1e-12
+    )
     batch = jax.vmap(f)(jnp.array([20e3, 33e3, 50e3]))
     np.testing.assert_allclose(np.asarray(batch[1]), ref, rtol=1e-10)

@@ -6,11 +6,10 @@ docs/paper-notes.md), not from the library's code path. DOF order: [x, y, z, rol
 
 import numpy as np
 import pytest
+from conftest import body, model_from, mount
 
 import vehjax
 from vehjax.assembly import assemble
-
-from conftest import body, model_from, mount
 
 X, Y, Z, ROLL, PITCH, YAW = range(6)
 
@@ -127,7 +126,10 @@ def test_eq3_eq8_with_corrected_moment_arm_matrix(seed):
 def two_body_doc(rc, rf, kc, kf, cgc=(0.3, 0.0, 2.0), cgf=(-2.0, 0.0, 1.2)):
     """Frame (body 1) on four ground mounts, cab (body 2) on the frame through mounts at rc[i]."""
     return {
-        "body": [body("frame", 8000, cgf, np.diag([5000, 30000, 32000])), body("cab", 1200, cgc, np.diag([800, 1000, 900]))],
+        "body": [
+            body("frame", 8000, cgf, np.diag([5000, 30000, 32000])),
+            body("cab", 1200, cgc, np.diag([800, 1000, 900])),
+        ],
         "mount": [mount(f"cab{i}", "cab", "frame", rc[i], kc) for i in range(len(rc))]
         + [mount(f"frame{i}", "frame", "ground", rf[i], kf) for i in range(len(rf))],
     }
@@ -171,8 +173,13 @@ def test_appendix_a3_cab_x_row():
 def test_eq23_mass_matrix_with_products_of_inertia():
     """Eqs. 10, 23–25: block-diagonal M with the inertia tensor (tensor sign products) as written."""
     J = np.array([[900.0, -20.0, 35.0], [-20.0, 1100.0, 5.0], [35.0, 5.0, 950.0]])
-    doc = {"body": [body("frame", 8000, (0, 0, 1), np.diag([5000, 30000, 32000])), body("cab", 1200, (0, 0, 2), J)],
-           "mount": [mount("m", "cab", "frame", (0, 0, 1.5), (1, 1, 1)), mount("g", "frame", "ground", (0, 0, 0), (1, 1, 1))]}
+    doc = {
+        "body": [body("frame", 8000, (0, 0, 1), np.diag([5000, 30000, 32000])), body("cab", 1200, (0, 0, 2), J)],
+        "mount": [
+            mount("m", "cab", "frame", (0, 0, 1.5), (1, 1, 1)),
+            mount("g", "frame", "ground", (0, 0, 0), (1, 1, 1)),
+        ],
+    }
     M = assemble(model_from(doc))[0]
     np.testing.assert_array_equal(M[9:, 9:], J)
     np.testing.assert_array_equal(M[6:9, 6:9], 1200 * np.eye(3))

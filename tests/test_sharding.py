@@ -50,8 +50,11 @@ COMMON = textwrap.dedent(
 )
 
 TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
-TWO_DEVICES = f"TESTS_DIR = {TESTS_DIR!r}\n" + COMMON + textwrap.dedent(
-    """
+TWO_DEVICES = (
+    f"TESTS_DIR = {TESTS_DIR!r}\n"
+    + COMMON
+    + textwrap.dedent(
+        """
     out = {"devices": len(jax.devices())}
     one = sharding.default_mesh(jax.devices()[:1])
     cfg = SimConfig(dt=0.01)
@@ -112,10 +115,15 @@ TWO_DEVICES = f"TESTS_DIR = {TESTS_DIR!r}\n" + COMMON + textwrap.dedent(
         out["fit_iterations"] = [[a.iterations for a in fs], [b.iterations for b in fu]]
     print("RESULT " + json.dumps(out))
     """
+    )
 )
 
-PROCESS = COMMON.replace("import json, sys\n", "import json, sys\nimport jax\njax.config.update('jax_cpu_collectives_implementation', 'gloo')\n"
-                         "jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[1]), local_device_ids=[0])\n", 1) + textwrap.dedent(
+PROCESS = COMMON.replace(
+    "import json, sys\n",
+    "import json, sys\nimport jax\njax.config.update('jax_cpu_collectives_implementation', 'gloo')\n"
+    "jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[1]), local_device_ids=[0])\n",
+    1,
+) + textwrap.dedent(
     """
     with jax.enable_x64(True):
         traj = sharding.simulate_batch(topo, variants(3), roads(3), config=SimConfig(dt=0.01))
@@ -137,7 +145,7 @@ def _env(**extra):
 def _result(proc):
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 def test_pad_batch_repeats_the_last_member():
@@ -177,8 +185,13 @@ def test_one_device_is_a_plain_vmap(x64):
 
 @pytest.mark.slow
 def test_two_cpu_devices_equal_unsharded():
-    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES], capture_output=True, text=True, timeout=900,
-                          env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    proc = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICES],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+    )
     out = _result(proc)
     assert out["devices"] == 2
     for n in (3, 4):
@@ -205,8 +218,12 @@ def test_two_processes_with_jax_distributed_equal_unsharded(x64, tmp_path):
     address = f"127.0.0.1:{_free_port()}"
     logs = [(open(tmp_path / f"out{i}.txt", "w+"), open(tmp_path / f"err{i}.txt", "w+")) for i in range(2)]
     # output to files, not pipes: a process blocked on a full pipe would stall the other at shutdown
-    procs = [subprocess.Popen([sys.executable, "-c", PROCESS, str(i), address], stdout=out, stderr=err, text=True, env=_env())
-             for i, (out, err) in enumerate(logs)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", PROCESS, str(i), address], stdout=out, stderr=err, text=True, env=_env()
+        )
+        for i, (out, err) in enumerate(logs)
+    ]
     results = []
     try:
         for p, (out, err) in zip(procs, logs):

@@ -79,8 +79,10 @@ def rel_rms(a, b):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("ctrl, lag, observes", [("passive", 0.0, False), ("alternating", 0.0, False), ("alternating", 0.015, False),
-                                                 ("alternating", 0.015, True)])
+@pytest.mark.parametrize(
+    "ctrl, lag, observes",
+    [("passive", 0.0, False), ("alternating", 0.0, False), ("alternating", 0.015, False), ("alternating", 0.015, True)],
+)
 def test_driver_seat_acceleration_matches_solve_ivp(truck, road_c60, ctrl, lag, observes):
     """Both loops of the rollout: open loop (a controller that does not observe: its commands and
     the step's solves computed first) and closed loop (the same commands, as an observing law)."""
@@ -147,7 +149,11 @@ def test_output_channels_are_consistent(truck, road_c60, x64):
     # the tyre stroke is wheel motion minus road; the seat velocity integrates the seat acceleration
     np.testing.assert_allclose(col["tyre_FL.strokez"], col["wheel_FL.z"] - road_c60[:301, 0], atol=1e-12)
     v = col["driver_seat.vz"]
-    np.testing.assert_allclose(np.diff(v) / DT, 0.5 * (col["driver_seat.az"][1:] + col["driver_seat.az"][:-1]), atol=0.05 * np.abs(col["driver_seat.az"]).max())
+    np.testing.assert_allclose(
+        np.diff(v) / DT,
+        0.5 * (col["driver_seat.az"][1:] + col["driver_seat.az"][:-1]),
+        atol=0.05 * np.abs(col["driver_seat.az"]).max(),
+    )
     # damper force = c · (relative velocity of its two ends along its axis), c within [min, max]
     v_rel = col["cab_at_FL.vz"] - col["frame_at_FL.vz"]
     moving = np.abs(v_rel) > 1e-4
@@ -265,12 +271,16 @@ def test_step_carries_the_eom_accelerations_and_damper_velocities(truck, x64):
         cmd = rng.uniform(np.asarray(sys.c_min), np.asarray(sys.c_max))
         state = step(sys, disc, cfg, state, jnp.asarray(u[k]), jnp.asarray(u[k + 1]), jnp.asarray(cmd))
         # the estimators integrate the trapezoidal mean of the end accelerations from the EOM
-        ends_after = np.asarray(damper_end_accelerations(sys, accelerations(sys, state.x, jnp.asarray(u[k + 1]), state.udot, state.c)))
+        ends_after = np.asarray(
+            damper_end_accelerations(sys, accelerations(sys, state.x, jnp.asarray(u[k + 1]), state.udot, state.c))
+        )
         v_est = alpha * v_est + cfg.velocity_tau * (1 - alpha) * 0.5 * (ends_before + ends_after)
         ends_before = ends_after
     np.testing.assert_allclose(state.v_est, v_est, rtol=0, atol=1e-9 * np.abs(v_est).max())
     obs = observe(sys, cfg, state, jnp.asarray(u[40]))
-    np.testing.assert_allclose(np.stack([obs.a_body, obs.a_to]), ends_before, rtol=0, atol=1e-9 * np.abs(ends_before).max())
+    np.testing.assert_allclose(
+        np.stack([obs.a_body, obs.a_to]), ends_before, rtol=0, atol=1e-9 * np.abs(ends_before).max()
+    )
     want = accelerations(sys, state.x, jnp.asarray(u[40]), state.udot, state.c)
     assert float(jnp.abs(want).max()) > 0.1
     np.testing.assert_allclose(state.qdd, want, rtol=0, atol=1e-9 * float(jnp.abs(want).max()))
@@ -314,14 +324,22 @@ def test_open_loop_rollout_equals_the_closed_loop_one(truck, road_c60, ctrl, x64
         np.testing.assert_allclose(np.asarray(t_open.c), np.asarray(t_closed.c), rtol=1e-13)
         np.testing.assert_allclose(float(g_open), float(g_closed), rtol=1e-9)
         assert float(g_closed) != 0
-        np.testing.assert_allclose(np.asarray(s_open.x), np.asarray(s_closed.x), rtol=0, atol=1e-11 * np.abs(x_ref).max())
-        np.testing.assert_allclose(np.asarray(s_open.vx), np.asarray(s_closed.vx), rtol=0, atol=1e-11 * np.abs(np.asarray(s_closed.vx)).max())
+        np.testing.assert_allclose(
+            np.asarray(s_open.x), np.asarray(s_closed.x), rtol=0, atol=1e-11 * np.abs(x_ref).max()
+        )
+        np.testing.assert_allclose(
+            np.asarray(s_open.vx), np.asarray(s_closed.vx), rtol=0, atol=1e-11 * np.abs(np.asarray(s_closed.vx)).max()
+        )
         np.testing.assert_array_equal(np.asarray(s_open.udot), np.asarray(s_closed.udot))
         np.testing.assert_allclose(np.asarray(s_open.c), np.asarray(s_closed.c), rtol=1e-14)
-        jax.tree_util.tree_map(np.testing.assert_array_equal, cs_open, cs_closed)  # the controller's state (alternating: its step count)
+        jax.tree_util.tree_map(
+            np.testing.assert_array_equal, cs_open, cs_closed
+        )  # the controller's state (alternating: its step count)
         qdd = accelerations(sys, s_closed.x, u[-1], s_closed.udot, s_closed.c)
         for s in (s_open, s_closed):
-            np.testing.assert_allclose(np.asarray(s.qdd), np.asarray(qdd), rtol=0, atol=1e-9 * float(jnp.abs(qdd).max()))
+            np.testing.assert_allclose(
+                np.asarray(s.qdd), np.asarray(qdd), rtol=0, atol=1e-9 * float(jnp.abs(qdd).max())
+            )
         assert np.all(np.isnan(np.asarray(s_open.a_end))) and np.all(np.isnan(np.asarray(s_open.v_est)))
         assert np.all(np.isfinite(np.asarray(s_closed.v_est)))
 
@@ -355,7 +373,9 @@ def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c
     lT = jnp.asarray(rng.normal(size=mats.lT.shape))
     v0 = _input_row(lT, x0, disc.V @ x0, u[0], udots[0], dc0s[0], dc1s[0])
     primals = (v0, mats.big, mats.corr, lT, dc1s, inverses, after)
-    tangents = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)) * (jnp.abs(a).max() + 1e-3), primals)
+    tangents = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.normal(size=a.shape)) * (jnp.abs(a).max() + 1e-3), primals
+    )
 
     def rule(*args):
         return _open_loop(1, *args)
@@ -367,7 +387,9 @@ def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c
 
     # not differentiated, the loop writes its states in place (under differentiation the rule's
     # stacked loop gives the primal): the same to the last bit
-    for a, b in zip(jax.tree_util.tree_leaves(jax.jit(rule)(*primals)), jax.tree_util.tree_leaves(jax.jit(plain)(*primals))):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(jax.jit(rule)(*primals)), jax.tree_util.tree_leaves(jax.jit(plain)(*primals))
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     out_r, tan_r = jax.jit(lambda p, t: jax.jvp(rule, p, t))(primals, tangents)
     out_p, tan_p = jax.jit(lambda p, t: jax.jvp(plain, p, t))(primals, tangents)
@@ -457,8 +479,8 @@ def test_balancing_matches_lapack_and_keeps_the_exponential_exact(x64):
     assert np.abs(X).sum(0).max() > 1e4 * lapack and ours <= 1.1 * lapack
     p0, p1, p2 = (np.asarray(p) for p in phi_functions(jnp.asarray(X)))
     F = np.zeros((3 * m, 3 * m))
-    F[:m, :m], F[:m, m:2 * m], F[m:2 * m, 2 * m:] = N, np.eye(m), np.eye(m)
+    F[:m, :m], F[:m, m : 2 * m], F[m : 2 * m, 2 * m :] = N, np.eye(m), np.eye(m)
     E = expm(F)
     unscale = scales[None, :] / scales[:, None]  # S⁻¹ (.) S, entrywise
-    for got, ref in ((p0, E[:m, :m]), (p1, E[:m, m:2 * m]), (p2, E[:m, 2 * m:])):
+    for got, ref in ((p0, E[:m, :m]), (p1, E[:m, m : 2 * m]), (p2, E[:m, 2 * m :])):
         np.testing.assert_allclose(got * unscale, ref, rtol=0, atol=1e-13 * np.abs(ref).max())

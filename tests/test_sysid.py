@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import body, model_from, mount, random_model
 
 import vehjax
 from vehjax import frf, sysid
@@ -17,8 +18,6 @@ from vehjax import road as road_mod
 from vehjax import simulate as sim
 from vehjax.cli import main
 from vehjax.data import DataError, FrfMeasurements, Measurements, read_csv, write_csv, write_frf_csv
-
-from conftest import body, model_from, mount, random_model
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "sysid_truck48"
@@ -35,15 +34,35 @@ FACTORS = np.array([1.5, 0.5, 0.5, 1.5, 0.5, 1.5, 1.5, 0.5])  # ±50 % starts, a
 def mini_doc(lateral_damping=800.0):
     corners = {"FL": (1.5, 0.8), "FR": (1.5, -0.8), "RL": (-1.5, 0.8), "RR": (-1.5, -0.8)}
     cab_at = {"FL": (1.4, 0.6), "FR": (1.4, -0.6), "RL": (0.4, 0.7), "RR": (0.4, -0.7)}
-    bodies = [body("frame", 2000, (0.0, 0.0, 1.0), np.diag([800.0, 3000.0, 3200.0])),
-              body("cab", 500, (1.0, 0.0, 2.0), np.diag([300.0, 400.0, 350.0]))]
-    mounts = [mount(f"tyre_{c}", "frame", "ground", (x, y, 0.5), (2e5, 2e5, 8e5), (500.0, 500.0, 2000.0), road=c)
-              for c, (x, y) in corners.items()]
-    mounts += [mount(f"cab_{c}", "cab", "frame", (x, y, 1.5), (5e4, 3e4, 2e4), (800.0, lateral_damping, 1200.0),
-                     semi_active={"axis": "z", "min": 100.0, "max": 5000.0}) for c, (x, y) in cab_at.items()]
+    bodies = [
+        body("frame", 2000, (0.0, 0.0, 1.0), np.diag([800.0, 3000.0, 3200.0])),
+        body("cab", 500, (1.0, 0.0, 2.0), np.diag([300.0, 400.0, 350.0])),
+    ]
+    mounts = [
+        mount(f"tyre_{c}", "frame", "ground", (x, y, 0.5), (2e5, 2e5, 8e5), (500.0, 500.0, 2000.0), road=c)
+        for c, (x, y) in corners.items()
+    ]
+    mounts += [
+        mount(
+            f"cab_{c}",
+            "cab",
+            "frame",
+            (x, y, 1.5),
+            (5e4, 3e4, 2e4),
+            (800.0, lateral_damping, 1200.0),
+            semi_active={"axis": "z", "min": 100.0, "max": 5000.0},
+        )
+        for c, (x, y) in cab_at.items()
+    ]
     points = [{"name": "seat", "body": "cab", "at": [1.2, 0.3, 2.3]}]
     points += [{"name": f"cab_at_{c}", "body": "cab", "at": [x, y, 1.5]} for c, (x, y) in cab_at.items()]
-    return {"name": "mini", "description": 'cab on frame on tyres, "quoted" ünïcode', "body": bodies, "mount": mounts, "point": points}
+    return {
+        "name": "mini",
+        "description": 'cab on frame on tyres, "quoted" ünïcode',
+        "body": bodies,
+        "mount": mounts,
+        "point": points,
+    }
 
 
 MINI_CHANNELS = ("seat.az", "cab_at_FL.az", "cab_at_FR.az", "cab_at_RL.az", "cab_at_RR.az")
@@ -54,8 +73,18 @@ def mini():
     return model_from(mini_doc(), name="mini.toml")
 
 
-def make_time_data(model, seed, *, duration=8.0, dt=0.01, noise=0.05, channels=MINI_CHANNELS, speed=60.0,
-                   symmetric=False, noise_seed=None):
+def make_time_data(
+    model,
+    seed,
+    *,
+    duration=8.0,
+    dt=0.01,
+    noise=0.05,
+    channels=MINI_CHANNELS,
+    speed=60.0,
+    symmetric=False,
+    noise_seed=None,
+):
     """A noisy record of ``model`` on a class-C road (``symmetric``: the same profile under every
     tyre at the same time, so nothing rolls or moves sideways)."""
     n = int(round(duration / dt))
@@ -94,7 +123,11 @@ def guesses(model, names, factors):
 def test_patterns_pick_parameters_in_order(mini):
     assert sysid.select(mini, ["cab_*.stiffness.z"]) == tuple(f"{m}.stiffness.z" for m in CAB)
     assert sysid.select(mini, ["cab_FL.damping"]) == ("cab_FL.damping.x", "cab_FL.damping.y", "cab_FL.damping.z")
-    assert sysid.select(mini, ["cab.mass", "cab.inertia.xx", "cab_FR.damping.z", "cab.mass"]) == ("cab.mass", "cab.inertia.xx", "cab_FR.damping.z")
+    assert sysid.select(mini, ["cab.mass", "cab.inertia.xx", "cab_FR.damping.z", "cab.mass"]) == (
+        "cab.mass",
+        "cab.inertia.xx",
+        "cab_FR.damping.z",
+    )
     assert sysid.select(mini, ["frame.inertia"]) == ("frame.inertia.xx", "frame.inertia.yy", "frame.inertia.zz")
     assert "cab_RR.stiffness.y" in sysid.parameter_names(mini.topology)
     with pytest.raises(ValueError, match=r"'cab_XX\.\*': matches no parameter"):
@@ -120,7 +153,10 @@ def test_set_parameters_updates_params_and_document(mini, tmp_path):
     assert back.document["description"] == mini.document["description"]
     # principal moments written as a list of three (the presets) are updated in place too
     truck = sysid.set_parameters(vehjax.load_model("truck48"), {"cab.inertia.zz": 975.0, "tyre_RR.damping.z": 1.0})
-    assert truck.document["body"][0]["inertia"] == [900.0, 1100.0, 975.0] and truck.params["body"]["inertia"][0, 2, 2] == 975.0
+    assert (
+        truck.document["body"][0]["inertia"] == [900.0, 1100.0, 975.0]
+        and truck.params["body"]["inertia"][0, 2, 2] == 975.0
+    )
     assert vehjax.parse_model(sysid.dumps_model(truck.document)).params["mount"]["damping"][-1, 2] == 1.0
     with pytest.raises(ValueError, match="unknown parameter 'cab.cg.x'"):
         sysid.set_parameters(mini, {"cab.cg.x": 1.0})
@@ -158,17 +194,29 @@ def test_phi_discretisation_matches_van_loan_expm(mini, presets):
         A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ np.asarray(system.K), -Minv @ np.asarray(system.C)]])
         m = 2 * n
         F = np.zeros((3 * m, 3 * m))
-        F[:m, :m], F[:m, m:2 * m], F[m:2 * m, 2 * m:] = A, np.eye(m), np.eye(m)
+        F[:m, :m], F[:m, m : 2 * m], F[m : 2 * m, 2 * m :] = A, np.eye(m), np.eye(m)
         Ed = expm(F * 0.01)
-        for ours, ref in ((disc.Phi, Ed[:m, :m]), (disc.E1, Ed[:m, 2 * m:] / 0.01 @ np.concatenate([np.zeros((n, system.b.shape[0])), -Minv @ np.asarray(system.b).T]))):
-            assert np.max(np.abs(np.asarray(ours) - ref)) <= 1e-12 * np.max(np.abs(ref))  # truck48: 2e-14 (unbalanced: 3e-11)
+        for ours, ref in (
+            (disc.Phi, Ed[:m, :m]),
+            (
+                disc.E1,
+                Ed[:m, 2 * m :]
+                / 0.01
+                @ np.concatenate([np.zeros((n, system.b.shape[0])), -Minv @ np.asarray(system.b).T]),
+            ),
+        ):
+            assert np.max(np.abs(np.asarray(ours) - ref)) <= 1e-12 * np.max(
+                np.abs(ref)
+            )  # truck48: 2e-14 (unbalanced: 3e-11)
 
 
 def test_prediction_follows_a_changed_semi_active_damping(mini):
     """The fit's simulation uses the traced damping as the passive command: a changed semi-active
     damping must give what `simulate` gives for a model file with that value."""
     data = make_time_data(mini, 1, duration=3.0, noise=0.0)
-    changed = sysid.set_parameters(mini, {"cab_FL.damping.z": 3000.0, "cab_RR.damping.z": 300.0, "cab_FR.stiffness.z": 3e4})
+    changed = sysid.set_parameters(
+        mini, {"cab_FL.damping.z": 3000.0, "cab_RR.damping.z": 300.0, "cab_FR.stiffness.z": 3e4}
+    )
     names, ref = sim.simulate(changed, data.road, config=sim.SimConfig(dt=0.01, damper_lag=0.0))
     ref = ref[:, [list(names).index(c) for c in MINI_CHANNELS]]
     ours = sysid.predict(changed, data)
@@ -182,9 +230,23 @@ def test_prediction_follows_a_changed_semi_active_damping(mini):
 
 def test_jacobian_matches_finite_differences(mini):
     data = make_time_data(mini, 2, duration=2.0)
-    free = ["cab_FL.stiffness.z", "cab_RR.damping.z", "cab_FL.damping.x", "cab.mass", "cab.inertia.xx", "tyre_FL.stiffness.z"]
-    problems = [sysid.Problem(mini, data, free, bounds={"cab.mass": (300.0, 900.0), "cab_FL.damping.x": (100.0, None), "cab.inertia.xx": (None, 1e3)}),
-                sysid.Problem(mini, make_frf_data(mini, np.linspace(0.5, 15, 30), MINI_CHANNELS[:2]), free)]
+    free = [
+        "cab_FL.stiffness.z",
+        "cab_RR.damping.z",
+        "cab_FL.damping.x",
+        "cab.mass",
+        "cab.inertia.xx",
+        "tyre_FL.stiffness.z",
+    ]
+    problems = [
+        sysid.Problem(
+            mini,
+            data,
+            free,
+            bounds={"cab.mass": (300.0, 900.0), "cab_FL.damping.x": (100.0, None), "cab.inertia.xx": (None, 1e3)},
+        ),
+        sysid.Problem(mini, make_frf_data(mini, np.linspace(0.5, 15, 30), MINI_CHANNELS[:2]), free),
+    ]
     # none; the semi-active range; a lower bound only; both; an upper bound only
     assert problems[0]._spec.bound_code == (0, 1, 2, 1, 3, 0) and problems[1]._spec.bound_code == (0, 1, 0, 0, 0, 0)
     for pr in problems:
@@ -197,7 +259,12 @@ def test_jacobian_matches_finite_differences(mini):
         np.testing.assert_allclose(J / scale, fd / scale, rtol=0, atol=2e-6)
         # the cost gradient J^T r as well
         r = pr.residuals(z)
-        g_fd = np.array([(0.5 * np.sum(pr.residuals(z + h * e) ** 2) - 0.5 * np.sum(pr.residuals(z - h * e) ** 2)) / (2 * h) for e in np.eye(len(free))])
+        g_fd = np.array(
+            [
+                (0.5 * np.sum(pr.residuals(z + h * e) ** 2) - 0.5 * np.sum(pr.residuals(z - h * e) ** 2)) / (2 * h)
+                for e in np.eye(len(free))
+            ]
+        )
         np.testing.assert_allclose(J.T @ r, g_fd, rtol=1e-5, atol=1e-8 * np.abs(g_fd).max())
     # the bounded coordinates map back to the model's values at z0
     start = [sysid._value(mini.params, p) for p in sysid._lookup(mini.topology, free)]
@@ -288,7 +355,9 @@ def test_parameters_acting_only_together_are_flagged(tmp_path):
     lost = [w for w in res.warnings if w.startswith("not identifiable")]
     assert len(lost) == 2 and all("only a combination" in w for w in lost)
     assert "with 'cab_FL_twin.stiffness.z'" in lost[0] and "with 'cab_FL.stiffness.z'" in lost[1]
-    assert np.all(np.isinf(res.stderr[:2])) and np.isfinite(res.stderr[2]) and res.value[2] == pytest.approx(2e4, rel=0.03)
+    assert (
+        np.all(np.isinf(res.stderr[:2])) and np.isfinite(res.stderr[2]) and res.value[2] == pytest.approx(2e4, rel=0.03)
+    )
     assert res.value[0] + res.value[1] == pytest.approx(4e4, rel=0.03)  # the sum is what the data fix
 
 
@@ -301,7 +370,11 @@ def test_weakly_identified_parameter_is_flagged(mini):
     assert res.stderr[1] / res.value[1] > 0.8 and res.stderr[0] / res.value[0] < 0.2
     assert np.all(np.isfinite(res.ci95)) and res.ci95[1, 0] < 500.0 < res.ci95[1, 1]
     # the threshold is the caller's
-    assert not [w for w in sysid.fit(mini, data, ["cab_FL.stiffness.z", "tyre_FL.damping.x"], max_rse=5.0).warnings if w.startswith("not identifiable")]
+    assert not [
+        w
+        for w in sysid.fit(mini, data, ["cab_FL.stiffness.z", "tyre_FL.damping.x"], max_rse=5.0).warnings
+        if w.startswith("not identifiable")
+    ]
 
 
 def test_batch_equals_single_fits_and_multistart(mini):
@@ -329,7 +402,9 @@ def test_batch_equals_single_fits_and_multistart(mini):
 def test_bounds(mini):
     data = make_time_data(mini, 3, duration=6.0)
     start = sysid.set_parameters(mini, {"cab_FL.stiffness.z": 1.6e4, "cab_FR.damping.z": 5000.0})
-    res = sysid.fit(start, data, ["cab_FL.stiffness.z", "cab_FR.damping.z"], bounds={"cab_FL.stiffness.z": (1.5e4, 1.8e4)})
+    res = sysid.fit(
+        start, data, ["cab_FL.stiffness.z", "cab_FR.damping.z"], bounds={"cab_FL.stiffness.z": (1.5e4, 1.8e4)}
+    )
     assert 1.5e4 < res.value[0] <= 1.8e4 and res.value[0] == pytest.approx(1.8e4, rel=1e-3)
     assert any("'cab_FL.stiffness.z' ended at its upper bound 18000 (bounds)" in w for w in res.warnings)
     with pytest.raises(ValueError, match="starting value 20000 lies outside"):
@@ -356,30 +431,37 @@ def _good_rows(n=12, channels=2):
     t = 0.01 * np.arange(n)
     rows = []
     for k in range(n):
-        rows.append([f"{t[k]:.2f}"] + ["0" if k == 0 else f"{1e-3 * np.sin(k + j):.6f}" for j in range(4)] + [f"{np.cos(k + j):.6f}" for j in range(channels)])
+        rows.append(
+            [f"{t[k]:.2f}"]
+            + ["0" if k == 0 else f"{1e-3 * np.sin(k + j):.6f}" for j in range(4)]
+            + [f"{np.cos(k + j):.6f}" for j in range(channels)]
+        )
     return rows
 
 
 ROAD = ["road.FL", "road.FR", "road.RL", "road.RR"]
 
 
-@pytest.mark.parametrize("case, message", [
-    ("missing_t", "missing column 't'"),
-    ("missing_road", "missing column 'road.RR'"),
-    ("unknown", "unknown column 'speed'"),
-    ("cannot_produce", "column 'cab_at_XX.az': the model cannot produce this channel"),
-    ("unknown_road", "column 'road.XX': the model has no road channel 'XX'"),
-    ("nan", "column 'seat.az', row 5: not finite"),
-    ("inf", "column 'road.FR', row 7: not finite"),
-    ("not_a_number", "column 'seat.az', row 4: not a number"),
-    ("not_increasing", "column 't', row 6: time does not increase"),
-    ("non_uniform", "column 't', row 9: non-uniform time step"),
-    ("too_few", "column 't': 5 samples, need at least 10"),
-    ("not_at_rest", "column 'road.FL', row 2: must start at 0"),
-    ("all_zero", "column 'cab_at_FL.az': all zero"),
-    ("no_channels", "no measured channel"),
-    ("ragged", "row 3: 6 cells, the header has 7"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("missing_t", "missing column 't'"),
+        ("missing_road", "missing column 'road.RR'"),
+        ("unknown", "unknown column 'speed'"),
+        ("cannot_produce", "column 'cab_at_XX.az': the model cannot produce this channel"),
+        ("unknown_road", "column 'road.XX': the model has no road channel 'XX'"),
+        ("nan", "column 'seat.az', row 5: not finite"),
+        ("inf", "column 'road.FR', row 7: not finite"),
+        ("not_a_number", "column 'seat.az', row 4: not a number"),
+        ("not_increasing", "column 't', row 6: time does not increase"),
+        ("non_uniform", "column 't', row 9: non-uniform time step"),
+        ("too_few", "column 't': 5 samples, need at least 10"),
+        ("not_at_rest", "column 'road.FL', row 2: must start at 0"),
+        ("all_zero", "column 'cab_at_FL.az': all zero"),
+        ("no_channels", "no measured channel"),
+        ("ragged", "row 3: 6 cells, the header has 7"),
+    ],
+)
 def test_bad_time_data(case, message, mini, tmp_path):
     header = ["t"] + ROAD + ["seat.az", "cab_at_FL.az"]
     rows = _good_rows()
@@ -442,14 +524,26 @@ def test_bad_npz_and_frf_data(mini, tmp_path):
     ok = tmp_path / "frf.csv"
     write_frf_csv(ok, f, [("seat.az", "road.FL"), ("cab.z", "road.RR")], H)
     d = sysid.load_data(ok, mini)
-    assert d.pairs == (("seat.az", "road.FL"), ("cab.z", "road.RR")) and d.channels == ("seat.az/road.FL", "cab.z/road.RR")
+    assert d.pairs == (("seat.az", "road.FL"), ("cab.z", "road.RR")) and d.channels == (
+        "seat.az/road.FL",
+        "cab.z/road.RR",
+    )
     np.testing.assert_allclose(d.H, H, rtol=1e-9)
     header, values = read_csv(ok)
     cases = [
-        (lambda h, v: (h[:2] + h[3:], np.delete(v, 2, axis=1)), "missing column 'seat.az/road.FL.im' (the imaginary part of 'seat.az/road.FL.re')"),
+        (
+            lambda h, v: (h[:2] + h[3:], np.delete(v, 2, axis=1)),
+            "missing column 'seat.az/road.FL.im' (the imaginary part of 'seat.az/road.FL.re')",
+        ),
         (lambda h, v: (["freq"] + h[1:], v), "missing column 'f_hz'"),
-        (lambda h, v: (h[:1] + ["seat.az/road.XX.re", "seat.az/road.XX.im"] + h[3:], v), "the model has no FRF input 'road.XX'"),
-        (lambda h, v: (h[:1] + ["seat.ax2/road.FL.re", "seat.ax2/road.FL.im"] + h[3:], v), "the model cannot produce output 'seat.ax2'"),
+        (
+            lambda h, v: (h[:1] + ["seat.az/road.XX.re", "seat.az/road.XX.im"] + h[3:], v),
+            "the model has no FRF input 'road.XX'",
+        ),
+        (
+            lambda h, v: (h[:1] + ["seat.ax2/road.FL.re", "seat.ax2/road.FL.im"] + h[3:], v),
+            "the model cannot produce output 'seat.ax2'",
+        ),
         (lambda h, v: (h[:1] + ["seat.az.re"] + h[2:], v), "unknown column 'seat.az.re'"),
         (lambda h, v: (h, np.vstack([v[:3], v[2:3], v[4:]])), "column 'f_hz', row 5: frequency does not increase"),
         (lambda h, v: (h, v[:1]), "column 'f_hz': 1 frequencies, need at least 2"),
@@ -470,7 +564,11 @@ def test_bad_npz_and_frf_data(mini, tmp_path):
         sysid.fit(rolling, make_frf_data(mini, np.array([0.0, 1.0, 2.0]), ("seat.az",)), ["cab_FL.stiffness.z"])
     # a record too short for the number of parameters is refused by the fit
     with pytest.raises(ValueError, match="4 residuals for 6 free parameters"):
-        sysid.fit(mini, FrfMeasurements(np.array([1.0, 2.0]), (("seat.az", "road.FL"),), np.array([[1 + 1j], [2.0]])), ["cab_FL.stiffness", "cab_FL.damping"])
+        sysid.fit(
+            mini,
+            FrfMeasurements(np.array([1.0, 2.0]), (("seat.az", "road.FL"),), np.array([[1 + 1j], [2.0]])),
+            ["cab_FL.stiffness", "cab_FL.damping"],
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -513,13 +611,27 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     5 % noise, class-C road at 60 km/h; eight parameters started ±50 % off; each within 3 %, in
     under 60 s (compilation included)."""
     guess = vehjax.load_model(EXAMPLE / "truck48_guess.toml")
-    truth = np.array([sysid._value(presets["truck48"].params, p) for p in sysid._lookup(guess.topology, sysid.select(guess, FREE))])
+    truth = np.array(
+        [sysid._value(presets["truck48"].params, p) for p in sysid._lookup(guess.topology, sysid.select(guess, FREE))]
+    )
     start = np.array([sysid._value(guess.params, p) for p in sysid._lookup(guess.topology, sysid.select(guess, FREE))])
     np.testing.assert_allclose(start / truth, FACTORS)
     out = tmp_path / "fitted.toml"
     t0 = time.perf_counter()
-    code = main(["fit", str(EXAMPLE / "truck48_guess.toml"), str(EXAMPLE / "measured.csv"), "--free", FREE[0], "--free", FREE[1],
-                 "--json", "--out", str(out)])
+    code = main(
+        [
+            "fit",
+            str(EXAMPLE / "truck48_guess.toml"),
+            str(EXAMPLE / "measured.csv"),
+            "--free",
+            FREE[0],
+            "--free",
+            FREE[1],
+            "--json",
+            "--out",
+            str(out),
+        ]
+    )
     elapsed = time.perf_counter() - t0
     captured = capsys.readouterr()
     assert code == 0, captured.err
@@ -533,7 +645,9 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     progress = [line for line in captured.err.splitlines() if line.startswith("fit: iteration")]
     assert len(progress) == d["iterations"] >= 3
     fitted = vehjax.load_model(out)
-    np.testing.assert_allclose([sysid._value(fitted.params, p) for p in sysid._lookup(fitted.topology, names)], value, rtol=1e-12)
+    np.testing.assert_allclose(
+        [sysid._value(fitted.params, p) for p in sysid._lookup(fitted.topology, names)], value, rtol=1e-12
+    )
     assert fitted.topology == guess.topology
 
 
@@ -542,7 +656,10 @@ def test_truck48_intervals_cover_the_truth():
     """Repeated noise draws (and roads): each fit recovers the eight parameters from ±50 % within
     3 % and the 95 % intervals contain the true values in at least 90 % of the cases."""
     truck = vehjax.load_model("truck48")
-    draws = [make_time_data(truck, seed, duration=10.0, channels=TRUCK_CHANNELS, noise_seed=1000 + seed) for seed in range(20)]
+    draws = [
+        make_time_data(truck, seed, duration=10.0, channels=TRUCK_CHANNELS, noise_seed=1000 + seed)
+        for seed in range(20)
+    ]
     names = sysid.select(truck, FREE)
     start, truth = guesses(truck, names, FACTORS)
     results = sysid.fit_batch(start, draws, FREE)
@@ -566,8 +683,27 @@ def mini_files(tmp_path_factory):
     model_path = d / "mini.toml"
     model = model_from(mini_doc(), d, name="mini.toml")
     data_path = d / "data.csv"
-    assert main(["simulate", str(model_path), "--road", "C", "--duration", "6", "--seed", "3", "--noise", "26.02",
-                 "--outputs", ",".join(MINI_CHANNELS), "--out", str(data_path)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                str(model_path),
+                "--road",
+                "C",
+                "--duration",
+                "6",
+                "--seed",
+                "3",
+                "--noise",
+                "26.02",
+                "--outputs",
+                ",".join(MINI_CHANNELS),
+                "--out",
+                str(data_path),
+            ]
+        )
+        == 0
+    )
     return model, model_path, data_path
 
 
@@ -576,7 +712,9 @@ def test_cli_fit(mini_files, tmp_path, capsys):
     capsys.readouterr()
     out, plot = tmp_path / "fitted.toml", tmp_path / "fit.png"
     free = ["--free", "cab_F*.stiffness.z", "--free", "cab_FL.damping.y", "--free", "cab.mass"]
-    assert main(["fit", str(model_path), str(data_path)] + free + ["--out", str(out), "--json", "--plot", str(plot)]) == 0
+    assert (
+        main(["fit", str(model_path), str(data_path)] + free + ["--out", str(out), "--json", "--plot", str(plot)]) == 0
+    )
     captured = capsys.readouterr()
     d = json.loads(captured.out)
     assert list(d["parameters"]) == ["cab_FL.stiffness.z", "cab_FR.stiffness.z", "cab_FL.damping.y", "cab.mass"]
@@ -585,7 +723,9 @@ def test_cli_fit(mini_files, tmp_path, capsys):
         assert p["initial"] == pytest.approx(sysid._value(model.params, sysid._lookup(model.topology, [name])[0]))
         # the data were made by the model itself: the fit stays at the truth, within its intervals
         assert p["ci95"][0] < p["initial"] < p["ci95"][1] and p["value"] == pytest.approx(p["initial"], rel=0.03)
-    assert isinstance(d["converged"], bool) and isinstance(d["warnings"], list) and set(d["nrmse"]) == set(MINI_CHANNELS)
+    assert (
+        isinstance(d["converged"], bool) and isinstance(d["warnings"], list) and set(d["nrmse"]) == set(MINI_CHANNELS)
+    )
     assert captured.err.count("fit: iteration") == d["iterations"]
     fitted = vehjax.load_model(out)
     assert fitted.params["body"]["mass"][1] == pytest.approx(d["parameters"]["cab.mass"]["value"], rel=1e-12)
@@ -603,7 +743,21 @@ def test_cli_fit_frf_data_and_errors(mini_files, tmp_path, capsys):
     data = make_frf_data(model, np.linspace(0.5, 12, 40), ("seat.az",), seed=2)
     write_frf_csv(frf_path, data.f_hz, data.pairs, data.H)
     capsys.readouterr()
-    assert main(["fit", str(model_path), str(frf_path), "--free", "cab_RL.damping.z", "--json", "--plot", str(tmp_path / "frf.png")]) == 0
+    assert (
+        main(
+            [
+                "fit",
+                str(model_path),
+                str(frf_path),
+                "--free",
+                "cab_RL.damping.z",
+                "--json",
+                "--plot",
+                str(tmp_path / "frf.png"),
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)
     assert set(d["nrmse"]) == {f"seat.az/road.{c}" for c in ("FL", "FR", "RL", "RR")} and d["converged"]
     for argv, message in [

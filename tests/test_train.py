@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from train.__main__ import main as train_main
-from train.evaluate import CONTROLLERS, main as evaluate_main, parse_seeds
+from train.evaluate import CONTROLLERS, parse_seeds
+from train.evaluate import main as evaluate_main
 from train.fit_gain import DEFAULT_OUT as FITTED
 from train.tune_baselines import DEFAULT_OUT
 
@@ -22,10 +23,19 @@ def trained(tmp_path_factory):
 
 
 def test_training_writes_everything(trained):
-    for name in ("policy.zip", "vecnormalize.pkl", "checkpoint.zip", "checkpoint_vecnormalize.pkl", "progress.csv", "run.json"):
+    for name in (
+        "policy.zip",
+        "vecnormalize.pkl",
+        "checkpoint.zip",
+        "checkpoint_vecnormalize.pkl",
+        "progress.csv",
+        "run.json",
+    ):
         assert (trained / name).exists(), name
     run = json.loads((trained / "run.json").read_text())
-    assert run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and run["env"]["history"] == 1 and "train_minutes" in run
+    assert (
+        run["algo"] == "ppo" and run["env"]["duration"] == 0.5 and run["env"]["history"] == 1 and "train_minutes" in run
+    )
     # the profiles train a residual on the LQG with the fitted gain, on the Kalman filter's estimates
     assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
     assert run["env"]["action"] == "lqg_residual" and run["env"]["lqg_gain"] == str(FITTED)
@@ -72,7 +82,9 @@ def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
 
 def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     assert DEFAULT_OUT.exists()  # the tuned baselines ship with the repo
-    code = evaluate_main([str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--bound-iters", "5", "--duration", "1"])
+    code = evaluate_main(
+        [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--bound-iters", "5", "--duration", "1"]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["controllers"]) == set(CONTROLLERS) and len(out["roads"]) == 3
@@ -88,7 +100,9 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     for c in out["controllers"].values():  # max stroke: per road, averaged like every figure; the worst road's too
         per_road = c["per_road"]["max_stroke"]
         assert c["max_stroke"] == pytest.approx(np.mean(per_road), rel=1e-6) and c["max_stroke_worst"] == max(per_road)
-        assert set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke_worst"]
+        assert (
+            set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke_worst"]
+        )
 
 
 def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
@@ -101,9 +115,13 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     run = json.loads((trained / "run.json").read_text())
     run["env"]["history"] = 0
     (tmp_path / "run.json").write_text(json.dumps(run))
-    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
+    assert (
+        evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
+    )
     err = capsys.readouterr().err.strip()
-    assert err.startswith("evaluate: error:") and "policy observes (273,)" in err and "(139,)" in err and "\n" not in err
+    assert (
+        err.startswith("evaluate: error:") and "policy observes (273,)" in err and "(139,)" in err and "\n" not in err
+    )
     (tmp_path / "run.json").write_text("{not json")
     assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
     err = capsys.readouterr().err.strip()
@@ -118,7 +136,10 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     capsys.readouterr()  # the training's output
     run = json.loads((out / "run.json").read_text())
     assert run["env"]["observation"] == "privileged"
-    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"]) == 0
+    assert (
+        evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"])
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     assert np.isfinite(result["controllers"]["policy"]["weighted_rms"])
     run["env"]["observation"] = "full"
@@ -142,10 +163,17 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
 
     out = tmp_path / "res"
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "-1", "--out", str(out)]) == 2
-    assert capsys.readouterr().err.strip() == "train: error: --stroke-penalty must be finite and >= 0, got -1.0" and not out.exists()
+    assert (
+        capsys.readouterr().err.strip() == "train: error: --stroke-penalty must be finite and >= 0, got -1.0"
+        and not out.exists()
+    )
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--observation", "sensors", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("train: error: action='lqg_residual'") and "needs observation='estimated'" in err and "\n" not in err
+    assert (
+        err.startswith("train: error: action='lqg_residual'")
+        and "needs observation='estimated'" in err
+        and "\n" not in err
+    )
     assert not out.exists()  # nothing written
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
     capsys.readouterr()
@@ -155,18 +183,41 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     assert env["action"] == "lqg_residual" and env["observation"] == "estimated"
     assert env["lqg_weights"] == [gains["stroke_weight"], gains["force_weight"]]
     plots = tmp_path / "plots"
-    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1", "--plots", str(plots)]) == 0
+    assert (
+        evaluate_main(
+            [
+                str(out / "policy.zip"),
+                "--seeds",
+                "1000",
+                "--json",
+                "--bound-iters",
+                "0",
+                "--duration",
+                "1",
+                "--plots",
+                str(plots),
+            ]
+        )
+        == 0
+    )
     assert np.isfinite(json.loads(capsys.readouterr().out)["controllers"]["policy"]["weighted_rms"])
     assert (plots / "bump.png").stat().st_size > 0  # the bump trace drives the policy in its own environment
     _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=0.5)
     policy_spec, _ = ctx[-1]
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
     assert env["lqg_gain"] == str(FITTED)
-    config = make_config(duration=0.5, observation="estimated", action="lqg_residual", lqg_weights=tuple(env["lqg_weights"]),
-                         lqg_gain=env["lqg_gain"])
+    config = make_config(
+        duration=0.5,
+        observation="estimated",
+        action="lqg_residual",
+        lqg_weights=tuple(env["lqg_weights"]),
+        lqg_gain=env["lqg_gain"],
+    )
     _, spec, params = core.make_cached(config)
     keys, gd0, speed, _ = evaluation_roads(config, [1000, 1001])
-    zero = run_episodes(spec, params, lambda obs: np.zeros((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed)
+    zero = run_episodes(
+        spec, params, lambda obs: np.zeros((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed
+    )
     _, plain_spec, plain_params = core.make_cached(make_config(duration=0.5, observation="estimated"))
     K = jnp.asarray(json.loads(FITTED.read_text())["K"], jnp.float32)
     lqg = LqgPolicy(plain_spec, plain_params, {**lqg_params(plain_spec, plain_params, gains), "K": K})
@@ -175,8 +226,14 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     # with the fitted gain); the design's own gain, which the zero residual must not be driving, is off by far more
     np.testing.assert_allclose(zero["action"], ref["action"], rtol=0, atol=1e-3)
     np.testing.assert_allclose(zero["reward"], ref["reward"], rtol=1e-3, atol=1e-6)
-    design = run_episodes(plain_spec, plain_params, LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains)),
-                          keys, gd0, speed)
+    design = run_episodes(
+        plain_spec,
+        plain_params,
+        LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains)),
+        keys,
+        gd0,
+        speed,
+    )
     assert np.abs(design["action"] - zero["action"]).max() > 0.05
 
 
@@ -191,8 +248,8 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     episode the reward belongs to, across the same-step autoreset (4 envs, 0.05 s episodes)."""
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from envs.sb3 import CabRideVecEnv
     from envs.core import road_severity
+    from envs.sb3 import CabRideVecEnv
     from train.__main__ import _road_scaled_reward_class
 
     def make():
@@ -221,7 +278,9 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
 def test_evaluate_plots_are_written(trained, tmp_path):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
     out = tmp_path / "plots"
-    code = evaluate_main([str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1", "--plots", str(out)])
+    code = evaluate_main(
+        [str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1", "--plots", str(out)]
+    )
     assert code == 0
     for name in ("psd.png", "bump.png", "training.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

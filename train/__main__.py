@@ -36,12 +36,38 @@ import numpy as np
 PROFILES = {
     # minutes on a 2-core CPU: see the README for the measured time and result
     # both: a residual on the LQG whose gain python -m train.fit_gain fitted (train/lqg_fitted.json)
-    "quick": dict(timesteps=4_000_000, num_envs=64, n_steps=128, batch_size=1024, n_epochs=5, learning_rate=1e-4,
-                  gamma=0.98, gae_lambda=0.95, net=(64, 64), log_std_init=-2.5, imitate="lqg", imitate_episodes=2,
-                  reward_scale="road", env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"}),
-    "full": dict(timesteps=30_000_000, num_envs=256, n_steps=128, batch_size=4096, n_epochs=5, learning_rate=1e-4,
-                 gamma=0.98, gae_lambda=0.95, net=(128, 128), log_std_init=-2.5, imitate="lqg", imitate_episodes=2,
-                 reward_scale="road", env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"}),
+    "quick": dict(
+        timesteps=4_000_000,
+        num_envs=64,
+        n_steps=128,
+        batch_size=1024,
+        n_epochs=5,
+        learning_rate=1e-4,
+        gamma=0.98,
+        gae_lambda=0.95,
+        net=(64, 64),
+        log_std_init=-2.5,
+        imitate="lqg",
+        imitate_episodes=2,
+        reward_scale="road",
+        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+    ),
+    "full": dict(
+        timesteps=30_000_000,
+        num_envs=256,
+        n_steps=128,
+        batch_size=4096,
+        n_epochs=5,
+        learning_rate=1e-4,
+        gamma=0.98,
+        gae_lambda=0.95,
+        net=(128, 128),
+        log_std_init=-2.5,
+        imitate="lqg",
+        imitate_episodes=2,
+        reward_scale="road",
+        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+    ),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
 
@@ -112,11 +138,33 @@ def make_algo(name: str, env, profile: dict, seed: int, out: Path):
     if name == "ppo":
         policy_kwargs["log_std_init"] = profile["log_std_init"]
         batch = min(profile["batch_size"], profile["n_steps"] * profile["num_envs"])
-        return PPO("MlpPolicy", env, n_steps=profile["n_steps"], batch_size=batch, n_epochs=profile["n_epochs"],
-                   learning_rate=profile["learning_rate"], gamma=profile["gamma"], gae_lambda=profile["gae_lambda"],
-                   policy_kwargs=policy_kwargs, seed=seed, device="cpu", verbose=0)
-    return SAC("MlpPolicy", env, learning_rate=profile["learning_rate"], gamma=profile["gamma"], batch_size=256,
-               train_freq=1, gradient_steps=1, policy_kwargs=policy_kwargs, seed=seed, device="cpu", verbose=0)
+        return PPO(
+            "MlpPolicy",
+            env,
+            n_steps=profile["n_steps"],
+            batch_size=batch,
+            n_epochs=profile["n_epochs"],
+            learning_rate=profile["learning_rate"],
+            gamma=profile["gamma"],
+            gae_lambda=profile["gae_lambda"],
+            policy_kwargs=policy_kwargs,
+            seed=seed,
+            device="cpu",
+            verbose=0,
+        )
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=profile["learning_rate"],
+        gamma=profile["gamma"],
+        batch_size=256,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
 
 
 def teacher_lqg_weights() -> list[float]:
@@ -177,10 +225,12 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     for epoch in range(30):
         perm = torch.randperm(len(X))
         for i in range(0, len(X), 2048):
-            idx = perm[i:i + 2048]
+            idx = perm[i : i + 2048]
             features = pol.extract_features(X[idx], pol.pi_features_extractor)
             latent_pi, latent_vf = pol.mlp_extractor(features)
-            loss = ((pol.action_net(latent_pi) - A[idx]) ** 2).mean() + 0.5 * ((pol.value_net(latent_vf).squeeze(-1) - R[idx]) ** 2).mean()
+            loss = ((pol.action_net(latent_pi) - A[idx]) ** 2).mean() + 0.5 * (
+                (pol.value_net(latent_vf).squeeze(-1) - R[idx]) ** 2
+            ).mean()
             optim.zero_grad()
             loss.backward()
             optim.step()
@@ -188,7 +238,9 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m train", description="Train a semi-active damping policy on CabRide-v0.")
+    parser = argparse.ArgumentParser(
+        prog="python -m train", description="Train a semi-active damping policy on CabRide-v0."
+    )
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
     parser.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/<timestamp>)")
@@ -196,24 +248,49 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timesteps", type=int, default=None, help="override the profile's total environment steps")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
-    parser.add_argument("--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)")
-    parser.add_argument("--history", type=int, default=None,
-                        help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)")
-    parser.add_argument("--observation", choices=("sensors", "estimated", "privileged"), default=None,
-                        help="CabRide observation= (default: the profile's; estimated: the sensors and a Kalman filter's state "
-                             "estimate; privileged: a diagnostic that also sees the simulator's state)")
-    parser.add_argument("--action", choices=("damping", "lqg_residual"), default=None,
-                        help="CabRide action= (default: the profile's, lqg_residual: the policy's action is added to the "
-                             "LQG controller's command; damping: the policy commands the dampers)")
-    parser.add_argument("--lqg-gain", default=None,
-                        help="with --action lqg_residual: a python -m train.fit_gain file whose fitted gain the LQG uses "
-                             "(default: the profile's)")
-    parser.add_argument("--stroke-penalty", type=float, default=None,
-                        help="CabRide stroke_penalty= of the training environment (default: the profile's, else the environment's; "
-                             "train.evaluate always scores on the environment's default)")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="episode length in s (default: the environment's 10 s)"
+    )
+    parser.add_argument(
+        "--history",
+        type=int,
+        default=None,
+        help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)",
+    )
+    parser.add_argument(
+        "--observation",
+        choices=("sensors", "estimated", "privileged"),
+        default=None,
+        help="CabRide observation= (default: the profile's; estimated: the sensors and a Kalman filter's state "
+        "estimate; privileged: a diagnostic that also sees the simulator's state)",
+    )
+    parser.add_argument(
+        "--action",
+        choices=("damping", "lqg_residual"),
+        default=None,
+        help="CabRide action= (default: the profile's, lqg_residual: the policy's action is added to the "
+        "LQG controller's command; damping: the policy commands the dampers)",
+    )
+    parser.add_argument(
+        "--lqg-gain",
+        default=None,
+        help="with --action lqg_residual: a python -m train.fit_gain file whose fitted gain the LQG uses "
+        "(default: the profile's)",
+    )
+    parser.add_argument(
+        "--stroke-penalty",
+        type=float,
+        default=None,
+        help="CabRide stroke_penalty= of the training environment (default: the profile's, else the environment's; "
+        "train.evaluate always scores on the environment's default)",
+    )
     parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
-    parser.add_argument("--reward-scale", choices=("none", "road"), default=None,
-                        help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)")
+    parser.add_argument(
+        "--reward-scale",
+        choices=("none", "road"),
+        default=None,
+        help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
@@ -232,9 +309,18 @@ def main(argv=None) -> int:
     if args.stroke_penalty is not None and not (np.isfinite(args.stroke_penalty) and args.stroke_penalty >= 0):
         print(f"train: error: --stroke-penalty must be finite and >= 0, got {args.stroke_penalty}", file=sys.stderr)
         return 2
-    env_given = {k: v for k, v in (("duration", args.duration), ("history", args.history), ("observation", args.observation),
-                               ("action", args.action), ("stroke_penalty", args.stroke_penalty), ("lqg_gain", args.lqg_gain))
-                 if v is not None}
+    env_given = {
+        k: v
+        for k, v in (
+            ("duration", args.duration),
+            ("history", args.history),
+            ("observation", args.observation),
+            ("action", args.action),
+            ("stroke_penalty", args.stroke_penalty),
+            ("lqg_gain", args.lqg_gain),
+        )
+        if v is not None
+    }
     profile["env"] = {**profile.get("env", {}), **env_given}
     if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
@@ -255,15 +341,24 @@ def main(argv=None) -> int:
         from envs.core import CabRideConfig
 
         # the whole environment config (a run.json from before an option existed: that option's default)
-        env = {**json.loads(json.dumps(dataclasses.asdict(CabRideConfig()))), **saved.get("env", saved.get("settings", {}).get("env", {}))}
+        env = {
+            **json.loads(json.dumps(dataclasses.asdict(CabRideConfig()))),
+            **saved.get("env", saved.get("settings", {}).get("env", {})),
+        }
         clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in env_given.items() if env[k] != v]
         if clash:
-            print(f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment", file=sys.stderr)
+            print(
+                f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment",
+                file=sys.stderr,
+            )
             return 2
         profile["env"] = env
         saved_gamma = saved.get("settings", {}).get("gamma")
         if args.gamma is not None and saved_gamma is not None and args.gamma != saved_gamma:
-            print(f"train: error: --resume: --gamma {args.gamma} (the run has {saved_gamma}): the checkpoint was trained with the run's", file=sys.stderr)
+            print(
+                f"train: error: --resume: --gamma {args.gamma} (the run has {saved_gamma}): the checkpoint was trained with the run's",
+                file=sys.stderr,
+            )
             return 2
         for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale), ("gamma", args.gamma)):
             if given is None and key in saved.get("settings", {}):
@@ -271,9 +366,14 @@ def main(argv=None) -> int:
     elif profile["env"].get("action") == "lqg_residual" and "lqg_weights" not in profile["env"]:
         gain = profile["env"].get("lqg_gain")
         try:  # the weights the gain file's fit started from (its filter's design), else the teacher's
-            profile["env"]["lqg_weights"] = json.loads(Path(gain).read_text())["lqg_weights"] if gain else teacher_lqg_weights()
+            profile["env"]["lqg_weights"] = (
+                json.loads(Path(gain).read_text())["lqg_weights"] if gain else teacher_lqg_weights()
+            )
         except (OSError, ValueError, KeyError) as err:
-            print(f"train: error: --lqg-gain {gain}: not a train.fit_gain file ({type(err).__name__}: {err})", file=sys.stderr)
+            print(
+                f"train: error: --lqg-gain {gain}: not a train.fit_gain file ({type(err).__name__}: {err})",
+                file=sys.stderr,
+            )
             return 2
 
     import torch
@@ -281,7 +381,9 @@ def main(argv=None) -> int:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.logger import configure
 
-    torch.set_num_threads(1)  # more threads spin against the JAX environment on a small CPU (14 ms vs 0.3 ms per forward)
+    torch.set_num_threads(
+        1
+    )  # more threads spin against the JAX environment on a small CPU (14 ms vs 0.3 ms per forward)
     ckpt, ckpt_norm = out / "checkpoint.zip", out / "checkpoint_vecnormalize.pkl"
     try:
         env = make_env(profile, args.seed, ckpt_norm if args.resume else None)
@@ -294,7 +396,14 @@ def main(argv=None) -> int:
     else:
         algo = make_algo(args.algo, env, profile, args.seed, out)
         if profile.get("imitate") and args.algo == "ppo":
-            imitate(algo, env, profile["imitate"], profile["imitate_episodes"], profile["gamma"], log=lambda m: print(m, file=sys.stderr))
+            imitate(
+                algo,
+                env,
+                profile["imitate"],
+                profile["imitate_episodes"],
+                profile["gamma"],
+                log=lambda m: print(m, file=sys.stderr),
+            )
     formats = ["csv"]
     try:
         import tensorboard  # noqa: F401
@@ -303,7 +412,13 @@ def main(argv=None) -> int:
     except ImportError:
         pass
     algo.set_logger(configure(str(out), formats))
-    run = {"profile": args.profile, "algo": args.algo, "seed": args.seed, "settings": profile, "env": dataclasses.asdict(env.get_attr("config")[0])}
+    run = {
+        "profile": args.profile,
+        "algo": args.algo,
+        "seed": args.seed,
+        "settings": profile,
+        "env": dataclasses.asdict(env.get_attr("config")[0]),
+    }
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
 
     def save_checkpoint():
@@ -324,11 +439,18 @@ def main(argv=None) -> int:
     remaining = max(0, profile["timesteps"] - algo.num_timesteps)
     t0 = time.perf_counter()
     try:
-        algo.learn(total_timesteps=remaining, callback=Checkpoints(), progress_bar=not args.no_progress,
-                   reset_num_timesteps=not args.resume)
+        algo.learn(
+            total_timesteps=remaining,
+            callback=Checkpoints(),
+            progress_bar=not args.no_progress,
+            reset_num_timesteps=not args.resume,
+        )
     except KeyboardInterrupt:
         save_checkpoint()
-        print(f"\ninterrupted at {algo.num_timesteps} steps: checkpoint saved in {out} (continue with --resume)", file=sys.stderr)
+        print(
+            f"\ninterrupted at {algo.num_timesteps} steps: checkpoint saved in {out} (continue with --resume)",
+            file=sys.stderr,
+        )
         return 130
     save_checkpoint()
     atomic_save(lambda p: algo.save(str(p)), out / "policy.zip")

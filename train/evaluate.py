@@ -51,7 +51,18 @@ from .fit_gain import DEFAULT_OUT as DEFAULT_FITTED
 from .optim import adam_keep_best
 from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
 
-CONTROLLERS = ("policy", "passive_nominal", "passive_tuned", "skyhook_tuned", "groundhook_tuned", "hybrid_tuned", "lqg_tuned", "lqg_teacher", "lqg_fitted", "bound")
+CONTROLLERS = (
+    "policy",
+    "passive_nominal",
+    "passive_tuned",
+    "skyhook_tuned",
+    "groundhook_tuned",
+    "hybrid_tuned",
+    "lqg_tuned",
+    "lqg_teacher",
+    "lqg_fitted",
+    "bound",
+)
 CLASSES, SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)
 
 
@@ -72,9 +83,18 @@ def parse_seeds(text: str) -> list[int]:
 
 def evaluation_roads(config, seeds):
     sampler = EpisodeSampler(config)
-    draws = [sampler.draw(np.random.default_rng(0), {"road_class": CLASSES[s % 3], "speed": SPEEDS[(s // 3) % 3], "road_seed": s}) for s in seeds]
-    return (jnp.asarray(np.stack([d[0] for d in draws])), jnp.asarray([d[1] for d in draws], jnp.float32),
-            jnp.asarray([d[2] for d in draws], jnp.float32), [d[3] for d in draws])
+    draws = [
+        sampler.draw(
+            np.random.default_rng(0), {"road_class": CLASSES[s % 3], "speed": SPEEDS[(s // 3) % 3], "road_seed": s}
+        )
+        for s in seeds
+    ]
+    return (
+        jnp.asarray(np.stack([d[0] for d in draws])),
+        jnp.asarray([d[1] for d in draws], jnp.float32),
+        jnp.asarray([d[2] for d in draws], jnp.float32),
+        [d[3] for d in draws],
+    )
 
 
 def run_episodes(spec, params, act, keys, gd0, speed):
@@ -94,7 +114,9 @@ def run_episodes(spec, params, act, keys, gd0, speed):
         out["stroke"].append(np.asarray(info.strokes))
         out["reward"].append(np.asarray(r))
         out["az"].append(np.asarray(seat(state)))
-        out["action"].append(np.asarray(state.last_action))  # as applied: clipped, the LQG's command added for lqg_residual
+        out["action"].append(
+            np.asarray(state.last_action)
+        )  # as applied: clipped, the LQG's command added for lqg_residual
     return {k: np.stack(v, axis=1) for k, v in out.items()}  # (roads, steps, ...)
 
 
@@ -161,7 +183,11 @@ class LearnedPolicy:
         if algo is None:
             raise ValueError(f"{path}: not a PPO or SAC policy file")
         self.algo = algo
-        norm = path.with_name("vecnormalize.pkl") if path.name == "policy.zip" else path.with_name(path.stem + "_vecnormalize.pkl")
+        norm = (
+            path.with_name("vecnormalize.pkl")
+            if path.name == "policy.zip"
+            else path.with_name(path.stem + "_vecnormalize.pkl")
+        )
         self.norm = pickle.loads(norm.read_bytes()) if norm.exists() else None
         # the observation options it was trained with (run.json of python -m train), for the evaluation env
         run = path.with_name("run.json")
@@ -171,7 +197,9 @@ class LearnedPolicy:
             raise ValueError(f"{run}: not valid JSON ({err})") from None
         observation = env.get("observation", "sensors")
         if observation == "full":  # the reference policies read the sensor blocks
-            raise ValueError(f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'")
+            raise ValueError(
+                f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'"
+            )
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
         # what its action means: a damping command, or a residual on the LQG of these weights
         self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain") if k in env}
@@ -180,7 +208,9 @@ class LearnedPolicy:
         """A clear error when the policy's observation does not match the environment's."""
         shape = tuple(self.algo.observation_space.shape)
         if shape != (spec.obs_size,):
-            raise ValueError(f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) (history={spec.config.history})")
+            raise ValueError(
+                f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) (history={spec.config.history})"
+            )
 
     def __call__(self, obs):
         if self.norm is not None:
@@ -194,7 +224,15 @@ def reference(spec, params, name, gains):
     return lambda obs: f(jnp.asarray(obs))
 
 
-def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=200, log=print, duration=None, fitted_path=DEFAULT_FITTED):
+def evaluate(
+    policy_path,
+    seeds,
+    baselines_path=DEFAULT_BASELINES,
+    bound_iters=200,
+    log=print,
+    duration=None,
+    fitted_path=DEFAULT_FITTED,
+):
     learned = LearnedPolicy(policy_path) if policy_path is not None else None
     options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
     config = make_config(**options) if duration is None else make_config(duration=duration, **options)
@@ -202,7 +240,11 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
     if learned is not None:
         learned.check(spec)  # (the action options do not change the observation)
     # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
-    policy_env = (spec, params) if learned is None else core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))[1:]
+    policy_env = (
+        (spec, params)
+        if learned is None
+        else core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))[1:]
+    )
     keys, gd0, speed, roads = evaluation_roads(config, seeds)
     tuned = json.loads(Path(baselines_path).read_text())["controllers"] if Path(baselines_path).exists() else None
     if tuned is None:
@@ -214,9 +256,13 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         acts["lqg_tuned"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["gains"]))
         if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
             acts["lqg_teacher"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
-    if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped closed loop
+    if (
+        fitted_path is not None and Path(fitted_path).exists()
+    ):  # python -m train.fit_gain: K fitted to the clipped closed loop
         fitted = json.loads(Path(fitted_path).read_text())
-        design = lqg_params(spec, params, {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]})
+        design = lqg_params(
+            spec, params, {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]}
+        )
         K = jnp.asarray(core.load_lqg_gain(fitted_path, design["K"].shape), jnp.float32)
         acts["lqg_fitted"] = LqgPolicy(spec, params, {**design, "K": K})
     if learned is not None:
@@ -248,18 +294,25 @@ def evaluate(policy_path, seeds, baselines_path=DEFAULT_BASELINES, bound_iters=2
         entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
         result["controllers"][name] = entry
     # the least stroke any damper setting gives, for scale: every damper held at its maximum
-    stiff = run_episodes(spec, params, lambda obs: np.ones((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed)
+    stiff = run_episodes(
+        spec, params, lambda obs: np.ones((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed
+    )
     result["max_stroke_at_max_damping"] = _by_class(roads, summarise(stiff, config, config.dt)["max_stroke"])
     c = result["controllers"]
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
-        c["policy"]["gap_closed"] = float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
+        c["policy"]["gap_closed"] = (
+            float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
+        )
     return result, runs, (spec, params, keys, gd0, speed, acts, policy_env)
 
 
 def _by_class(roads, values):
     """The largest of ``values`` (one per road) on each road class."""
-    return {cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls)) for cls in sorted({r["road_class"] for r in roads})}
+    return {
+        cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls))
+        for cls in sorted({r["road_class"] for r in roads})
+    }
 
 
 def run_episodes_open_loop(spec, params, actions, keys, gd0, speed):
@@ -269,20 +322,34 @@ def run_episodes_open_loop(spec, params, actions, keys, gd0, speed):
 
 
 def table(result) -> str:
-    rows = [f"| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] | worst road [mm] | over limit [s] | reward/step |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] | worst road [mm] | over limit [s] | reward/step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, c in result["controllers"].items():
-        rows.append(f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
-                    f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
-                    f"{c['time_over_limit']:.2f} | {c['mean_reward']:.4f} |")
+        rows.append(
+            f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
+            f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
+            f"{c['time_over_limit']:.2f} | {c['mean_reward']:.4f} |"
+        )
     if "gap_closed" in result["controllers"].get("policy", {}):
         g = result["controllers"]["policy"]["gap_closed"]
-        rows.append(f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else "")
+        rows.append(
+            f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else ""
+        )
     classes = result.get("max_stroke_at_max_damping", {})
     if classes:
-        rows.append("\nmax stroke [mm] by road class: " + "; ".join(
-            f"{name} " + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in c["max_stroke_by_class"].items()) for name, c in result["controllers"].items()))
-        rows.append("every damper at its maximum (the least stroke a fixed setting gives): " + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in classes.items()))
+        rows.append(
+            "\nmax stroke [mm] by road class: "
+            + "; ".join(
+                f"{name} " + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in c["max_stroke_by_class"].items())
+                for name, c in result["controllers"].items()
+            )
+        )
+        rows.append(
+            "every damper at its maximum (the least stroke a fixed setting gives): "
+            + ", ".join(f"{k} {1e3 * v:.0f}" for k, v in classes.items())
+        )
     return "\n".join(rows)
 
 
@@ -315,9 +382,16 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
 
     speed = 40 * core.KMH
     t = dt * np.arange(spec.config.n_steps + 1)
-    bump_road = np.asarray(road_mod.channels_from_tracks(lambda s: road_mod.bump(s, 0.06, 1.0, 1.0, t0=6.0),
-                                                         lambda s: road_mod.bump(s, 0.06, 1.0, 1.0, t0=6.0),
-                                                         speed, np.asarray(spec.x_tyre), np.asarray(spec.y_tyre), t))
+    bump_road = np.asarray(
+        road_mod.channels_from_tracks(
+            lambda s: road_mod.bump(s, 0.06, 1.0, 1.0, t0=6.0),
+            lambda s: road_mod.bump(s, 0.06, 1.0, 1.0, t0=6.0),
+            speed,
+            np.asarray(spec.x_tyre),
+            np.asarray(spec.y_tyre),
+            t,
+        )
+    )
     fig = Figure(figsize=(8, 3.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
@@ -337,7 +411,7 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
         for _ in range(n_trace):
             obs, st, *_ = step(st, jnp.asarray(np.asarray(act(np.asarray(obs)[None]))[0]))
             az.append(float(params.seat_rows[2] @ st.sim.qdd))
-        ax.plot(t[1:n_trace + 1], az, label=name, lw=1)
+        ax.plot(t[1 : n_trace + 1], az, label=name, lw=1)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("seat vertical acceleration [m/s²]")
     ax.set_title("60 mm bump at 40 km/h")
@@ -349,15 +423,26 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
         import csv
 
         rows = list(csv.DictReader(progress.open()))
-        pts = [(float(r["time/total_timesteps"]), float(r["rollout/ep_rew_mean"])) for r in rows if r.get("rollout/ep_rew_mean")]
+        pts = [
+            (float(r["time/total_timesteps"]), float(r["rollout/ep_rew_mean"]))
+            for r in rows
+            if r.get("rollout/ep_rew_mean")
+        ]
         if pts:
             fig = Figure(figsize=(6, 3.5), layout="constrained")
             FigureCanvasAgg(fig)
             ax = fig.add_subplot()
             steps, ret = (np.asarray(v) for v in zip(*pts))
             ax.plot(steps, ret, lw=0.8, alpha=0.35, label="mean of the last episodes (random roads)")
-            w = min(25, len(ret))  # the returns swing with the roads' classes and speeds: a running mean shows the trend
-            ax.plot(steps[w - 1:], np.convolve(ret, np.ones(w) / w, mode="valid"), lw=2, label=f"running mean over {w} logs")
+            w = min(
+                25, len(ret)
+            )  # the returns swing with the roads' classes and speeds: a running mean shows the trend
+            ax.plot(
+                steps[w - 1 :],
+                np.convolve(ret, np.ones(w) / w, mode="valid"),
+                lw=2,
+                label=f"running mean over {w} logs",
+            )
             ax.legend(fontsize=8, loc="lower right")
             ax.set_xlabel("environment steps")
             ax.set_ylabel("episode return (environment reward)")
@@ -368,20 +453,35 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("policy", nargs="?", help="DIR/policy.zip from python -m train (omit to evaluate the baselines only)")
-    parser.add_argument("--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)")
+    parser.add_argument(
+        "policy", nargs="?", help="DIR/policy.zip from python -m train (omit to evaluate the baselines only)"
+    )
+    parser.add_argument(
+        "--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)"
+    )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--baselines", default=str(DEFAULT_BASELINES), help="tuned baselines file")
-    parser.add_argument("--fitted", default=str(DEFAULT_FITTED), help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row)")
+    parser.add_argument(
+        "--fitted",
+        default=str(DEFAULT_FITTED),
+        help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row)",
+    )
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
     args = parser.parse_args(argv)
-    log = (lambda msg: print(msg, file=sys.stderr))
+    log = lambda msg: print(msg, file=sys.stderr)
     try:
         seeds = parse_seeds(args.seeds)
-        result, runs, ctx = evaluate(args.policy, seeds, args.baselines, args.bound_iters, log=log, duration=args.duration,
-                                     fitted_path=args.fitted)
+        result, runs, ctx = evaluate(
+            args.policy,
+            seeds,
+            args.baselines,
+            args.bound_iters,
+            log=log,
+            duration=args.duration,
+            fitted_path=args.fitted,
+        )
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2

@@ -83,27 +83,45 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=60)
     parser.add_argument("--roads", type=int, default=64, help="training roads (seeds from 20000)")
     parser.add_argument("--duration", type=float, default=10.0, help="episode length in s")
-    parser.add_argument("--stroke-penalty", type=float, default=25.0, help="bump-stop penalty of the fitted cost (the environment's is 10)")
+    parser.add_argument(
+        "--stroke-penalty",
+        type=float,
+        default=25.0,
+        help="bump-stop penalty of the fitted cost (the environment's is 10)",
+    )
     parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
-    for name, value, ok in (("--iters", args.iters, args.iters >= 1), ("--roads", args.roads, args.roads >= 1),
-                            ("--duration", args.duration, np.isfinite(args.duration) and args.duration > 0),
-                            ("--stroke-penalty", args.stroke_penalty, np.isfinite(args.stroke_penalty) and args.stroke_penalty >= 0),
-                            ("--lr", args.lr, np.isfinite(args.lr) and args.lr > 0)):
+    for name, value, ok in (
+        ("--iters", args.iters, args.iters >= 1),
+        ("--roads", args.roads, args.roads >= 1),
+        ("--duration", args.duration, np.isfinite(args.duration) and args.duration > 0),
+        ("--stroke-penalty", args.stroke_penalty, np.isfinite(args.stroke_penalty) and args.stroke_penalty >= 0),
+        ("--lr", args.lr, np.isfinite(args.lr) and args.lr > 0),
+    ):
         if not ok:
             print(f"fit_gain: error: {name} must be positive (a penalty may be 0), got {value}", file=sys.stderr)
             return 2
     from .__main__ import teacher_lqg_weights
 
     weights = teacher_lqg_weights()
-    config = make_config(observation="estimated", action="lqg_residual", lqg_weights=tuple(weights), duration=args.duration,
-                         stroke_penalty=args.stroke_penalty)
+    config = make_config(
+        observation="estimated",
+        action="lqg_residual",
+        lqg_weights=tuple(weights),
+        duration=args.duration,
+        stroke_penalty=args.stroke_penalty,
+    )
     t0 = time.perf_counter()
     K, K0, costs = fit(config, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr))
-    result = {"K": K.tolist(), "lqg_weights": weights, "cost_start": costs[0], "cost_best": min(costs),
-              "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr")},
-              "minutes": (time.perf_counter() - t0) / 60}
+    result = {
+        "K": K.tolist(),
+        "lqg_weights": weights,
+        "cost_start": costs[0],
+        "cost_best": min(costs),
+        "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr")},
+        "minutes": (time.perf_counter() - t0) / 60,
+    }
     tmp = args.out.with_name(f".{args.out.name}.tmp")
     tmp.write_text(json.dumps(result) + "\n")
     tmp.replace(args.out)

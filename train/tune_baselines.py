@@ -40,10 +40,19 @@ def training_roads(config: core.CabRideConfig, n_roads: int, seed_base: int = TR
     sampler = EpisodeSampler(config)
     classes = itertools.cycle(config.road_classes)
     speeds = np.linspace(*config.speed_range, n_roads)
-    draws = [sampler.draw(np.random.default_rng(0), {"road_class": next(classes), "speed": float(s), "road_seed": seed_base + i})
-             for i, s in enumerate(speeds)]
+    draws = [
+        sampler.draw(
+            np.random.default_rng(0), {"road_class": next(classes), "speed": float(s), "road_seed": seed_base + i}
+        )
+        for i, s in enumerate(speeds)
+    ]
     keys = jnp.asarray(np.stack([d[0] for d in draws]))
-    return keys, jnp.asarray([d[1] for d in draws], jnp.float32), jnp.asarray([d[2] for d in draws], jnp.float32), [d[3] for d in draws]
+    return (
+        keys,
+        jnp.asarray([d[1] for d in draws], jnp.float32),
+        jnp.asarray([d[2] for d in draws], jnp.float32),
+        [d[3] for d in draws],
+    )
 
 
 def episode_score(spec, params, act, cstate, key, gd0, speed):
@@ -83,7 +92,9 @@ def grid_search(spec, params, name, grid: dict, roads):
     ``lqg``: one design per point, its arrays stacked)."""
     n = spec.n_dampers
     if name == "lqg":
-        designs = [lqg_params(spec, params, {k: v[i] for k, v in grid.items()}) for i in range(len(next(iter(grid.values()))))]
+        designs = [
+            lqg_params(spec, params, {k: v[i] for k, v in grid.items()}) for i in range(len(next(iter(grid.values()))))
+        ]
         gains = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *designs)
     else:
         gains = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32)[:, None], (len(v), n)) for k, v in grid.items()}
@@ -101,7 +112,11 @@ def grids(params, n: int) -> dict:
         "passive": {"c": c},
         "skyhook": {"c_sky": gain},
         "groundhook": {"c_gnd": gain},
-        "hybrid": {"c_sky": np.array([x[0] for x in hyb]), "c_gnd": np.array([x[1] for x in hyb]), "alpha": np.array([x[2] for x in hyb])},
+        "hybrid": {
+            "c_sky": np.array([x[0] for x in hyb]),
+            "c_gnd": np.array([x[1] for x in hyb]),
+            "alpha": np.array([x[2] for x in hyb]),
+        },
         "lqg": {"stroke_weight": np.repeat(lqg_w, len(lqg_w)), "force_weight": np.tile(lqg_w, len(lqg_w))},
     }
 
@@ -109,22 +124,40 @@ def grids(params, n: int) -> dict:
 def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=print) -> dict:
     spec, params = core.make(config)
     roads = training_roads(config, n_roads)
-    result = {"config": {"model": config.model, "road_classes": list(config.road_classes), "speed_range": list(config.speed_range),
-                         "duration": config.duration, "damper_lag": config.damper_lag, "stroke_limit": config.stroke_limit},
-              "training_roads": roads[3], "score": "mean reward per step", "controllers": {}}
+    result = {
+        "config": {
+            "model": config.model,
+            "road_classes": list(config.road_classes),
+            "speed_range": list(config.speed_range),
+            "duration": config.duration,
+            "damper_lag": config.damper_lag,
+            "stroke_limit": config.stroke_limit,
+        },
+        "training_roads": roads[3],
+        "score": "mean reward per step",
+        "controllers": {},
+    }
     for name, grid in grids(params, n_grid).items():
         t0 = time.perf_counter()
         reward, rms, scaled = (np.asarray(a) for a in grid_search(spec, params, name, grid, roads))
         best = int(np.argmax(reward))
         gains = {k: float(v[best]) for k, v in grid.items()}
-        result["controllers"][name] = {"gains": gains, "mean_reward": float(reward[best]), "weighted_rms": float(rms[best]),
-                                       "grid_points": len(reward)}
-        log(f"{name:<11} best {gains} mean reward {reward[best]:.4f}, seat Wk rms {rms[best]:.4f} m/s² "
-            f"({len(reward)} points x {n_roads} roads, {time.perf_counter() - t0:.1f} s)")
+        result["controllers"][name] = {
+            "gains": gains,
+            "mean_reward": float(reward[best]),
+            "weighted_rms": float(rms[best]),
+            "grid_points": len(reward),
+        }
+        log(
+            f"{name:<11} best {gains} mean reward {reward[best]:.4f}, seat Wk rms {rms[best]:.4f} m/s² "
+            f"({len(reward)} points x {n_roads} roads, {time.perf_counter() - t0:.1f} s)"
+        )
         if name == "lqg":  # the imitation teacher of python -m train: tuned for the road-scaled reward it trains on
             t = int(np.argmax(scaled))
             result["controllers"][name]["teacher_gains"] = {k: float(v[t]) for k, v in grid.items()}
-            log(f"{'':<11} teacher (road-scaled reward) {result['controllers'][name]['teacher_gains']}, seat Wk rms {rms[t]:.4f} m/s²")
+            log(
+                f"{'':<11} teacher (road-scaled reward) {result['controllers'][name]['teacher_gains']}, seat Wk rms {rms[t]:.4f} m/s²"
+            )
     return result
 
 

@@ -70,9 +70,7 @@ def skew(r):
     xp = array_namespace(r)
     x, y, z = r[..., 0], r[..., 1], r[..., 2]
     o = xp.zeros_like(x)
-    return xp.stack(
-        [xp.stack([o, -z, y], -1), xp.stack([z, o, -x], -1), xp.stack([-y, x, o], -1)], -2
-    )
+    return xp.stack([xp.stack([o, -z, y], -1), xp.stack([z, o, -x], -1), xp.stack([-y, x, o], -1)], -2)
 
 
 def lever_jacobian(r):

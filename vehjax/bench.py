@@ -53,7 +53,7 @@ import platform
 import subprocess
 import sys
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -84,8 +84,15 @@ class Row:
         return None if self.work is None else self.work / self.seconds
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "n": self.n, "seconds": self.seconds, "steps_per_s": self.steps_per_s,
-                "ratio": self.ratio, "vs": self.vs, "note": self.note}
+        return {
+            "name": self.name,
+            "n": self.n,
+            "seconds": self.seconds,
+            "steps_per_s": self.steps_per_s,
+            "ratio": self.ratio,
+            "vs": self.vs,
+            "note": self.note,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,10 +113,12 @@ class Settings:
     min_sample_s: float  # a timed sample repeats fast calls until it lasts this long
 
     @staticmethod
-    def make(quick: bool) -> "Settings":
+    def make(quick: bool) -> Settings:
         if quick:
             return Settings(True, 500, (1, 64, 256), 200, 4, (64,), (16,), 16, 20, 3, 200, 2, None, 0.05)
-        return Settings(False, 10_000, (1, 64, 1024, 4096), 1000, 32, (64, 1024), (64, 4096), 64, 50, 10, 1000, 5, 1024, 0.2)
+        return Settings(
+            False, 10_000, (1, 64, 1024, 4096), 1000, 32, (64, 1024), (64, 4096), 64, 50, 10, 1000, 5, 1024, 0.2
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -129,7 +138,9 @@ def _sample(fn: Callable[[], object], number: int) -> float:
     return dt
 
 
-def measure(fns: dict[str, Callable[[], object]], repeats: int, min_sample_s: float = 0.1, budget_s: float = 40.0) -> dict[str, float]:
+def measure(
+    fns: dict[str, Callable[[], object]], repeats: int, min_sample_s: float = 0.1, budget_s: float = 40.0
+) -> dict[str, float]:
     """Best time of one call of each function. Warm-up call first; then up to ``repeats`` rounds
     in which every function is timed once (interleaved, so a burst of load hits all of them
     alike; a function slower than ``budget_s / repeats`` gets fewer rounds, at least 2); calls
@@ -195,7 +206,7 @@ def machine_info(settings: Settings) -> dict:
 # The model and roads
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _truck():
     import vehjax
 
@@ -212,7 +223,7 @@ def _roads(n: int, steps: int, seed: int = 0) -> np.ndarray:
     out = []
     with jax.enable_x64(True):
         for start in range(0, n, 1024):  # in chunks: the generator's FFT grid is large
-            out.append(np.asarray(road.iso8608_channels_batch(keys[start:start + 1024], "C", SPEED, DT, steps, x, y)))
+            out.append(np.asarray(road.iso8608_channels_batch(keys[start : start + 1024], "C", SPEED, DT, steps, x, y)))
     return np.concatenate(out)
 
 
@@ -252,7 +263,7 @@ def numpy_matrices(topology, params):
         J = np.zeros((G.shape[0], 3, n))
         for k, b in enumerate(owner):
             if b >= 0:
-                J[k, :, 6 * b:6 * b + 6] = G[k]
+                J[k, :, 6 * b : 6 * b + 6] = G[k]
         return J
 
     body, mount = params["body"], params["mount"]
@@ -266,8 +277,8 @@ def numpy_matrices(topology, params):
     C = np.einsum("man,ma,mak->nk", B, mount["damping"], B)
     M = np.zeros((n, n))
     for b in range(nb):
-        M[6 * b:6 * b + 3, 6 * b:6 * b + 3] = body["mass"][b] * np.eye(3)
-        M[6 * b + 3:6 * b + 6, 6 * b + 3:6 * b + 6] = body["inertia"][b]
+        M[6 * b : 6 * b + 3, 6 * b : 6 * b + 3] = body["mass"][b] * np.eye(3)
+        M[6 * b + 3 : 6 * b + 6, 6 * b + 3 : 6 * b + 6] = body["inertia"][b]
     return M, C, K
 
 
@@ -301,13 +312,24 @@ def bench_assembly(s: Settings) -> list[Row]:
         for a, b in ((M, Mn), (C, Cn), (K, Kn)):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9 * np.abs(b).max())
         params_list = [jax.tree_util.tree_map(lambda a, i=i: a[i], variants) for i in range(n)]
-        times = measure({
-            "jax": lambda: compiled(pj),
-            "numpy": lambda: [numpy_matrices(topo, p) for p in params_list],
-        }, s.repeats, s.min_sample_s)
+        times = measure(
+            {
+                "jax": lambda: compiled(pj),
+                "numpy": lambda: [numpy_matrices(topo, p) for p in params_list],
+            },
+            s.repeats,
+            s.min_sample_s,
+        )
     return [
         Row("assembly/jax-vmap", n, times["jax"], n, note="float64; M, C, K of every variant in one jitted vmap call"),
-        Row("assembly/numpy-loop", n, times["numpy"], n, vs=f"assembly/jax-vmap@{n}", note="float64; Python loop, NumPy einsum per variant"),
+        Row(
+            "assembly/numpy-loop",
+            n,
+            times["numpy"],
+            n,
+            vs=f"assembly/jax-vmap@{n}",
+            note="float64; Python loop, NumPy einsum per variant",
+        ),
         Row("compile/assembly-jax-vmap", n, t_compile, None, vs=f"assembly/jax-vmap@{n}"),
     ]
 
@@ -350,7 +372,9 @@ class NumpySim:
         dc0, dc1 = c0 - s.c_nom, c1 - s.c_nom
         road_v = udot @ self.lT
         g0 = dc0 * (x @ T["V"] - road_v)
-        return x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + g0 @ T["E0"] - (dc1 * road_v) @ T["E1"], dc1
+        return x @ T["Phi"] + u0 @ T["Gu0"] + u1 @ T["Gu1"] + udot @ T["Gv"] + g0 @ T["E0"] - (dc1 * road_v) @ T[
+            "E1"
+        ], dc1
 
     def step(self, state, u0, u1, command):
         T = self.T
@@ -432,7 +456,9 @@ def _solve_ivp_run(sys, road, steps):
         return A @ x + Bu @ (road[k] + slope[k] * (t - k * DT)) + Bv @ slope[k]
 
     t_eval = np.arange(steps + 1) * DT
-    sol = solve_ivp(rhs, (0.0, steps * DT), np.zeros(2 * n), method="RK45", t_eval=t_eval, rtol=1e-6, atol=1e-9, max_step=DT)
+    sol = solve_ivp(
+        rhs, (0.0, steps * DT), np.zeros(2 * n), method="RK45", t_eval=t_eval, rtol=1e-6, atol=1e-9, max_step=DT
+    )
     return sol.y.T
 
 
@@ -451,7 +477,10 @@ def _check_numpy_reference(steps: int = 100):
         with jax.enable_x64(True):
             traj = rollout(sys, disc, cfg, jnp.asarray(road), control.passive(), {"c": jnp.asarray(command)})
             x = np.asarray(traj.x)
-        for what, ref in (("", nps.run_one(road, command)), (" (open loop)", nps.run_loop_open(road[None], nps.schedule(command, steps))[0])):
+        for what, ref in (
+            ("", nps.run_one(road, command)),
+            (" (open loop)", nps.run_loop_open(road[None], nps.schedule(command, steps))[0]),
+        ):
             err = np.abs(x - ref).max() / np.abs(ref).max()
             if not err < 1e-9:
                 raise RuntimeError(f"NumPy reference{what} differs from the JAX rollout: relative error {err:.2e}")
@@ -482,7 +511,12 @@ def _sim_functions(sys, disc, steps):
     def bare_store(X0, Phi):
         return jax.lax.scan(lambda X, _: (X @ Phi.T, X), X0, None, length=steps)
 
-    return cfg, {"traj": jax.jit(traj), "final": jax.jit(final), "bare": jax.jit(bare), "bare_store": jax.jit(bare_store)}
+    return cfg, {
+        "traj": jax.jit(traj),
+        "final": jax.jit(final),
+        "bare": jax.jit(bare),
+        "bare_store": jax.jit(bare_store),
+    }
 
 
 def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list[Row]:
@@ -509,8 +543,12 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             X0 = jnp.full((N, Phi.shape[0]), 1e-3, dtype)
             work = N * steps
             compiled, tc = {}, {}
-            for k, args in (("traj", (sysj, discj, cp, roads)), ("final", (sysj, discj, cp, roads)),
-                            ("bare", (X0, Phi)), ("bare_store", (X0, Phi))):
+            for k, args in (
+                ("traj", (sysj, discj, cp, roads)),
+                ("final", (sysj, discj, cp, roads)),
+                ("bare", (X0, Phi)),
+                ("bare_store", (X0, Phi)),
+            ):
                 if k in ("final", "bare_store") and N < 1024 and not s.quick:
                     continue
                 tc[k], compiled[k] = compile_seconds(fns[k], *args)
@@ -535,29 +573,92 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             t = measure(calls, s.repeats, s.min_sample_s)
             bare_key = f"limit/bare-product{tag}@{N}"
             jax_key = f"sim/jax{tag}@{N}"
-            rows.append(Row(f"limit/bare-product{tag}", N, t["bare"], work, note=f"{dname}; X ({N}, {Phi.shape[0]}) @ Phi.T, {steps} times in lax.scan"))
+            rows.append(
+                Row(
+                    f"limit/bare-product{tag}",
+                    N,
+                    t["bare"],
+                    work,
+                    note=f"{dname}; X ({N}, {Phi.shape[0]}) @ Phi.T, {steps} times in lax.scan",
+                )
+            )
             if "bare_store" in t:
-                rows.append(Row(f"limit/bare-product+store{tag}", N, t["bare_store"], work, vs=bare_key, note="the same, storing every X (a trajectory's memory traffic)"))
-            rows.append(Row(f"sim/jax{tag}", N, t["traj"], work, vs=bare_key, note=f"{dname}; jit(vmap(rollout)), whole trajectory returned"))
+                rows.append(
+                    Row(
+                        f"limit/bare-product+store{tag}",
+                        N,
+                        t["bare_store"],
+                        work,
+                        vs=bare_key,
+                        note="the same, storing every X (a trajectory's memory traffic)",
+                    )
+                )
+            rows.append(
+                Row(
+                    f"sim/jax{tag}",
+                    N,
+                    t["traj"],
+                    work,
+                    vs=bare_key,
+                    note=f"{dname}; jit(vmap(rollout)), whole trajectory returned",
+                )
+            )
             if "final" in t:
-                rows.append(Row(f"sim/jax-state-only{tag}", N, t["final"], work, vs=bare_key, note="the same stepping, final state returned (no trajectory stored)"))
+                rows.append(
+                    Row(
+                        f"sim/jax-state-only{tag}",
+                        N,
+                        t["final"],
+                        work,
+                        vs=bare_key,
+                        note="the same stepping, final state returned (no trajectory stored)",
+                    )
+                )
             rows.append(Row(f"compile/sim-jax{tag}", N, tc["traj"], None, vs=jax_key))
             if not baselines:
                 continue
             # NumPy per-environment loop: timed on at most numpy_loop_max_envs environments, scaled
             scale = N / k_env
-            note = f"{dname}; Python loop over environments and steps" + (f"; timed on {k_env} environments, x{scale:g}" if k_env < N else "")
+            note = f"{dname}; Python loop over environments and steps" + (
+                f"; timed on {k_env} environments, x{scale:g}" if k_env < N else ""
+            )
             rows.append(Row("sim/numpy-loop" + tag, N, t["loop"] * scale, work, vs=jax_key, note=note))
             if "loop_open" in t:
-                rows.append(Row("sim/numpy-loop-open" + tag, N, t["loop_open"] * scale, work, vs=jax_key,
-                                note=note + "; the JAX open-loop algorithm: coefficients and 4 x 4 inverses first, once"))
+                rows.append(
+                    Row(
+                        "sim/numpy-loop-open" + tag,
+                        N,
+                        t["loop_open"] * scale,
+                        work,
+                        vs=jax_key,
+                        note=note + "; the JAX open-loop algorithm: coefficients and 4 x 4 inverses first, once",
+                    )
+                )
             if "vec" in t:
-                rows.append(Row("sim/numpy-vectorised" + tag, N, t["vec"], work, vs=jax_key, note=f"{dname}; NumPy over all environments, Python loop over steps"))
+                rows.append(
+                    Row(
+                        "sim/numpy-vectorised" + tag,
+                        N,
+                        t["vec"],
+                        work,
+                        vs=jax_key,
+                        note=f"{dname}; NumPy over all environments, Python loop over steps",
+                    )
+                )
             if N == 1:
                 sys64, _ = _system(np.float64)
                 road64 = roads_np[0].astype(np.float64)
                 t_ivp = measure({"ivp": lambda: _solve_ivp_run(sys64, road64, steps)}, 1, 0.0)["ivp"]
-                rows.append(Row("sim/solve_ivp", 1, t_ivp, steps, vs=jax_key, note="float64; RK45, rtol 1e-6, atol 1e-9, max_step dt"))
+                rows.append(
+                    Row(
+                        "sim/solve_ivp",
+                        1,
+                        t_ivp,
+                        steps,
+                        vs=jax_key,
+                        note="float64; RK45, rtol 1e-6, atol 1e-9, max_step dt",
+                    )
+                )
     return rows
 
 
@@ -585,11 +686,20 @@ def bench_env(s: Settings) -> list[Row]:
         def run():
             for k in range(n_steps):
                 step(actions[k % len(actions)])
+
         return run
 
     t0 = time.perf_counter()
     gym.make("CabRide-v0").close()  # builds the shared spec/params (discretisation, a_ref) once
-    rows.append(Row("compile/env-construction", 1, time.perf_counter() - t0, None, note="first CabRide: model, discretisation, reference r.m.s. (shared by every later env)"))
+    rows.append(
+        Row(
+            "compile/env-construction",
+            1,
+            time.perf_counter() - t0,
+            None,
+            note="first CabRide: model, discretisation, reference r.m.s. (shared by every later env)",
+        )
+    )
     vec_keys = {}
     for N in s.env_sizes:
         actions = rng.uniform(-1, 1, (8, N, 4)).astype(np.float32)
@@ -597,17 +707,37 @@ def bench_env(s: Settings) -> list[Row]:
         t0 = time.perf_counter()
         env.reset(seed=0)
         env.step(actions[0])
-        rows.append(Row("compile/env-make_vec-first-step", N, time.perf_counter() - t0, None, note="first reset + step (compiles them)"))
+        rows.append(
+            Row(
+                "compile/env-make_vec-first-step",
+                N,
+                time.perf_counter() - t0,
+                None,
+                note="first reset + step (compiles them)",
+            )
+        )
         from envs.sb3 import CabRideVecEnv
 
         sb3 = CabRideVecEnv(num_envs=N)
         sb3.seed(0)
         sb3.reset()
         sb3.step(actions[0])
-        t = measure({"vec": timed_steps(env.step, actions, s.env_steps), "sb3": timed_steps(sb3.step, actions, s.env_steps)}, s.repeats, 0.0)
+        t = measure(
+            {"vec": timed_steps(env.step, actions, s.env_steps), "sb3": timed_steps(sb3.step, actions, s.env_steps)},
+            s.repeats,
+            0.0,
+        )
         key = f"env/make_vec@{N}"
         vec_keys[N] = key
-        rows.append(Row("env/make_vec", N, t["vec"] / s.env_steps, N, note="gym.make_vec: one jitted vmapped step; seconds per vector step"))
+        rows.append(
+            Row(
+                "env/make_vec",
+                N,
+                t["vec"] / s.env_steps,
+                N,
+                note="gym.make_vec: one jitted vmapped step; seconds per vector step",
+            )
+        )
         rows.append(Row("env/sb3", N, t["sb3"] / s.env_steps, N, vs=key, note="envs.sb3.CabRideVecEnv.step"))
         env.close()
         sb3.close()
@@ -618,10 +748,23 @@ def bench_env(s: Settings) -> list[Row]:
     t0 = time.perf_counter()
     sync.reset(seed=0)
     sync.step(actions[0])
-    rows.append(Row("compile/env-single-first-step", N, time.perf_counter() - t0, None, note="SyncVectorEnv: first reset + step"))
+    rows.append(
+        Row(
+            "compile/env-single-first-step", N, time.perf_counter() - t0, None, note="SyncVectorEnv: first reset + step"
+        )
+    )
     t = measure({"sync": timed_steps(sync.step, actions, s.sync_steps)}, s.repeats, 0.0)
     ref = vec_keys.get(N) or vec_keys[min(vec_keys, key=lambda m: abs(m - N))]
-    rows.append(Row("env/SyncVectorEnv", N, t["sync"] / s.sync_steps, N, vs=ref, note="gym.vector.SyncVectorEnv of gym.make('CabRide-v0'): a Python loop of jitted single steps"))
+    rows.append(
+        Row(
+            "env/SyncVectorEnv",
+            N,
+            t["sync"] / s.sync_steps,
+            N,
+            vs=ref,
+            note="gym.vector.SyncVectorEnv of gym.make('CabRide-v0'): a Python loop of jitted single steps",
+        )
+    )
     sync.close()
     if len(vec_keys) > 1:
         lo, hi = min(vec_keys), max(vec_keys)
@@ -665,18 +808,57 @@ def bench_grad(s: Settings) -> list[Row]:
 
         args = (theta, base, u, cp)
         unrolled = make_loss(unroll=GRAD_UNROLL)
-        fns = {"forward": jax.jit(make_loss()), "reverse": jax.jit(jax.grad(make_loss())),
-               f"forward-unroll{GRAD_UNROLL}": jax.jit(unrolled), f"reverse-unroll{GRAD_UNROLL}": jax.jit(jax.grad(unrolled))}
+        fns = {
+            "forward": jax.jit(make_loss()),
+            "reverse": jax.jit(jax.grad(make_loss())),
+            f"forward-unroll{GRAD_UNROLL}": jax.jit(unrolled),
+            f"reverse-unroll{GRAD_UNROLL}": jax.jit(jax.grad(unrolled)),
+        }
         compiled, tc = {}, {}
         for k, f in fns.items():
             tc[k], compiled[k] = compile_seconds(f, *args)
         t = measure({k: functools.partial(c, *args) for k, c in compiled.items()}, s.repeats, s.min_sample_s)
     n_par = theta["stiffness"].size + theta["damping"].size
     fwd, fwd_u = "grad/forward@1", f"grad/forward-unroll{GRAD_UNROLL}@1"
-    rows.append(Row("grad/forward", 1, t["forward"], steps, note=f"float64; mean(seat az^2) over {steps * DT:g} s: system, discretisation, rollout, outputs"))
-    rows.append(Row("grad/reverse", 1, t["reverse"], steps, vs=fwd, note=f"jax.grad w.r.t. all {n_par} mount stiffnesses and dampings"))
-    rows.append(Row(f"grad/forward-unroll{GRAD_UNROLL}", 1, t[f"forward-unroll{GRAD_UNROLL}"], steps, vs=fwd, note=f"SimConfig(unroll={GRAD_UNROLL}): {GRAD_UNROLL} steps per loop iteration"))
-    rows.append(Row(f"grad/reverse-unroll{GRAD_UNROLL}", 1, t[f"reverse-unroll{GRAD_UNROLL}"], steps, vs=fwd_u, note=f"the same gradient, SimConfig(unroll={GRAD_UNROLL})"))
+    rows.append(
+        Row(
+            "grad/forward",
+            1,
+            t["forward"],
+            steps,
+            note=f"float64; mean(seat az^2) over {steps * DT:g} s: system, discretisation, rollout, outputs",
+        )
+    )
+    rows.append(
+        Row(
+            "grad/reverse",
+            1,
+            t["reverse"],
+            steps,
+            vs=fwd,
+            note=f"jax.grad w.r.t. all {n_par} mount stiffnesses and dampings",
+        )
+    )
+    rows.append(
+        Row(
+            f"grad/forward-unroll{GRAD_UNROLL}",
+            1,
+            t[f"forward-unroll{GRAD_UNROLL}"],
+            steps,
+            vs=fwd,
+            note=f"SimConfig(unroll={GRAD_UNROLL}): {GRAD_UNROLL} steps per loop iteration",
+        )
+    )
+    rows.append(
+        Row(
+            f"grad/reverse-unroll{GRAD_UNROLL}",
+            1,
+            t[f"reverse-unroll{GRAD_UNROLL}"],
+            steps,
+            vs=fwd_u,
+            note=f"the same gradient, SimConfig(unroll={GRAD_UNROLL})",
+        )
+    )
     for k in fns:
         rows.append(Row(f"compile/grad-{k}", 1, tc[k], None, vs=f"grad/{k}@1"))
     return rows
@@ -755,21 +937,80 @@ def targets(result: dict) -> list[dict]:
 
     checks = []
     for n in (1024, 4096):
-        for row, vs, what in (("sim/jax", "limit/bare-product", "whole trajectory returned, vs the bare product"),
-                              ("sim/jax", "limit/bare-product+store", "whole trajectory returned, vs the bare product storing its trajectory"),
-                              ("sim/jax-state-only", "limit/bare-product", "stepping (final state returned), vs the bare product")):
-            checks.append((f"N = {n}: simulation within 3x of the bare product ({what})", slower(f"{row}@{n}", f"{vs}@{n}"), lambda x: x <= 3.0, None))
-    for row, bare, what in (("sim/jax", "limit/bare-product+store", "whole trajectory"), ("sim/jax-state-only", "limit/bare-product", "stepping")):
-        checks.append((f"N = 1024: >= 100x the NumPy per-environment loop ({what})", slower("sim/numpy-loop@1024", f"{row}@1024"), lambda x: x >= 100.0,
-                       slower("sim/numpy-loop@1024", f"{bare}@1024")))
-    checks.append(("N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)",
-                   slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"), lambda x: x >= 100.0, slower("sim/numpy-loop-open@1024", "limit/bare-product@1024")))
-    checks.append(("N = 64: vector env >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/make_vec@64"), lambda x: x >= 20.0, None))
-    checks.append(("N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv", slower("env/SyncVectorEnv@64", "env/sb3@64"), lambda x: x >= 20.0, None))
-    checks.append(("gradient <= 5x the forward run (default SimConfig)", slower("grad/reverse@1", "grad/forward@1"), lambda x: x <= 5.0, None))
-    checks.append((f"gradient <= 5x the forward run (SimConfig(unroll={GRAD_UNROLL}), both)", slower(f"grad/reverse-unroll{GRAD_UNROLL}@1", f"grad/forward-unroll{GRAD_UNROLL}@1"), lambda x: x <= 5.0, None))
-    return [{"target": t, "measured": float(x), "pass": bool(ok(x)), "limit": None if lim is None else float(lim)}
-            for t, x, ok, lim in checks if x is not None]
+        for row, vs, what in (
+            ("sim/jax", "limit/bare-product", "whole trajectory returned, vs the bare product"),
+            (
+                "sim/jax",
+                "limit/bare-product+store",
+                "whole trajectory returned, vs the bare product storing its trajectory",
+            ),
+            ("sim/jax-state-only", "limit/bare-product", "stepping (final state returned), vs the bare product"),
+        ):
+            checks.append(
+                (
+                    f"N = {n}: simulation within 3x of the bare product ({what})",
+                    slower(f"{row}@{n}", f"{vs}@{n}"),
+                    lambda x: x <= 3.0,
+                    None,
+                )
+            )
+    for row, bare, what in (
+        ("sim/jax", "limit/bare-product+store", "whole trajectory"),
+        ("sim/jax-state-only", "limit/bare-product", "stepping"),
+    ):
+        checks.append(
+            (
+                f"N = 1024: >= 100x the NumPy per-environment loop ({what})",
+                slower("sim/numpy-loop@1024", f"{row}@1024"),
+                lambda x: x >= 100.0,
+                slower("sim/numpy-loop@1024", f"{bare}@1024"),
+            )
+        )
+    checks.append(
+        (
+            "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)",
+            slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"),
+            lambda x: x >= 100.0,
+            slower("sim/numpy-loop-open@1024", "limit/bare-product@1024"),
+        )
+    )
+    checks.append(
+        (
+            "N = 64: vector env >= 20x Gymnasium's SyncVectorEnv",
+            slower("env/SyncVectorEnv@64", "env/make_vec@64"),
+            lambda x: x >= 20.0,
+            None,
+        )
+    )
+    checks.append(
+        (
+            "N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv",
+            slower("env/SyncVectorEnv@64", "env/sb3@64"),
+            lambda x: x >= 20.0,
+            None,
+        )
+    )
+    checks.append(
+        (
+            "gradient <= 5x the forward run (default SimConfig)",
+            slower("grad/reverse@1", "grad/forward@1"),
+            lambda x: x <= 5.0,
+            None,
+        )
+    )
+    checks.append(
+        (
+            f"gradient <= 5x the forward run (SimConfig(unroll={GRAD_UNROLL}), both)",
+            slower(f"grad/reverse-unroll{GRAD_UNROLL}@1", f"grad/forward-unroll{GRAD_UNROLL}@1"),
+            lambda x: x <= 5.0,
+            None,
+        )
+    )
+    return [
+        {"target": t, "measured": float(x), "pass": bool(ok(x)), "limit": None if lim is None else float(lim)}
+        for t, x, ok, lim in checks
+        if x is not None
+    ]
 
 
 def markdown(result: dict) -> str:
@@ -783,22 +1024,35 @@ def markdown(result: dict) -> str:
         "|---|---:|---:|---:|---:|---|---|",
     ]
     for r in result["rows"]:
-        lines.append(f"| {r['name']} | {r['n']} | {_fmt(r['seconds'])} | {_fmt(r['steps_per_s'])} | "
-                     f"{_fmt(r['ratio'])} | {r['vs'] or ''} | {r['note'] or ''} |")
+        lines.append(
+            f"| {r['name']} | {r['n']} | {_fmt(r['seconds'])} | {_fmt(r['steps_per_s'])} | "
+            f"{_fmt(r['ratio'])} | {r['vs'] or ''} | {r['note'] or ''} |"
+        )
     checks = result.get("targets") or targets(result)
     if checks:
-        lines += ["", "| target | measured | | the most a simulator at the bare product's cost would show |", "|---|---:|---|---:|"]
-        lines += [f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} | "
-                  f"{'' if c.get('limit') is None else format(c['limit'], '.3g') + 'x'} |" for c in checks]
+        lines += [
+            "",
+            "| target | measured | | the most a simulator at the bare product's cost would show |",
+            "|---|---:|---|---:|",
+        ]
+        lines += [
+            f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} | "
+            f"{'' if c.get('limit') is None else format(c['limit'], '.3g') + 'x'} |"
+            for c in checks
+        ]
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m vehjax.bench", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers")
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers"
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a markdown table")
     parser.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
-    parser.add_argument("--only", metavar="GROUPS", help=f"comma-separated subset of {','.join(GROUP_NAMES)} (default: all)")
+    parser.add_argument(
+        "--only", metavar="GROUPS", help=f"comma-separated subset of {','.join(GROUP_NAMES)} (default: all)"
+    )
     args = parser.parse_args(argv)
     settings = Settings.make(args.quick)
     only = None if args.only is None else [g.strip() for g in args.only.split(",") if g.strip()]

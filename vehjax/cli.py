@@ -83,7 +83,9 @@ def _frf(args) -> int:
     H = frf.frf(model, [args.source], [args.target], f)[:, 0, 0]
     if not np.all(np.isfinite(H)):
         bad = f[~np.isfinite(H)][0]
-        raise ValueError(f"the FRF is singular at {bad:g} Hz (a rigid-body mode responds without bound); start above 0 Hz")
+        raise ValueError(
+            f"the FRF is singular at {bad:g} Hz (a rigid-body mode responds without bound); start above 0 Hz"
+        )
     if args.plot:
         from .plot import frf_figure
 
@@ -103,7 +105,12 @@ def _progress(done: int, total: int) -> None:
     width = 30
     filled = int(width * done / total)
     end = "\n" if done >= total else ""
-    print(f"\rsimulating [{'#' * filled}{'.' * (width - filled)}] {100 * done / total:5.1f} %", end=end, file=sys.stderr, flush=True)
+    print(
+        f"\rsimulating [{'#' * filled}{'.' * (width - filled)}] {100 * done / total:5.1f} %",
+        end=end,
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _simulate(args) -> int:
@@ -122,23 +129,32 @@ def _simulate(args) -> int:
         source = args.input
     else:
         if not topo.road_channels:
-            raise ValueError(f"{model.source}: the model has no road channels (no mount with 'road'); use --input or add tyres")
+            raise ValueError(
+                f"{model.source}: the model has no road channels (no mount with 'road'); use --input or add tyres"
+            )
         if not (args.speed > 0 and args.duration > 0 and args.dt > 0):
             raise ValueError("--speed, --duration and --dt must be > 0")
         dt = args.dt
         n = int(round(args.duration / dt))
         x, y = model.road_channel_positions()
         with jax.enable_x64(True):
-            u = np.asarray(road_mod.iso8608_channels(jax.random.PRNGKey(args.seed), args.road, args.speed / 3.6, dt, n, x, y))
+            u = np.asarray(
+                road_mod.iso8608_channels(jax.random.PRNGKey(args.seed), args.road, args.speed / 3.6, dt, n, x, y)
+            )
         t = dt * np.arange(n + 1)
         source = f"ISO 8608 class {args.road}, {args.speed:g} km/h, seed {args.seed}"
     if args.controller != "passive" and not topo.semi_active:
         raise ValueError(f"--controller {args.controller}: the model has no semi-active dampers")
     ctrl = control.BY_NAME[args.controller]
     config = SimConfig(dt=dt, damper_lag=args.lag)
-    gains = control.lqg_default_params(model, dt, args.lag) if args.controller == "lqg" else control.default_params(args.controller, model)
-    names, y = simulate(model, u, ctrl, gains, config,
-                        progress=_progress if len(t) > 20000 and sys.stderr.isatty() else None)
+    gains = (
+        control.lqg_default_params(model, dt, args.lag)
+        if args.controller == "lqg"
+        else control.default_params(args.controller, model)
+    )
+    names, y = simulate(
+        model, u, ctrl, gains, config, progress=_progress if len(t) > 20000 and sys.stderr.isatty() else None
+    )
     names = list(names)
     if args.outputs:
         wanted = [o.strip() for o in args.outputs.split(",") if o.strip()]
@@ -193,7 +209,9 @@ def _fit(args) -> int:
                 raise ValueError
             bounds[pattern] = (float(lo) if lo.strip() else None, float(hi) if hi.strip() else None)
         except ValueError:
-            raise ValueError(f"--bound: expected PATTERN=LO:HI in parameter units (either side may be empty), got '{text}'") from None
+            raise ValueError(
+                f"--bound: expected PATTERN=LO:HI in parameter units (either side may be empty), got '{text}'"
+            ) from None
     if args.starts < 1 or args.max_iter < 1:
         raise ValueError("--starts and --max-iter must be >= 1")
     data = sysid.load_data(args.data, model)
@@ -202,17 +220,33 @@ def _fit(args) -> int:
         tail = f", {done}/{total} starts done" if total > 1 else ""
         print(f"fit: iteration {iteration}: cost {cost:.8g}{tail}", file=sys.stderr, flush=True)
 
-    result = sysid.fit(model, data, args.free, bounds=bounds or None, n_starts=args.starts, seed=args.seed,
-                       max_iter=args.max_iter, progress=progress)
+    result = sysid.fit(
+        model,
+        data,
+        args.free,
+        bounds=bounds or None,
+        n_starts=args.starts,
+        seed=args.seed,
+        max_iter=args.max_iter,
+        progress=progress,
+    )
     if args.out:
         sysid.write_model(args.out, result.model, comment=result.comment())
     if args.plot:
         from .plot import fit_figure
 
         frf_data = isinstance(data, sysid.FrfMeasurements)
-        fit_figure(data.f_hz if frf_data else data.t, data.H if frf_data else data.values, sysid.predict(result.model, data),
-                   data.channels, args.plot, initial=sysid.predict(model, data), nrmse=result.nrmse, frf=frf_data,
-                   title=f"{model.source} fitted to {data.source}: {', '.join(args.free)}")
+        fit_figure(
+            data.f_hz if frf_data else data.t,
+            data.H if frf_data else data.values,
+            sysid.predict(result.model, data),
+            data.channels,
+            args.plot,
+            initial=sysid.predict(model, data),
+            nrmse=result.nrmse,
+            frf=frf_data,
+            title=f"{model.source} fitted to {data.source}: {', '.join(args.free)}",
+        )
     print(result.to_json() if args.json else result.table())
     return 0
 
@@ -233,9 +267,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eom", help="print the equations of motion, one row per DOF, numeric or in symbols")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
-    p.add_argument("--symbolic", action="store_true", help="masses, inertias, mount positions, stiffness and damping as symbols (needs sympy)")
+    p.add_argument(
+        "--symbolic",
+        action="store_true",
+        help="masses, inertias, mount positions, stiffness and damping as symbols (needs sympy)",
+    )
     p.add_argument("--latex", action="store_true", help="print a LaTeX align* environment (amsmath)")
-    p.add_argument("--dof", action="append", metavar="BODY.DOF", help="print only this DOF's row, e.g. cab.z (repeatable)")
+    p.add_argument(
+        "--dof", action="append", metavar="BODY.DOF", help="print only this DOF's row, e.g. cab.z (repeatable)"
+    )
     p.set_defaults(run=_eom)
 
     p = sub.add_parser("frf", help="frequency response function from one input to one output")
@@ -259,25 +299,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=20.0, help="s (with --road; default 20)")
     p.add_argument("--dt", type=float, default=0.01, help="time step in s (with --road; default 0.01)")
     p.add_argument("--seed", type=int, default=1, help="road and noise seed (default 1)")
-    p.add_argument("--controller", choices=sorted(BY_NAME), default="passive", help="semi-active damper control (default passive)")
+    p.add_argument(
+        "--controller", choices=sorted(BY_NAME), default="passive", help="semi-active damper control (default passive)"
+    )
     p.add_argument("--lag", type=float, default=0.015, help="damper lag time constant in s, 0 for none (default 0.015)")
     p.add_argument("--outputs", metavar="a,b,c", help="output channels to keep (default all)")
-    p.add_argument("--noise", type=float, metavar="SNR_DB", help="add white measurement noise at this SNR per output channel")
+    p.add_argument(
+        "--noise", type=float, metavar="SNR_DB", help="add white measurement noise at this SNR per output channel"
+    )
     p.add_argument("--out", metavar="FILE.csv", help="write t, the inputs and the outputs")
     p.add_argument("--plot", metavar="FILE.png", help="write time traces and PSD with the ISO weighting")
     p.set_defaults(run=_simulate)
 
     p = sub.add_parser("fit", help="fit mount/body parameters to measured responses (system identification)")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file (its values are the starting point)")
-    p.add_argument("data", metavar="DATA", help="CSV or NPZ: t, road.<channel> and measured outputs; or f_hz and <output>/<input>.re, .im FRF columns")
-    p.add_argument("--free", action="append", required=True, metavar="PATTERN",
-                   help="parameters to fit (repeatable): <mount>.stiffness|damping[.x|y|z], <body>.mass, <body>.inertia[.xx|yy|zz]; shell patterns, e.g. 'cab_*.stiffness.z'")
-    p.add_argument("--bound", action="append", metavar="PATTERN=LO:HI", help="keep matching parameters in [LO, HI] (either side may be empty; repeatable)")
-    p.add_argument("--starts", type=int, default=1, help="random starts within a factor 2 of the model's values, best kept (default 1: the model's values only)")
+    p.add_argument(
+        "data",
+        metavar="DATA",
+        help="CSV or NPZ: t, road.<channel> and measured outputs; or f_hz and <output>/<input>.re, .im FRF columns",
+    )
+    p.add_argument(
+        "--free",
+        action="append",
+        required=True,
+        metavar="PATTERN",
+        help="parameters to fit (repeatable): <mount>.stiffness|damping[.x|y|z], <body>.mass, <body>.inertia[.xx|yy|zz]; shell patterns, e.g. 'cab_*.stiffness.z'",
+    )
+    p.add_argument(
+        "--bound",
+        action="append",
+        metavar="PATTERN=LO:HI",
+        help="keep matching parameters in [LO, HI] (either side may be empty; repeatable)",
+    )
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=1,
+        help="random starts within a factor 2 of the model's values, best kept (default 1: the model's values only)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     p.add_argument("--max-iter", type=int, default=100, help="Levenberg-Marquardt iterations at most (default 100)")
     p.add_argument("--out", metavar="FITTED.toml", help="write MODEL with the fitted values")
-    p.add_argument("--json", action="store_true", help='print {"parameters", "nrmse", "converged", "warnings", ...} as JSON')
+    p.add_argument(
+        "--json", action="store_true", help='print {"parameters", "nrmse", "converged", "warnings", ...} as JSON'
+    )
     p.add_argument("--plot", metavar="FILE.png", help="write measured vs initial and fitted responses")
     p.set_defaults(run=_fit)
     return parser

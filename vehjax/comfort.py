@@ -103,13 +103,27 @@ _Q_BUTTER = 1.0 / math.sqrt(2.0)
 
 # ISO 2631-1 Annex A / ISO 8041 Table 3.1. Frequencies in Hz; f5 = f6 = None: no upward step.
 _PARAMS: dict[str, dict[str, float | None]] = {
-    "Wk": dict(f1=0.4, Q1=_Q_BUTTER, f2=100.0, Q2=_Q_BUTTER, f3=12.5, f4=12.5, Q4=0.63,
-               f5=2.37, Q5=0.91, f6=3.35, Q6=0.91, K=1.0),
-    "Wd": dict(f1=0.4, Q1=_Q_BUTTER, f2=100.0, Q2=_Q_BUTTER, f3=2.0, f4=2.0, Q4=0.63,
-               f5=None, Q5=None, f6=None, Q6=None, K=1.0),
+    "Wk": dict(
+        f1=0.4,
+        Q1=_Q_BUTTER,
+        f2=100.0,
+        Q2=_Q_BUTTER,
+        f3=12.5,
+        f4=12.5,
+        Q4=0.63,
+        f5=2.37,
+        Q5=0.91,
+        f6=3.35,
+        Q6=0.91,
+        K=1.0,
+    ),
+    "Wd": dict(
+        f1=0.4, Q1=_Q_BUTTER, f2=100.0, Q2=_Q_BUTTER, f3=2.0, f4=2.0, Q4=0.63, f5=None, Q5=None, f6=None, Q6=None, K=1.0
+    ),
     # rotational (roll, pitch, yaw) vibration on a seat, ISO 2631-1 Table A.2
-    "We": dict(f1=0.4, Q1=_Q_BUTTER, f2=100.0, Q2=_Q_BUTTER, f3=1.0, f4=1.0, Q4=0.63,
-               f5=None, Q5=None, f6=None, Q6=None, K=1.0),
+    "We": dict(
+        f1=0.4, Q1=_Q_BUTTER, f2=100.0, Q2=_Q_BUTTER, f3=1.0, f4=1.0, Q4=0.63, f5=None, Q5=None, f6=None, Q6=None, K=1.0
+    ),
 }
 WEIGHTINGS: tuple[str, ...] = tuple(_PARAMS)
 """Valid weighting names: ``"Wk"`` (vertical, z), ``"Wd"`` (horizontal, x and y) and ``"We"``
@@ -136,14 +150,12 @@ def _params(name: str) -> dict[str, float | None]:
     try:
         return _PARAMS[name]
     except (KeyError, TypeError):
-        raise ValueError(
-            f"unknown weighting {name!r}; valid names are {', '.join(map(repr, WEIGHTINGS))}"
-        ) from None
+        raise ValueError(f"unknown weighting {name!r}; valid names are {', '.join(map(repr, WEIGHTINGS))}") from None
 
 
-def _sections(name: str, *, lowpass: bool = True) -> list[tuple[tuple[float, float, float],
-                                                                  tuple[float, float, float],
-                                                                  float]]:
+def _sections(
+    name: str, *, lowpass: bool = True
+) -> list[tuple[tuple[float, float, float], tuple[float, float, float], float]]:
     """Analog sections ``(b, a, ω_p)``: degree-2 polynomials in s (highest power first) and the
     pre-warp frequency (rad/s). The gain K multiplies the first numerator."""
     p = _params(name)
@@ -157,8 +169,7 @@ def _sections(name: str, *, lowpass: bool = True) -> list[tuple[tuple[float, flo
     if p["f5"] is not None:
         w5, w6 = _TWO_PI * p["f5"], _TWO_PI * p["f6"]
         # (ω5/ω6)² (1 + s/(Q5 ω5) + s²/ω5²)/(1 + s/(Q6 ω6) + s²/ω6²), both sides times ω6².
-        secs.append(((1.0, w5 / p["Q5"], w5 * w5), (1.0, w6 / p["Q6"], w6 * w6),
-                     math.sqrt(w5 * w6)))
+        secs.append(((1.0, w5 / p["Q5"], w5 * w5), (1.0, w6 / p["Q6"], w6 * w6), math.sqrt(w5 * w6)))
     k = p["K"]
     b0, a0, wp0 = secs[0]
     secs[0] = (tuple(k * c for c in b0), a0, wp0)
@@ -301,8 +312,14 @@ def design_discrete(name: str, dt: float) -> DiscreteFilter:
     sos = np.stack(rows)
     A, B, C, D = (np.stack(v) for v in zip(*(_sos_row_to_ss(r) for r in sos)))
     return DiscreteFilter(
-        sos=jnp.asarray(sos), A=jnp.asarray(A), B=jnp.asarray(B), C=jnp.asarray(C),
-        D=jnp.asarray(D), name=name, dt=dt, lowpass=lowpass,
+        sos=jnp.asarray(sos),
+        A=jnp.asarray(A),
+        B=jnp.asarray(B),
+        C=jnp.asarray(C),
+        D=jnp.asarray(D),
+        name=name,
+        dt=dt,
+        lowpass=lowpass,
     )
 
 
@@ -334,8 +351,12 @@ def filter_step(filt: DiscreteFilter, state: jax.Array, x) -> tuple[jax.Array, j
         x0, x1 = state[..., i, 0], state[..., i, 1]
         u = y
         y = C[i, 0] * x0 + C[i, 1] * x1 + D[i] * u
-        new.append(jnp.stack([A[i, 0, 0] * x0 + A[i, 0, 1] * x1 + B[i, 0] * u,
-                              A[i, 1, 0] * x0 + A[i, 1, 1] * x1 + B[i, 1] * u], axis=-1))
+        new.append(
+            jnp.stack(
+                [A[i, 0, 0] * x0 + A[i, 0, 1] * x1 + B[i, 0] * u, A[i, 1, 0] * x0 + A[i, 1, 1] * x1 + B[i, 1] * u],
+                axis=-1,
+            )
+        )
     return jnp.stack(new, axis=-2), y
 
 

@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -85,7 +86,9 @@ def _groundhook(params, obs, state):
 
 def _hybrid(params, obs, state):
     alpha = params["alpha"]
-    c = alpha * params["c_sky"] * _ratio(obs.v_body, obs.v_rel) + (1 - alpha) * params["c_gnd"] * _ratio(-obs.v_to, obs.v_rel)
+    c = alpha * params["c_sky"] * _ratio(obs.v_body, obs.v_rel) + (1 - alpha) * params["c_gnd"] * _ratio(
+        -obs.v_to, obs.v_rel
+    )
     return jnp.maximum(c, obs.c_min), state
 
 
@@ -186,7 +189,9 @@ def default_params(name: str, model: Model) -> dict:
     """Untuned but sensible gains: skyhook/groundhook gains at each damper's maximum (for ``lqg``,
     which needs the step and the point it minimises, :func:`lqg_default_params`)."""
     if name == "lqg":
-        raise ValueError("the lqg controller's parameters are a design for a step and a seat: use control.lqg_default_params(model, dt)")
+        raise ValueError(
+            "the lqg controller's parameters are a design for a step and a seat: use control.lqg_default_params(model, dt)"
+        )
     c_max = model.params["semi_active"]["max"]
     return {
         "passive": passive_params(model),
@@ -204,7 +209,9 @@ def _cascade(filt):
     A, B, C, D = (np.asarray(a, np.float64) for a in (filt.A[0], filt.B[0][:, None], filt.C[0][None, :], filt.D[0]))
     D = np.array([[D]])
     for i in range(1, filt.A.shape[0]):
-        Ai, Bi, Ci, Di = (np.asarray(a, np.float64) for a in (filt.A[i], filt.B[i][:, None], filt.C[i][None, :], filt.D[i]))
+        Ai, Bi, Ci, Di = (
+            np.asarray(a, np.float64) for a in (filt.A[i], filt.B[i][:, None], filt.C[i][None, :], filt.D[i])
+        )
         A = np.block([[A, np.zeros((A.shape[0], 2))], [Bi @ C, Ai]])
         B, C, D = np.vstack([B, Bi * D]), np.hstack([Di * C, Ci]), Di * D
     return A, B, C, D
@@ -237,7 +244,12 @@ def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weightin
     Af, Bf, Cf, Df = _cascade(weighting)
     nf = Af.shape[0]
     N = 2 * n + 2 * nr + nf
-    ix, iu, ip, iz = slice(0, 2 * n), slice(2 * n, 2 * n + nr), slice(2 * n + nr, 2 * n + 2 * nr), slice(2 * n + 2 * nr, N)
+    ix, iu, ip, iz = (
+        slice(0, 2 * n),
+        slice(2 * n, 2 * n + nr),
+        slice(2 * n + nr, 2 * n + 2 * nr),
+        slice(2 * n + 2 * nr, N),
+    )
     leak = np.exp(-dt / road_tau)
     A, B, W = np.zeros((N, N)), np.zeros((N, ns)), np.zeros((N, nr))
     A[ix, ix], A[ix, iu], B[ix], W[ix] = Phi, Gu0 + Gu1, E0 + E1, Gv + dt * Gu1  # u_{k+1} = u_k + dt w_k
@@ -264,16 +276,36 @@ def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weightin
     b_to = f64(sys.b_to)
     D_end = np.concatenate([b + b_to, b_to])  # damper_end_rows, in NumPy (float64 whatever JAX's precision)
     Cy, Dy = np.zeros((4 * ns, N)), np.zeros((4 * ns, ns))
-    Cy[:2 * ns, ix], Cy[:2 * ns, iu], Cy[:2 * ns, ip], Dy[:2 * ns] = D_end @ acc_x, D_end @ acc_u, D_end @ acc_w, D_end @ acc_g
-    Cy[2 * ns:3 * ns, :n], Cy[2 * ns:3 * ns, iu] = b, -l
-    Cy[3 * ns:, n:2 * n], Cy[3 * ns:, ip] = b, -l
+    Cy[: 2 * ns, ix], Cy[: 2 * ns, iu], Cy[: 2 * ns, ip], Dy[: 2 * ns] = (
+        D_end @ acc_x,
+        D_end @ acc_u,
+        D_end @ acc_w,
+        D_end @ acc_g,
+    )
+    Cy[2 * ns : 3 * ns, :n], Cy[2 * ns : 3 * ns, iu] = b, -l
+    Cy[3 * ns :, n : 2 * n], Cy[3 * ns :, ip] = b, -l
     return dict(A=A, B=B, W=W, Cy=Cy, Dy=Dy, H=H, G=G, J=J)
 
 
-def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighting, *, output_scale: float, stroke_scale: float,
-               stroke_weight: float = 0.3, force_weight: float = 0.3, force_scale: float = 1000.0,
-               damper_lag: float = DEFAULT_DAMPER_LAG, road_slope_rms: float = 0.1, sensor_noise=(0.01, 1e-4, 1e-3),
-               discount: float = 0.999, estimator_scale: float = 0.999, road_tau: float = 5.0) -> dict:
+def lqg_design(
+    sys: LinearSystem,
+    disc: Discrete,
+    dt: float,
+    output_row,
+    weighting,
+    *,
+    output_scale: float,
+    stroke_scale: float,
+    stroke_weight: float = 0.3,
+    force_weight: float = 0.3,
+    force_scale: float = 1000.0,
+    damper_lag: float = DEFAULT_DAMPER_LAG,
+    road_slope_rms: float = 0.1,
+    sensor_noise=(0.01, 1e-4, 1e-3),
+    discount: float = 0.999,
+    estimator_scale: float = 0.999,
+    road_tau: float = 5.0,
+) -> dict:
     r"""Parameters of the clipped-optimal :func:`lqg` controller (float64 NumPy; cast them for a
     float32 rollout), on the model of :func:`lqg_model`.
 
@@ -310,7 +342,9 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     scale = np.concatenate([[1.0 / output_scale], np.full(ns, math.sqrt(stroke_weight) / stroke_scale)])[:, None]
     Hs, Gs = scale * H, scale * G
     Q, S, R = Hs.T @ Hs, Hs.T @ Gs, Gs.T @ Gs + force_weight / force_scale**2 * np.eye(ns)
-    root = math.sqrt(discount)  # discounted problem = undiscounted on sqrt(gamma) (A, B): the rigid-body modes at |z| = 1
+    root = math.sqrt(
+        discount
+    )  # discounted problem = undiscounted on sqrt(gamma) (A, B): the rigid-body modes at |z| = 1
     Ad, Bd = root * A, root * B
     P = solve_discrete_are(Ad, Bd, Q, R, s=S)
     K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad + S.T)
@@ -321,12 +355,28 @@ def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighti
     L = Pe @ Cy.T @ np.linalg.inv(Cy @ Pe @ Cy.T + Rn)
     decay = math.exp(-dt / damper_lag) if damper_lag > 0 else 0.0
     mean = damper_lag / dt * (1 - decay) if damper_lag > 0 else 0.0
-    return dict(A=A, B=B, K=K, L=L, Cy=Cy, Dy=m["Dy"], c_nom=np.asarray(sys.c_nom, np.float64),
-                lag_decay=np.float64(decay), lag_mean=np.float64(mean))
+    return dict(
+        A=A,
+        B=B,
+        K=K,
+        L=L,
+        Cy=Cy,
+        Dy=m["Dy"],
+        c_nom=np.asarray(sys.c_nom, np.float64),
+        lag_decay=np.float64(decay),
+        lag_mean=np.float64(mean),
+    )
 
 
-def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMPER_LAG, seat: str = "driver_seat",
-                       stroke_limit: float = 0.05, output_scale: float = 1.0, **weights) -> dict:
+def lqg_default_params(
+    model: Model,
+    dt: float,
+    damper_lag: float = DEFAULT_DAMPER_LAG,
+    seat: str = "driver_seat",
+    stroke_limit: float = 0.05,
+    output_scale: float = 1.0,
+    **weights,
+) -> dict:
     """:func:`lqg_design` for a model file at step ``dt`` (s): minimising the Wk-weighted vertical
     acceleration of point ``seat`` (per ``output_scale`` m/s²) and the semi-active strokes (per
     ``stroke_limit``, m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2;
@@ -337,8 +387,10 @@ def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMP
 
     topo = model.topology
     if seat not in topo.point_names:
-        raise ValueError(f"{model.source}: the LQG controller minimises the acceleration of a point named '{seat}'; the model has "
-                         f"{', '.join(topo.point_names) or 'no points'}")
+        raise ValueError(
+            f"{model.source}: the LQG controller minimises the acceleration of a point named '{seat}'; the model has "
+            f"{', '.join(topo.point_names) or 'no points'}"
+        )
     if not topo.semi_active or not topo.road_channels:
         raise ValueError(f"{model.source}: the LQG controller needs semi-active dampers and road channels")
     import jax
@@ -346,5 +398,14 @@ def lqg_default_params(model: Model, dt: float, damper_lag: float = DEFAULT_DAMP
     with jax.enable_x64(True):
         sys, disc = _system_jit(topo, as_jax(model.params), dt)
         row = np.asarray(sys.P[topo.point_names.index(seat), 2])
-        return lqg_design(sys, disc, dt, row, comfort.design_discrete("Wk", dt), output_scale=output_scale, stroke_scale=stroke_limit,
-                          damper_lag=damper_lag, **{"stroke_weight": 0.8, "force_weight": 0.2, **weights})
+        return lqg_design(
+            sys,
+            disc,
+            dt,
+            row,
+            comfort.design_discrete("Wk", dt),
+            output_scale=output_scale,
+            stroke_scale=stroke_limit,
+            damper_lag=damper_lag,
+            **{"stroke_weight": 0.8, "force_weight": 0.2, **weights},
+        )

@@ -73,7 +73,9 @@ def uniform_time_step(path, t: np.ndarray, min_samples: int = 2) -> float:
     off = np.flatnonzero(np.abs(steps - steps[0]) > UNIFORM_TOL * steps[0])
     if off.size:
         k = int(off[0])
-        raise DataError(f"{path}: column 't', {_row(path, k + 1)}: non-uniform time step {steps[k]:.9g} s (first step {steps[0]:.9g} s)")
+        raise DataError(
+            f"{path}: column 't', {_row(path, k + 1)}: non-uniform time step {steps[k]:.9g} s (first step {steps[0]:.9g} s)"
+        )
     return float((t[-1] - t[0]) / (len(t) - 1))
 
 
@@ -95,7 +97,9 @@ def read_road_input(path, road_channels: tuple[str, ...]) -> tuple[np.ndarray, n
     u = values[:, [header.index(n) for n in wanted]]
     for j, name in enumerate(wanted):
         if u[0, j] != 0.0:
-            raise DataError(f"{path}: column '{name}', row 2: must start at 0 (the model starts at rest on level road), got {u[0, j]}")
+            raise DataError(
+                f"{path}: column '{name}', row 2: must start at 0 (the model starts at rest on level road), got {u[0, j]}"
+            )
     return t, u
 
 
@@ -162,7 +166,9 @@ def read_npz(path: str | Path) -> tuple[list[str], np.ndarray]:
     n = None
     for name, a in arrays.items():
         if a.ndim != 1 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-            raise DataError(f"{path}: column '{name}': must be a 1-D real numeric array, got shape {a.shape} of {a.dtype}")
+            raise DataError(
+                f"{path}: column '{name}': must be a 1-D real numeric array, got shape {a.shape} of {a.dtype}"
+            )
         if n is None:
             n = a.shape[0]
         elif a.shape[0] != n:
@@ -178,8 +184,9 @@ def read_table(path: str | Path) -> tuple[list[str], np.ndarray]:
     return read_npz(path) if str(path).lower().endswith(".npz") else read_csv(path)
 
 
-def time_measurements(path, columns, values, road_channels: tuple[str, ...], outputs: tuple[str, ...],
-                      min_samples: int = MIN_TIME_SAMPLES) -> Measurements:
+def time_measurements(
+    path, columns, values, road_channels: tuple[str, ...], outputs: tuple[str, ...], min_samples: int = MIN_TIME_SAMPLES
+) -> Measurements:
     """Validate a time-domain table: ``t``, one ``road.<channel>`` per road channel of the model
     (starting at 0), and at least one measured channel among ``outputs``. ``path`` names the data
     in errors (:class:`DataError`, one line naming the column and row)."""
@@ -196,18 +203,26 @@ def time_measurements(path, columns, values, road_channels: tuple[str, ...], out
         if name == "t" or name in wanted:
             continue
         if name.startswith("road."):
-            raise DataError(f"{path}: header: column '{name}': the model has no road channel '{name[5:]}' (its road channels: {roads})")
+            raise DataError(
+                f"{path}: header: column '{name}': the model has no road channel '{name[5:]}' (its road channels: {roads})"
+            )
         if name in outputs:
             measured.append(name)
         elif "." in name:
-            raise DataError(f"{path}: header: column '{name}': the model cannot produce this channel (outputs are {_OUTPUT_FORMS}; e.g. {', '.join(outputs[:3])})")
+            raise DataError(
+                f"{path}: header: column '{name}': the model cannot produce this channel (outputs are {_OUTPUT_FORMS}; e.g. {', '.join(outputs[:3])})"
+            )
         else:
-            raise DataError(f"{path}: header: unknown column '{name}' (expected 't', road.<channel> and measured output channels)")
+            raise DataError(
+                f"{path}: header: unknown column '{name}' (expected 't', road.<channel> and measured output channels)"
+            )
     for name in wanted:
         if name not in columns:
             raise DataError(f"{path}: header: missing column '{name}' (the model's road channels: {roads})")
     if not measured:
-        raise DataError(f"{path}: header: no measured channel (add columns named as the model's outputs, e.g. {', '.join(outputs[:2])})")
+        raise DataError(
+            f"{path}: header: no measured channel (add columns named as the model's outputs, e.g. {', '.join(outputs[:2])})"
+        )
     bad = np.argwhere(~np.isfinite(values))
     if bad.size:
         k, j = (int(v) for v in bad[0])
@@ -217,7 +232,9 @@ def time_measurements(path, columns, values, road_channels: tuple[str, ...], out
     road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
     for j, name in enumerate(wanted):
         if road[0, j] != 0.0:
-            raise DataError(f"{path}: column '{name}', {_row(path, 0)}: must start at 0 (the model starts at rest on level road), got {road[0, j]}")
+            raise DataError(
+                f"{path}: column '{name}', {_row(path, 0)}: must start at 0 (the model starts at rest on level road), got {road[0, j]}"
+            )
     y = values[:, [columns.index(n) for n in measured]]
     for j, name in enumerate(measured):
         if not np.any(y[:, j] != 0.0):
@@ -225,8 +242,9 @@ def time_measurements(path, columns, values, road_channels: tuple[str, ...], out
     return Measurements(t=t, road=road, channels=tuple(measured), values=y, source=str(path))
 
 
-def frf_measurements(path, columns, values, inputs: tuple[str, ...], outputs: tuple[str, ...],
-                     min_frequencies: int = MIN_FREQUENCIES) -> FrfMeasurements:
+def frf_measurements(
+    path, columns, values, inputs: tuple[str, ...], outputs: tuple[str, ...], min_frequencies: int = MIN_FREQUENCIES
+) -> FrfMeasurements:
     """Validate an FRF table: ``f_hz`` (increasing, >= 0) and pairs of columns
     ``<output>/<input>.re`` and ``.im`` (``<input>`` as :func:`vehjax.frf.input_names`)."""
     columns = [str(c) for c in columns]
@@ -240,18 +258,28 @@ def frf_measurements(path, columns, values, inputs: tuple[str, ...], outputs: tu
         stem, _, part = name.rpartition(".")
         out, slash, inp = stem.partition("/")
         if part not in ("re", "im") or not slash or not out or not inp:
-            raise DataError(f"{path}: header: unknown column '{name}' (expected 'f_hz' and '<output>/<input>.re', '.im' pairs)")
+            raise DataError(
+                f"{path}: header: unknown column '{name}' (expected 'f_hz' and '<output>/<input>.re', '.im' pairs)"
+            )
         if out not in outputs:
-            raise DataError(f"{path}: header: column '{name}': the model cannot produce output '{out}' (outputs are {_OUTPUT_FORMS})")
+            raise DataError(
+                f"{path}: header: column '{name}': the model cannot produce output '{out}' (outputs are {_OUTPUT_FORMS})"
+            )
         if inp not in inputs:
-            raise DataError(f"{path}: header: column '{name}': the model has no FRF input '{inp}' (inputs: {', '.join(inputs[:8])}{', …' if len(inputs) > 8 else ''})")
+            raise DataError(
+                f"{path}: header: column '{name}': the model has no FRF input '{inp}' (inputs: {', '.join(inputs[:8])}{', …' if len(inputs) > 8 else ''})"
+            )
         other = f"{stem}.{'im' if part == 're' else 're'}"
         if other not in columns:
-            raise DataError(f"{path}: header: missing column '{other}' (the {'imaginary' if part == 're' else 'real'} part of '{name}')")
+            raise DataError(
+                f"{path}: header: missing column '{other}' (the {'imaginary' if part == 're' else 'real'} part of '{name}')"
+            )
         if (out, inp) not in pairs:
             pairs.append((out, inp))
     if not pairs:
-        raise DataError(f"{path}: header: no measured FRF (add '<output>/<input>.re' and '.im' columns, e.g. {outputs[0]}/{inputs[0]}.re)")
+        raise DataError(
+            f"{path}: header: no measured FRF (add '<output>/<input>.re' and '.im' columns, e.g. {outputs[0]}/{inputs[0]}.re)"
+        )
     bad = np.argwhere(~np.isfinite(values))
     if bad.size:
         k, j = (int(v) for v in bad[0])
@@ -263,11 +291,17 @@ def frf_measurements(path, columns, values, inputs: tuple[str, ...], outputs: tu
         raise DataError(f"{path}: column 'f_hz', {_row(path, 0)}: negative frequency {f[0]}")
     for k in range(len(f) - 1):
         if not f[k + 1] > f[k]:
-            raise DataError(f"{path}: column 'f_hz', {_row(path, k + 1)}: frequency does not increase ({f[k]} then {f[k + 1]})")
-    H = np.column_stack([values[:, columns.index(f"{o}/{i}.re")] + 1j * values[:, columns.index(f"{o}/{i}.im")] for o, i in pairs])
+            raise DataError(
+                f"{path}: column 'f_hz', {_row(path, k + 1)}: frequency does not increase ({f[k]} then {f[k + 1]})"
+            )
+    H = np.column_stack(
+        [values[:, columns.index(f"{o}/{i}.re")] + 1j * values[:, columns.index(f"{o}/{i}.im")] for o, i in pairs]
+    )
     for j, (o, i) in enumerate(pairs):
         if not np.any(H[:, j] != 0):
-            raise DataError(f"{path}: column '{o}/{i}.re': this FRF is zero at every frequency (it is scaled by its r.m.s.; drop it)")
+            raise DataError(
+                f"{path}: column '{o}/{i}.re': this FRF is zero at every frequency (it is scaled by its r.m.s.; drop it)"
+            )
     return FrfMeasurements(f_hz=f, pairs=tuple(pairs), H=H, source=str(path))
 
 

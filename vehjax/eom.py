@@ -78,7 +78,7 @@ class Equations:
     def is_symbolic(self) -> bool:
         return self.M.dtype == object
 
-    def substitute(self, mapping: dict) -> "Equations":
+    def substitute(self, mapping: dict) -> Equations:
         """Symbolic equations with sympy's ``subs(mapping)`` on every entry, e.g. the paper's a, b,
         c, d for the mount positions, or :attr:`values` for numbers. ``latex_names`` is kept for the
         symbols that remain (new symbols print with sympy's default LaTeX)."""
@@ -118,7 +118,11 @@ def symbolic_params(model: Model) -> tuple[dict, dict, dict]:
         at.append([symbol(a, m, mount["at"][i, j]) for j, a in enumerate(AXES)])
         R = mount["axes"][i]
         identity = np.array_equal(R, np.eye(3))
-        axes.append(np.eye(3, dtype=int) if identity else [[symbol("R", m, R[r, c], f"{r + 1}{c + 1}") for c in range(3)] for r in range(3)])
+        axes.append(
+            np.eye(3, dtype=int)
+            if identity
+            else [[symbol("R", m, R[r, c], f"{r + 1}{c + 1}") for c in range(3)] for r in range(3)]
+        )
         stiffness.append([symbol("k", m, mount["stiffness"][i, j], a, keep_zero=False) for j, a in enumerate(AXES)])
         damping.append([symbol("c", m, mount["damping"][i, j], a, keep_zero=False) for j, a in enumerate(AXES)])
 
@@ -212,6 +216,7 @@ def row_terms(eqs: Equations, i: int) -> tuple[list, list]:
     """``(lhs, rhs)`` of row i, each a list of ``(coefficient, coordinate, order)`` without zero
     coefficients (numeric: none within :data:`ROUND_OFF`): lhs the inertia, stiffness and damping
     terms per DOF, rhs the road terms."""
+
     def terms(blocks, names):
         out = []
         for A, order in blocks:

@@ -66,7 +66,9 @@ def frf_matrix(topology: Topology, params: dict, f_hz, inputs: tuple[str, ...], 
     dtype = sys.M.dtype
     # static forcing columns: F(w) = F0 + i w F1, and D(w) = direct road feed-through of the outputs
     moment = jnp.zeros((3 * topology.n_bodies, n), dtype)
-    moment = moment.at[np.arange(3 * topology.n_bodies), (np.arange(topology.n_bodies)[:, None] * 6 + 3 + np.arange(3)).ravel()].set(1.0)
+    moment = moment.at[
+        np.arange(3 * topology.n_bodies), (np.arange(topology.n_bodies)[:, None] * 6 + 3 + np.arange(3)).ravel()
+    ].set(1.0)
     F0_all = jnp.concatenate([sys.Kr.T, sys.P.reshape(3 * n_pt, n), moment]).T  # (n, n_inputs_all)
     F1_all = jnp.concatenate([sys.Cr.T, jnp.zeros((3 * n_pt + 3 * topology.n_bodies, n), dtype)]).T
     F0, F1 = F0_all[:, in_idx], F1_all[:, in_idx]
@@ -94,7 +96,9 @@ def frf(model: Model, inputs, outputs, f_hz) -> np.ndarray:
     """Complex FRF (n_f, n_outputs, n_inputs) of a loaded model, float64/complex128 NumPy."""
     inputs, outputs = tuple(inputs), tuple(outputs)
     with jax.enable_x64(True):
-        return np.asarray(_frf_jit(model.topology, as_jax(model.params), jnp.asarray(f_hz, jnp.float64), inputs, outputs))
+        return np.asarray(
+            _frf_jit(model.topology, as_jax(model.params), jnp.asarray(f_hz, jnp.float64), inputs, outputs)
+        )
 
 
 _frf_jit = jax.jit(frf_matrix, static_argnums=(0, 3, 4))
@@ -105,7 +109,9 @@ def transmissibility(H_out, H_ref):
     return jnp.abs(H_out / H_ref)
 
 
-def road_psd_matrix(f_hz, speed, gd0, x_tyre, y_tyre, *, track_width=road_mod.DEFAULT_TRACK_WIDTH, band=road_mod.DEFAULT_BAND, dt=None):
+def road_psd_matrix(
+    f_hz, speed, gd0, x_tyre, y_tyre, *, track_width=road_mod.DEFAULT_TRACK_WIDTH, band=road_mod.DEFAULT_BAND, dt=None
+):
     """Cross-spectral matrix of the road channels (n_f, n_road, n_road), one-sided m²/Hz, at
     ``speed`` (m/s) on an ISO 8608 road of Gd(n0) = ``gd0`` (m³). Channels follow
     :func:`vehjax.road.channels_from_tracks` (y > 0 left track, y < 0 right, 0 the mean). ``band``
@@ -131,8 +137,19 @@ def response_psd(H, S_u):
     return jnp.real(jnp.einsum("foi,fij,foj->fo", H, S_u, jnp.conj(H)))
 
 
-def road_response_psd(topology: Topology, params: dict, f_hz, speed, gd0, x_tyre, y_tyre, outputs: tuple[str, ...],
-                      track_width=road_mod.DEFAULT_TRACK_WIDTH, band=road_mod.DEFAULT_BAND, dt=None):
+def road_response_psd(
+    topology: Topology,
+    params: dict,
+    f_hz,
+    speed,
+    gd0,
+    x_tyre,
+    y_tyre,
+    outputs: tuple[str, ...],
+    track_width=road_mod.DEFAULT_TRACK_WIDTH,
+    band=road_mod.DEFAULT_BAND,
+    dt=None,
+):
     """Pure: auto-PSDs (n_f, n_outputs) of the named outputs on an ISO 8608 road (see
     :func:`road_psd_matrix`); ``outputs``, ``x_tyre``, ``y_tyre``, ``band`` and ``dt`` static."""
     inputs = tuple(f"road.{c}" for c in topology.road_channels)
@@ -141,23 +158,50 @@ def road_response_psd(topology: Topology, params: dict, f_hz, speed, gd0, x_tyre
     return response_psd(H, S)
 
 
-def road_response(model: Model, outputs, speed, road_class, f_hz, *, dt=None, band=road_mod.DEFAULT_BAND, track_width=road_mod.DEFAULT_TRACK_WIDTH):
+def road_response(
+    model: Model,
+    outputs,
+    speed,
+    road_class,
+    f_hz,
+    *,
+    dt=None,
+    band=road_mod.DEFAULT_BAND,
+    track_width=road_mod.DEFAULT_TRACK_WIDTH,
+):
     """Auto-PSDs (n_f, n_outputs) of the named outputs on an ISO 8608 road at ``speed`` (m/s)."""
     x, y = model.road_channel_positions()
     gd0 = float(road_mod.iso8608_gd0(road_class))
     with jax.enable_x64(True):
         f = jnp.asarray(f_hz, jnp.float64)
-        return np.asarray(_road_response_jit(model.topology, as_jax(model.params), f, float(speed), gd0, tuple(map(float, x)),
-                                             tuple(map(float, y)), tuple(outputs), float(track_width), tuple(band), dt))
+        return np.asarray(
+            _road_response_jit(
+                model.topology,
+                as_jax(model.params),
+                f,
+                float(speed),
+                gd0,
+                tuple(map(float, x)),
+                tuple(map(float, y)),
+                tuple(outputs),
+                float(track_width),
+                tuple(band),
+                dt,
+            )
+        )
 
 
 @partial(jax.jit, static_argnums=(0, 5, 6, 7, 9, 10))
 def _road_response_jit(topology, params, f, speed, gd0, x, y, outputs, track_width, band, dt):
     """One compiled call; the tyre positions are static geometry (they set delays and tracks)."""
-    return road_response_psd(topology, params, f, speed, gd0, np.asarray(x), np.asarray(y), outputs, track_width, band, dt)
+    return road_response_psd(
+        topology, params, f, speed, gd0, np.asarray(x), np.asarray(y), outputs, track_width, band, dt
+    )
 
 
-def road_weighted_rms(model: Model, output: str, speed, road_class, *, weighting="Wk", f_hz=None, dt=None, band=road_mod.DEFAULT_BAND):
+def road_weighted_rms(
+    model: Model, output: str, speed, road_class, *, weighting="Wk", f_hz=None, dt=None, band=road_mod.DEFAULT_BAND
+):
     """ISO 2631 weighted r.m.s. (m/s²) of an acceleration output on an ISO 8608 road, from its PSD."""
     f = np.linspace(0.05, 80.0, 8000) if f_hz is None else np.asarray(f_hz)
     psd = road_response(model, (output,), speed, road_class, f, dt=dt, band=band)[:, 0]

@@ -111,7 +111,7 @@ class Model:
         pos = np.array([at[road == i].mean(axis=0) for i in range(len(self.topology.road_channels))]).reshape(-1, 3)
         return pos[:, 0], pos[:, 1]
 
-    def replace_params(self, params: dict) -> "Model":
+    def replace_params(self, params: dict) -> Model:
         """The same model with another parameter pytree (e.g. fitted values)."""
         return dataclasses.replace(self, params=params)
 
@@ -142,9 +142,7 @@ def load_model(path_or_name: str | Path) -> Model:
     if name in preset_names():
         text = (resources.files("vehjax") / "presets" / f"{name}.toml").read_text(encoding="utf-8")
         return parse_model(text, source=f"preset:{name}")
-    raise ModelError(
-        f"{name}: no such model file or preset (presets: {', '.join(preset_names())})"
-    )
+    raise ModelError(f"{name}: no such model file or preset (presets: {', '.join(preset_names())})")
 
 
 def parse_model(text: str, source: str = "<string>") -> Model:
@@ -217,7 +215,9 @@ class _Parser:
     def model(self, doc: dict) -> Model:
         self.keys("top level", doc, set(), {"schema", "name", "description", "gravity", "body", "mount", "point"})
         if "schema" in doc and (isinstance(doc["schema"], bool) or doc["schema"] != SCHEMA_VERSION):
-            self.fail("top level", f"field 'schema': only schema {SCHEMA_VERSION} is supported, got {_show(doc['schema'])}")
+            self.fail(
+                "top level", f"field 'schema': only schema {SCHEMA_VERSION} is supported, got {_show(doc['schema'])}"
+            )
         for key in ("name", "description"):
             if key in doc and not isinstance(doc[key], str):
                 self.fail("top level", f"field '{key}': must be a string, got {_show(doc[key])}")
@@ -230,7 +230,10 @@ class _Parser:
         def claim(where: str, value: Any) -> str:
             name = self.name(where, value)
             if not _NAME_RE.match(name):
-                self.fail(where, f"field 'name': '{name}' must start with a letter or '_' and contain only letters, digits, '_' or '-'")
+                self.fail(
+                    where,
+                    f"field 'name': '{name}' must start with a letter or '_' and contain only letters, digits, '_' or '-'",
+                )
             if name in _RESERVED:
                 self.fail(where, f"field 'name': '{name}' is reserved")
             if name in names:
@@ -306,7 +309,10 @@ class _Parser:
                 if not 0 <= lo <= hi:
                     self.fail(where, f"field 'semi_active': need 0 <= min <= max, got min={lo}, max={hi}")
                 if not lo <= c[axis] <= hi:
-                    self.fail(where, f"field 'damping': passive setting {c[axis]} along {sa['axis']} must lie in semi_active [min, max] = [{lo}, {hi}]")
+                    self.fail(
+                        where,
+                        f"field 'damping': passive setting {c[axis]} along {sa['axis']} must lie in semi_active [min, max] = [{lo}, {hi}]",
+                    )
                 semi.append(SemiActive(mount=i, axis=axis))
                 smin.append(lo)
                 smax.append(hi)
@@ -365,7 +371,10 @@ class _Parser:
         r = np.abs(residual)
         if r.max() > 1e-6 * np.abs(load).max():
             dof = model.dofs[int(np.argmax(r))]
-            self.fail("top level", f"field 'gravity': the mounts cannot carry the model's weight (no stiffness holds {dof} against gravity)")
+            self.fail(
+                "top level",
+                f"field 'gravity': the mounts cannot carry the model's weight (no stiffness holds {dof} against gravity)",
+            )
 
     def inertia(self, where: str, value: Any) -> np.ndarray:
         if isinstance(value, list) and len(value) == 3 and all(not isinstance(v, list) for v in value):
@@ -381,13 +390,19 @@ class _Parser:
             self.fail(where, f"field 'inertia': must be positive definite (principal moments {_fmt(moments)} kg m^2)")
         i1, i2, i3 = moments
         if i1 + i2 < i3 * (1 - 1e-9):
-            self.fail(where, f"field 'inertia': principal moments {_fmt(moments)} violate the triangle inequality (I1 + I2 >= I3): not a physical body")
+            self.fail(
+                where,
+                f"field 'inertia': principal moments {_fmt(moments)} violate the triangle inequality (I1 + I2 >= I3): not a physical body",
+            )
         return J
 
     def axes(self, where: str, value: Any) -> np.ndarray:
         R = self.matrix3(where, "axes", value)
         if np.max(np.abs(R @ R.T - np.eye(3))) > _ORTHO_TOL:
-            self.fail(where, "field 'axes': rows must be orthonormal unit vectors (to 1e-6; write at least 7 significant digits)")
+            self.fail(
+                where,
+                "field 'axes': rows must be orthonormal unit vectors (to 1e-6; write at least 7 significant digits)",
+            )
         if np.linalg.det(R) < 0:
             self.fail(where, "field 'axes': rows must form a right-handed set (det = +1), got det = -1")
         return R

@@ -43,7 +43,9 @@ def frf_figure(f_hz, H, source: str, target: str, path) -> None:
     fig.savefig(path, dpi=110)
 
 
-def time_figure(t, accel, weighted, channel: str, title: str, path, extra: dict | None = None, weighting: str = "Wk") -> None:
+def time_figure(
+    t, accel, weighted, channel: str, title: str, path, extra: dict | None = None, weighting: str = "Wk"
+) -> None:
     """Acceleration trace (raw and weighted), optional extra traces, and its PSD with |W|."""
     from scipy.signal import welch
 
@@ -75,14 +77,33 @@ def time_figure(t, accel, weighted, channel: str, title: str, path, extra: dict 
     ax_psd.set_ylabel("PSD [(m/s²)²/Hz]")
     ax_psd.grid(True, which="both", alpha=0.3)
     tw = ax_psd.twinx()
-    tw.loglog(f[keep], np.abs(np.asarray(iso_weighting(weighting, f[keep]))) ** 2, color="C3", lw=0.8, ls="--", label=f"|{weighting}|²")
+    tw.loglog(
+        f[keep],
+        np.abs(np.asarray(iso_weighting(weighting, f[keep]))) ** 2,
+        color="C3",
+        lw=0.8,
+        ls="--",
+        label=f"|{weighting}|²",
+    )
     tw.set_ylabel(f"|{weighting}(f)|²", color="C3")
     lines = ax_psd.get_lines() + tw.get_lines()
     ax_psd.legend(lines, [line.get_label() for line in lines], loc="lower left", fontsize=8)
     fig.savefig(path, dpi=110)
 
 
-def fit_figure(x, measured, fitted, channels, path, *, initial=None, nrmse=None, title: str = "", frf: bool = False, window: float = 5.0) -> None:
+def fit_figure(
+    x,
+    measured,
+    fitted,
+    channels,
+    path,
+    *,
+    initial=None,
+    nrmse=None,
+    title: str = "",
+    frf: bool = False,
+    window: float = 5.0,
+) -> None:
     """Measured against fitted (and, if given, initial) responses of a system-identification fit,
     one row per channel (at most six). Time records: ``x`` is t (s) and a ``window`` (s) from the
     middle of the record is shown; FRF data (``frf=True``): ``x`` is f (Hz), complex responses,

@@ -208,9 +208,7 @@ def channels(profile_left, profile_right, ds, speed, x_tyre, y_tyre, t, s0=0.0):
     See :func:`channels_from_tracks` for the track choice and :func:`road_positions` for the
     delays; beyond either end of the profile the end sample is held.
     """
-    return channels_from_tracks(
-        _sampled(profile_left, ds), _sampled(profile_right, ds), speed, x_tyre, y_tyre, t, s0
-    )
+    return channels_from_tracks(_sampled(profile_left, ds), _sampled(profile_right, ds), speed, x_tyre, y_tyre, t, s0)
 
 
 def iso8608_channels(
@@ -263,8 +261,17 @@ def iso8608_channels(
     n_samples = _n_samples(span + v_max * n_steps * dt + 2 * ds, ds)
     static = dict(n_samples=n_samples, ds=float(ds), band=tuple(map(float, band)))
     return _iso8608_channels(
-        key, iso8608_gd0(road_class), speed, track_width, jnp.asarray(x_tyre), jnp.asarray(y_tyre),
-        dt=float(dt), n_steps=n_steps, span=span, fade_length=float(fade_length), **static,
+        key,
+        iso8608_gd0(road_class),
+        speed,
+        track_width,
+        jnp.asarray(x_tyre),
+        jnp.asarray(y_tyre),
+        dt=float(dt),
+        n_steps=n_steps,
+        span=span,
+        fade_length=float(fade_length),
+        **static,
     )
 
 

@@ -31,12 +31,13 @@ Precision: the computation runs in the dtype of the inputs; float64 needs
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 BATCH_AXIS = "batch"
 
@@ -165,7 +166,9 @@ def _normalise_axes(in_axes, n_args):
     return in_axes
 
 
-def sharded_vmap(fn: Callable, in_axes: int | None | Sequence[int | None] = 0, mesh: Mesh | None = None, *, cut: bool = True) -> Callable:
+def sharded_vmap(
+    fn: Callable, in_axes: int | None | Sequence[int | None] = 0, mesh: Mesh | None = None, *, cut: bool = True
+) -> Callable:
     """``jax.vmap(fn, in_axes)``, jitted and split over the devices of ``mesh`` (default: every
     device). ``in_axes`` entries are 0 (batched: leading axis of every leaf of that argument) or
     None (shared, replicated on every device). Batched arguments are padded to a multiple of the
@@ -196,8 +199,13 @@ def sharded_vmap(fn: Callable, in_axes: int | None | Sequence[int | None] = 0, m
             # and nothing is communicated (automatic partitioning gathers the whole batch around
             # operations it cannot split, e.g. LAPACK calls, and deadlocked the 2-CPU-device fit)
             split, whole = batch_spec(m).spec, P()
-            local = jax.shard_map(vfn, mesh=m, in_specs=tuple(split if ax == 0 else whole for ax in axes), out_specs=split,
-                                  check_vma=False)
+            local = jax.shard_map(
+                vfn,
+                mesh=m,
+                in_specs=tuple(split if ax == 0 else whole for ax in axes),
+                out_specs=split,
+                check_vma=False,
+            )
             cache[key] = jax.jit(local)
         out = cache[key](*placed)
         if not cut:
@@ -217,7 +225,9 @@ def _is_batched_params(topology, params) -> bool:
         return False
     if len(mass) == 2 and mass[1] == topology.n_bodies:
         return True
-    raise ValueError(f"params['body']['mass'] has shape {mass}: expected ({topology.n_bodies},) for one parameter set or (N, {topology.n_bodies}) for a batch")
+    raise ValueError(
+        f"params['body']['mass'] has shape {mass}: expected ({topology.n_bodies},) for one parameter set or (N, {topology.n_bodies}) for a batch"
+    )
 
 
 @functools.lru_cache(maxsize=64)
@@ -231,8 +241,17 @@ def _simulate_fn(topology, controller, config, params_axis, ctrl_axis, mesh):
     return sharded_vmap(one, in_axes=(params_axis, 0, ctrl_axis), mesh=mesh)
 
 
-def simulate_batch(topology, params, roads, controller=None, ctrl_params=None, config=None, *,
-                   mesh: Mesh | None = None, ctrl_batched: bool = False):
+def simulate_batch(
+    topology,
+    params,
+    roads,
+    controller=None,
+    ctrl_params=None,
+    config=None,
+    *,
+    mesh: Mesh | None = None,
+    ctrl_batched: bool = False,
+):
     """Simulate a batch of runs from rest, split over the devices of ``mesh`` (default: every
     device, see the module docstring); returns the batched :class:`vehjax.simulate.Trajectory`
     (leading axis N).

@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +55,7 @@ from .assembly import (
     road_coupling,
     road_lift,
 )
-from .model import AXES, DOF_SUFFIXES, Model, Topology
+from .model import AXES, Model, Topology
 
 DEFAULT_DAMPER_LAG = 0.015  # s: response time of an MR damper
 DEFAULT_VELOCITY_TAU = 1.0  # s: leak of the integrator that estimates absolute velocity
@@ -174,7 +174,9 @@ def phi_functions(X):
     eye = jnp.eye(X.shape[0], dtype=X.dtype)
     inv_fact = jnp.asarray([1.0 / math.factorial(j + 2) for j in range(_TAYLOR_DEGREE + 1)], X.dtype)
     # Horner: φ2(Y) = Σ_j Y^j / (j+2)!, from the highest term down
-    p2 = jax.lax.fori_loop(0, _TAYLOR_DEGREE, lambda i, p: inv_fact[_TAYLOR_DEGREE - 1 - i] * eye + Y @ p, inv_fact[_TAYLOR_DEGREE] * eye)
+    p2 = jax.lax.fori_loop(
+        0, _TAYLOR_DEGREE, lambda i, p: inv_fact[_TAYLOR_DEGREE - 1 - i] * eye + Y @ p, inv_fact[_TAYLOR_DEGREE] * eye
+    )
     p1 = eye + Y @ p2
     p0 = eye + Y @ p1
 
@@ -272,8 +274,15 @@ def initial_state(sys: LinearSystem, c0=None) -> SimState:
     n, ns, nr = sys.M.shape[0], sys.b.shape[0], sys.Kr.shape[1]
     dtype = sys.M.dtype
     c = sys.c_nom if c0 is None else jnp.asarray(c0, dtype)
-    return SimState(jnp.zeros(2 * n, dtype), c, jnp.zeros(n, dtype), jnp.zeros((2, ns), dtype), jnp.zeros(nr, dtype), jnp.zeros(ns, dtype),
-                    jnp.zeros((2, ns), dtype))
+    return SimState(
+        jnp.zeros(2 * n, dtype),
+        c,
+        jnp.zeros(n, dtype),
+        jnp.zeros((2, ns), dtype),
+        jnp.zeros(nr, dtype),
+        jnp.zeros(ns, dtype),
+        jnp.zeros((2, ns), dtype),
+    )
 
 
 def damper_end_rows(sys: LinearSystem):
@@ -344,7 +353,9 @@ def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = 
     once per rollout, outside its scan. ``sensors=False``: without the damper-end accelerations
     (see :class:`StepMatrices`)."""
     Minv = sys.Minv
-    R = jnp.concatenate([disc.Gu0 + disc.Gu1, disc.Gv + dt * disc.Gu1, disc.E0, -disc.E1], axis=1)  # [u0, u̇, g0, dc1 l u̇] -> y
+    R = jnp.concatenate(
+        [disc.Gu0 + disc.Gu1, disc.Gv + dt * disc.Gu1, disc.E0, -disc.E1], axis=1
+    )  # [u0, u̇, g0, dc1 l u̇] -> y
     to_y = jnp.concatenate([disc.Phi, R], axis=1)
     Ax = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C], axis=1)
     Au, Aud, Ag = Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
@@ -386,7 +397,8 @@ def _small_solve(A, b):
     if A.shape[0] > 8:
         return jnp.linalg.solve(A, b)
     return jax.lax.custom_linear_solve(
-        lambda x: A @ x, b, solve=lambda _, r: _gauss_jordan(A, r), transpose_solve=lambda _, r: _gauss_jordan(A.T, r))
+        lambda x: A @ x, b, solve=lambda _, r: _gauss_jordan(A, r), transpose_solve=lambda _, r: _gauss_jordan(A.T, r)
+    )
 
 
 def _gauss_jordan(A, b):
@@ -417,7 +429,16 @@ def damper_coefficients(sys: LinearSystem, config: SimConfig, c, command):
     return command, command
 
 
-def step(sys: LinearSystem, disc: Discrete, config: SimConfig, state: SimState, u0, u1, command, mats: StepMatrices | None = None) -> SimState:
+def step(
+    sys: LinearSystem,
+    disc: Discrete,
+    config: SimConfig,
+    state: SimState,
+    u0,
+    u1,
+    command,
+    mats: StepMatrices | None = None,
+) -> SimState:
     """One step of dt from t_k to t_{k+1}: road samples u0 = u_k, u1 = u_{k+1}, damper ``command``
     (N s/m, clipped to each damper's [min, max]). Pure; returns the state at t_{k+1}. ``mats``:
     :func:`step_matrices` of (sys, disc), if already at hand (built with ``sensors=False``, the
@@ -479,7 +500,9 @@ def rollout(sys: LinearSystem, disc: Discrete, config: SimConfig, road, controll
     (passed as arguments: closed over as constants, a batched truck48 rollout ran 3x slower in a
     trial, XLA compiling the matrices into the program)."""
     state = initial_state(sys, c0)
-    traj, _, _ = rollout_from(sys, disc, config, road, controller, ctrl_params, state, controller.init(ctrl_params, sys.b.shape[0]))
+    traj, _, _ = rollout_from(
+        sys, disc, config, road, controller, ctrl_params, state, controller.init(ctrl_params, sys.b.shape[0])
+    )
     return traj
 
 
@@ -548,7 +571,9 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     eye = jnp.eye(ns, dtype=sys.M.dtype)
     inverses = jax.vmap(lambda dc1: _small_solve(eye - disc.S * dc1[None, :], eye))(dc1s)
     udots = (road[1:] - road[:-1]) / config.dt
-    after = tuple(jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s))  # step k+1's (the last: a copy)
+    after = tuple(
+        jnp.concatenate([a[1:], a[-1:]]) for a in (road[:-1], udots, dc0s, dc1s)
+    )  # step k+1's (the last: a copy)
     v0 = _input_row(mats.lT, state.x, state.vx, road[0], udots[0], dc0s[0], dc1s[0])
     v_last, xs = _open_loop(config.unroll, v0, mats.big, mats.corr, mats.lT, dc1s, inverses, after)
     x_last = v_last[: disc.Phi.shape[0]]
@@ -702,7 +727,16 @@ def outputs(sys: LinearSystem, traj: Trajectory):
     return jnp.concatenate([linear, force], axis=1)
 
 
-def simulate(model: Model, road, controller=None, ctrl_params=None, config: SimConfig = SimConfig(), *, progress=None, chunk: int = 5000):
+def simulate(
+    model: Model,
+    road,
+    controller=None,
+    ctrl_params=None,
+    config: SimConfig = SimConfig(),
+    *,
+    progress=None,
+    chunk: int = 5000,
+):
     """Convenience, in float64: simulate ``model`` from rest over ``road`` (N+1, n_road) samples at
     ``config.dt`` and return ``(names, values)``, values (N+1, n_outputs) NumPy in
     :func:`output_names` order. Default controller: passive at the model file's setting. Long runs

@@ -64,18 +64,18 @@ import functools
 import json
 import math
 import re
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import control
+from . import control, sharding
 from .assembly import as_jax
 from .data import FrfMeasurements, Measurements, frf_measurements, read_table, time_measurements
 from .model import AXES, Model, ModelError, parse_model
-from . import sharding
 from .simulate import SimConfig, discretize, linear_system, output_names, outputs, rollout
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
@@ -129,11 +129,15 @@ def select(model: Model, free: Sequence[str]) -> tuple[str, ...]:
     for pattern in free:
         hits = [p for p in params if _matches(p.name, pattern)]
         if not hits:
-            raise ValueError(f"free parameter '{pattern}': matches no parameter of the model (parameters are {FITTABLE_FORMS}; e.g. {model.topology.mount_names[0] if model.topology.mount_names else 'm'}.stiffness.z)")
+            raise ValueError(
+                f"free parameter '{pattern}': matches no parameter of the model (parameters are {FITTABLE_FORMS}; e.g. {model.topology.mount_names[0] if model.topology.mount_names else 'm'}.stiffness.z)"
+            )
         chosen += [p for p in hits if p not in chosen]
     for p in chosen:
         if not _value(model.params, p) > 0:
-            raise ValueError(f"free parameter '{p.name}': starts at {_value(model.params, p):g}; the fit works on log(value), so give it a positive starting value in the model file")
+            raise ValueError(
+                f"free parameter '{p.name}': starts at {_value(model.params, p):g}; the fit works on log(value), so give it a positive starting value in the model file"
+            )
     return tuple(p.name for p in chosen)
 
 
@@ -267,7 +271,9 @@ def write_model(path: str | Path, model: Model, comment: str | None = None) -> N
     for group in ("body", "mount"):
         for leaf, arr in model.params[group].items():
             if not np.allclose(np.asarray(back.params[group][leaf]), np.asarray(arr), rtol=1e-12, atol=0):
-                raise ModelError(f"{path}: the document does not hold the model's {group} {leaf} (set values with sysid.set_parameters)")
+                raise ModelError(
+                    f"{path}: the document does not hold the model's {group} {leaf} (set values with sysid.set_parameters)"
+                )
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text, encoding="utf-8")
@@ -289,7 +295,9 @@ def load_data(source, model: Model) -> Measurements | FrfMeasurements:
     if isinstance(source, (Measurements, FrfMeasurements)):
         if isinstance(source, Measurements):
             cols = ["t"] + [f"road.{c}" for c in topo.road_channels] + list(source.channels)
-            return time_measurements(source.source, cols, np.column_stack([source.t, source.road, source.values]), topo.road_channels, outs)
+            return time_measurements(
+                source.source, cols, np.column_stack([source.t, source.road, source.values]), topo.road_channels, outs
+            )
         cols = ["f_hz"]
         vals = [source.f_hz]
         for j, (o, i) in enumerate(source.pairs):
@@ -330,11 +338,26 @@ def _spec(model: Model, names, data, bound_code) -> _Spec:
     plist = _lookup(topo, names)
     if isinstance(data, Measurements):
         outs = output_names(topo)
-        return _Spec(topo, plist, "time", tuple(outs.index(c) for c in data.channels), float(f"{data.dt:.12g}"), bound_code=tuple(int(c) for c in bound_code))
+        return _Spec(
+            topo,
+            plist,
+            "time",
+            tuple(outs.index(c) for c in data.channels),
+            float(f"{data.dt:.12g}"),
+            bound_code=tuple(int(c) for c in bound_code),
+        )
     ins = tuple(dict.fromkeys(i for _, i in data.pairs))
     outs = tuple(dict.fromkeys(o for o, _ in data.pairs))
     pair_idx = tuple((outs.index(o), ins.index(i)) for o, i in data.pairs)
-    return _Spec(topo, plist, "frf", frf_inputs=ins, frf_outputs=outs, pair_idx=pair_idx, bound_code=tuple(int(c) for c in bound_code))
+    return _Spec(
+        topo,
+        plist,
+        "frf",
+        frf_inputs=ins,
+        frf_outputs=outs,
+        pair_idx=pair_idx,
+        bound_code=tuple(int(c) for c in bound_code),
+    )
 
 
 def _log_values(spec: _Spec, z, lo, hi):
@@ -380,7 +403,9 @@ def _predict(spec: _Spec, params, data_in):
         idx = np.array([[s.mount, s.axis] for s in topo.semi_active], dtype=int).reshape(-1, 2)
         # the passive command is the (traced) damping the discretisation is exact for
         command = {"c": params["mount"]["damping"][idx[:, 0], idx[:, 1]]}
-        traj = rollout(sys, disc, SimConfig(dt=spec.dt, damper_lag=0.0, velocity_tau=0.0), data_in, control.passive(), command)
+        traj = rollout(
+            sys, disc, SimConfig(dt=spec.dt, damper_lag=0.0, velocity_tau=0.0), data_in, control.passive(), command
+        )
         return outputs(sys, traj)[:, np.array(spec.channel_idx)]
     from .frf import frf_matrix
 
@@ -411,7 +436,9 @@ class Problem:
 
     def log_values(self, z) -> np.ndarray:
         with jax.enable_x64(True):
-            return np.asarray(_log_values(self._spec, jnp.asarray(z, jnp.float64), self._arrays["lo"], self._arrays["hi"]))
+            return np.asarray(
+                _log_values(self._spec, jnp.asarray(z, jnp.float64), self._arrays["lo"], self._arrays["hi"])
+            )
 
     def residuals(self, z) -> np.ndarray:
         with jax.enable_x64(True):
@@ -455,7 +482,9 @@ def _bounds(model: Model, names, bounds) -> tuple[np.ndarray, np.ndarray, list[s
     for k, n in enumerate(names):
         p0 = _value(model.params, plist[k])
         if not lo[k] <= p0 <= hi[k]:
-            raise ValueError(f"bounds for '{n}': the starting value {p0:g} lies outside [{lo[k]:g}, {hi[k]:g}] ({why[k]})")
+            raise ValueError(
+                f"bounds for '{n}': the starting value {p0:g} lies outside [{lo[k]:g}, {hi[k]:g}] ({why[k]})"
+            )
     return lo, hi, why
 
 
@@ -463,7 +492,9 @@ def _problem(model: Model, names, data, bounds):
     lo, hi, _ = _bounds(model, names, bounds)
     with np.errstate(divide="ignore"):
         llo, lhi = np.log(lo), np.log(hi)
-    code = np.where(np.isfinite(llo) & np.isfinite(lhi), 1, np.where(np.isfinite(llo), 2, np.where(np.isfinite(lhi), 3, 0)))
+    code = np.where(
+        np.isfinite(llo) & np.isfinite(lhi), 1, np.where(np.isfinite(llo), 2, np.where(np.isfinite(lhi), 3, 0))
+    )
     spec = _spec(model, names, data, code)
     p0 = np.array([_value(model.params, p) for p in spec.params])
     logp0 = np.log(p0)
@@ -477,14 +508,18 @@ def _problem(model: Model, names, data, bounds):
         arrays = _data_arrays(spec, data, llo, lhi)
     n_res = int(np.prod(arrays["measured"].shape)) * (2 if spec.kind == "frf" else 1)
     if n_res <= len(names):
-        raise ValueError(f"{data.source}: {n_res} residuals for {len(names)} free parameters: need more data than parameters")
+        raise ValueError(
+            f"{data.source}: {n_res} residuals for {len(names)} free parameters: need more data than parameters"
+        )
     return spec, base, arrays, z0
 
 
 def _data_arrays(spec: _Spec, data, llo, lhi) -> dict:
     if spec.kind == "time":
         if not spec.topology.road_channels:
-            raise ValueError(f"{data.source}: the model has no road channels: a time record needs a model excited through road inputs (or use FRF data)")
+            raise ValueError(
+                f"{data.source}: the model has no road channels: a time record needs a model excited through road inputs (or use FRF data)"
+            )
         measured = np.asarray(data.values, float)
         scale = np.sqrt(np.mean(measured**2, axis=0))
         inp = np.asarray(data.road, float)
@@ -492,8 +527,13 @@ def _data_arrays(spec: _Spec, data, llo, lhi) -> dict:
         measured = np.asarray(data.H, complex)
         scale = np.sqrt(np.mean(np.abs(measured) ** 2, axis=0))
         inp = np.asarray(data.f_hz, float)
-    return {"input": jnp.asarray(inp), "measured": jnp.asarray(measured), "scale": jnp.asarray(scale),
-            "lo": jnp.asarray(llo), "hi": jnp.asarray(lhi)}
+    return {
+        "input": jnp.asarray(inp),
+        "measured": jnp.asarray(measured),
+        "scale": jnp.asarray(scale),
+        "lo": jnp.asarray(llo),
+        "hi": jnp.asarray(lhi),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -519,8 +559,19 @@ def _lm_init(z0, m: int, lam0=1e-3):
     p = z0.shape[-1]
     batch = z0.shape[:-1]
     f = lambda shape, v, dt=z0.dtype: jnp.full(batch + shape, v, dt)
-    return _LM(z=z0, r=f((m,), 0.0), J=f((m, p), 0.0), cost=f((), jnp.inf), z_try=z0, pred=f((), jnp.inf),
-               lam=f((), lam0), nu=f((), 2.0), done=f((), False, bool), converged=f((), False, bool), n_iter=f((), 0, jnp.int32))
+    return _LM(
+        z=z0,
+        r=f((m,), 0.0),
+        J=f((m, p), 0.0),
+        cost=f((), jnp.inf),
+        z_try=z0,
+        pred=f((), jnp.inf),
+        lam=f((), lam0),
+        nu=f((), 2.0),
+        done=f((), False, bool),
+        converged=f((), False, bool),
+        n_iter=f((), 0, jnp.int32),
+    )
 
 
 def _lm_step(spec: _Spec, tol, base, data, s: _LM) -> _LM:
@@ -563,8 +614,19 @@ def _lm_step(spec: _Spec, tol, base, data, s: _LM) -> _LM:
     small_gain = accept & ~first & (s.cost - cost_t <= ftol * cost)
     converged = small_step | small_gain | (pred <= ftol * cost) | (cosine <= gtol) | (cost == 0)
     failed = ~jnp.isfinite(cost) | (lam > 1e16)
-    new = _LM(z=z, r=r, J=J, cost=cost, z_try=z + delta, pred=pred, lam=lam, nu=nu,
-              done=converged | failed, converged=converged & ~failed, n_iter=s.n_iter + 1)
+    new = _LM(
+        z=z,
+        r=r,
+        J=J,
+        cost=cost,
+        z_try=z + delta,
+        pred=pred,
+        lam=lam,
+        nu=nu,
+        done=converged | failed,
+        converged=converged & ~failed,
+        n_iter=s.n_iter + 1,
+    )
     return jax.tree.map(lambda old, n: jnp.where(s.done, old, n), s, new)
 
 
@@ -620,8 +682,15 @@ class FitResult:
 
     @property
     def parameters(self) -> dict:
-        return {n: Estimate(float(self.initial[k]), float(self.value[k]), float(self.stderr[k]), (float(self.ci95[k, 0]), float(self.ci95[k, 1])))
-                for k, n in enumerate(self.names)}
+        return {
+            n: Estimate(
+                float(self.initial[k]),
+                float(self.value[k]),
+                float(self.stderr[k]),
+                (float(self.ci95[k, 0]), float(self.ci95[k, 1])),
+            )
+            for k, n in enumerate(self.names)
+        }
 
     def to_dict(self) -> dict:
         """The JSON of ``vehjax fit --json`` (strict JSON: null where a number is not finite)."""
@@ -629,8 +698,12 @@ class FitResult:
         pars = {}
         for k, n in enumerate(self.names):
             ci = [num(self.ci95[k, 0]), num(self.ci95[k, 1])]
-            pars[n] = {"initial": float(self.initial[k]), "value": float(self.value[k]), "stderr": num(self.stderr[k]),
-                       "ci95": None if None in ci else ci}
+            pars[n] = {
+                "initial": float(self.initial[k]),
+                "value": float(self.value[k]),
+                "stderr": num(self.stderr[k]),
+                "ci95": None if None in ci else ci,
+            }
         return {
             "parameters": pars,
             "nrmse": {c: float(v) for c, v in self.nrmse.items()},
@@ -667,7 +740,11 @@ class FitResult:
         source = self.data.source if self.data is not None else "data"
         lines = [f"Fitted by vehjax fit to {source}, starting from {self.model.source}.", ""]
         for k, n in enumerate(self.names):
-            ci = f"95 % [{self.ci95[k, 0]:.6g}, {self.ci95[k, 1]:.6g}]" if np.all(np.isfinite(self.ci95[k])) else "not identifiable"
+            ci = (
+                f"95 % [{self.ci95[k, 0]:.6g}, {self.ci95[k, 1]:.6g}]"
+                if np.all(np.isfinite(self.ci95[k]))
+                else "not identifiable"
+            )
             lines.append(f"{n} = {self.value[k]:.6g} (was {self.initial[k]:.6g}; {ci})")
         lines.append("NRMSE: " + ", ".join(f"{c} {v:.4f}" for c, v in self.nrmse.items()))
         lines += [f"warning: {w_}" for w_ in self.warnings]
@@ -707,7 +784,9 @@ def _statistics(J_theta, r, channels_of_residual, n_channels, max_rse):
     return se, corr, lost, dead, weak, null
 
 
-def _finish(model: Model, names, data, spec, arrays_b, z, r, J, p0, n_iter, converged, lo, hi, why, max_rse, starts_note):
+def _finish(
+    model: Model, names, data, spec, arrays_b, z, r, J, p0, n_iter, converged, lo, hi, why, max_rse, starts_note
+):
     code = np.asarray(spec.bound_code)
     llo, lhi = np.asarray(arrays_b["lo"]), np.asarray(arrays_b["hi"])
     with jax.enable_x64(True):
@@ -734,50 +813,97 @@ def _finish(model: Model, names, data, spec, arrays_b, z, r, J, p0, n_iter, conv
         nrmse = np.sqrt(np.mean(rr**2, axis=0))
     else:
         nf = len(data.f_hz)
-        re, im = r[: nf * n_ch].reshape(nf, n_ch), r[nf * n_ch:].reshape(nf, n_ch)
+        re, im = r[: nf * n_ch].reshape(nf, n_ch), r[nf * n_ch :].reshape(nf, n_ch)
         nrmse = np.sqrt(np.mean(re**2 + im**2, axis=0))
     warnings = []
     if not converged:
-        warnings.append(f"not converged after {n_iter} iterations: the values are the best found, the uncertainties may be wrong")
+        warnings.append(
+            f"not converged after {n_iter} iterations: the values are the best found, the uncertainties may be wrong"
+        )
     for k, n in enumerate(names):
         if pinned[k]:
             continue  # reported with its bound below
         if dead[k] and value[k] < 1e-6 * p0[k]:
-            warnings.append(f"not identifiable: '{n}': the fit drove it towards 0 (from {p0[k]:.6g} to {value[k]:.3g}): the data are matched as well or better without it; its interval is unbounded")
+            warnings.append(
+                f"not identifiable: '{n}': the fit drove it towards 0 (from {p0[k]:.6g} to {value[k]:.3g}): the data are matched as well or better without it; its interval is unbounded"
+            )
         elif dead[k] and value[k] > 1e6 * p0[k]:
-            warnings.append(f"not identifiable: '{n}': the fit drove it towards infinity (from {p0[k]:.6g} to {value[k]:.3g}): the data cannot tell it from a rigid connection; its interval is unbounded")
+            warnings.append(
+                f"not identifiable: '{n}': the fit drove it towards infinity (from {p0[k]:.6g} to {value[k]:.3g}): the data cannot tell it from a rigid connection; its interval is unbounded"
+            )
         elif dead[k]:
-            warnings.append(f"not identifiable: '{n}': no measured channel responds to it (nothing in the data excites the motion it acts on), so the data say nothing about its value; its interval is unbounded")
+            warnings.append(
+                f"not identifiable: '{n}': no measured channel responds to it (nothing in the data excites the motion it acts on), so the data say nothing about its value; its interval is unbounded"
+            )
         elif lost[k]:
-            partners = [names[j] for j in range(len(names)) if j != k and lost[j] and not dead[j] and np.any(np.abs(null[:, j] * null[:, k]) > 0.01)]
-            warnings.append(f"not identifiable: '{n}': the data determine only a combination of it" + (f" with {', '.join(repr(x) for x in partners)}" if partners else " with other parameters") + "; its interval is unbounded")
+            partners = [
+                names[j]
+                for j in range(len(names))
+                if j != k and lost[j] and not dead[j] and np.any(np.abs(null[:, j] * null[:, k]) > 0.01)
+            ]
+            warnings.append(
+                f"not identifiable: '{n}': the data determine only a combination of it"
+                + (f" with {', '.join(repr(x) for x in partners)}" if partners else " with other parameters")
+                + "; its interval is unbounded"
+            )
         elif weak[k]:
-            warnings.append(f"not identifiable: '{n}': relative standard error {100 * se_log[k]:.0f} % (95 % interval [{ci[k, 0]:.4g}, {ci[k, 1]:.4g}]); the data barely constrain it")
+            warnings.append(
+                f"not identifiable: '{n}': relative standard error {100 * se_log[k]:.0f} % (95 % interval [{ci[k, 0]:.4g}, {ci[k, 1]:.4g}]); the data barely constrain it"
+            )
     for k, n in enumerate(names):
         at_lo = lo[k] > 0 and value[k] <= lo[k] * (1 + 1e-4)
         at_hi = np.isfinite(hi[k]) and value[k] >= hi[k] * (1 - 1e-4)
         if at_lo or at_hi:
-            warnings.append(f"'{n}' ended at its {'lower' if at_lo else 'upper'} bound {lo[k] if at_lo else hi[k]:g} ({why[k]}): the best fit may lie beyond it")
+            warnings.append(
+                f"'{n}' ended at its {'lower' if at_lo else 'upper'} bound {lo[k] if at_lo else hi[k]:g} ({why[k]}): the best fit may lie beyond it"
+            )
     if spec.kind == "time" and len(data.t) > 20:
         rr = r.reshape(len(data.t), n_ch)
         rho1 = np.sum(rr[1:] * rr[:-1], axis=0) / np.maximum(np.sum(rr**2, axis=0), 1e-300)
         worst = int(np.argmax(rho1))
         if rho1[worst] > 0.5:
-            warnings.append(f"residuals are correlated in time (lag-1 autocorrelation {rho1[worst]:.2f} in '{data.channels[worst]}'): the model does not reproduce the data to the noise level, so the intervals are too narrow")
+            warnings.append(
+                f"residuals are correlated in time (lag-1 autocorrelation {rho1[worst]:.2f} in '{data.channels[worst]}'): the model does not reproduce the data to the noise level, so the intervals are too narrow"
+            )
     warnings += starts_note
     fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
-    return FitResult(names=tuple(names), initial=np.asarray(p0, float), value=value, stderr=stderr, ci95=ci, correlation=corr,
-                     nrmse={c: float(v) for c, v in zip(data.channels, nrmse)}, iterations=int(n_iter), converged=bool(converged),
-                     warnings=warnings, cost=float(0.5 * r @ r), model=fitted, data=data)
+    return FitResult(
+        names=tuple(names),
+        initial=np.asarray(p0, float),
+        value=value,
+        stderr=stderr,
+        ci95=ci,
+        correlation=corr,
+        nrmse={c: float(v) for c, v in zip(data.channels, nrmse)},
+        iterations=int(n_iter),
+        converged=bool(converged),
+        warnings=warnings,
+        cost=float(0.5 * r @ r),
+        model=fitted,
+        data=data,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # The fits
 
 
-def fit(model: Model, data, free: Sequence[str], *, bounds: dict | None = None, n_starts: int = 1, spread: float = 2.0,
-        seed: int = 0, max_iter: int = 100, xtol: float = 1e-8, ftol: float = 1e-10, gtol: float = 1e-10,
-        max_rse: float = 0.5, progress: Callable | None = None) -> FitResult:
+def fit(
+    model: Model,
+    data,
+    free: Sequence[str],
+    *,
+    bounds: dict | None = None,
+    n_starts: int = 1,
+    spread: float = 2.0,
+    seed: int = 0,
+    max_iter: int = 100,
+    xtol: float = 1e-8,
+    ftol: float = 1e-10,
+    gtol: float = 1e-10,
+    max_rse: float = 0.5,
+    progress: Callable | None = None,
+) -> FitResult:
     """Fit the ``free`` parameters of ``model`` (its values are the start) to ``data`` (a path,
     a table or a loaded dataset, see :func:`load_data`).
 
@@ -787,14 +913,40 @@ def fit(model: Model, data, free: Sequence[str], *, bounds: dict | None = None, 
     batch; the best is kept. ``progress(iteration, cost, n_done, n_total)`` is called after each
     iteration. ``max_rse``: relative standard error above which a parameter is reported as not
     identifiable. Returns a :class:`FitResult`."""
-    return fit_batch(model, [data], free, bounds=bounds, n_starts=n_starts, spread=spread, seed=seed, max_iter=max_iter,
-                     xtol=xtol, ftol=ftol, gtol=gtol, max_rse=max_rse, progress=progress)[0]
+    return fit_batch(
+        model,
+        [data],
+        free,
+        bounds=bounds,
+        n_starts=n_starts,
+        spread=spread,
+        seed=seed,
+        max_iter=max_iter,
+        xtol=xtol,
+        ftol=ftol,
+        gtol=gtol,
+        max_rse=max_rse,
+        progress=progress,
+    )[0]
 
 
-def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence[str], *, bounds: dict | None = None,
-              n_starts: int = 1, spread: float = 2.0, seed: int = 0, max_iter: int = 100, xtol: float = 1e-8,
-              ftol: float = 1e-10, gtol: float = 1e-10, max_rse: float = 0.5, progress: Callable | None = None,
-              mesh=None) -> list[FitResult]:
+def fit_batch(
+    model: Model | Sequence[Model],
+    datasets: Sequence,
+    free: Sequence[str],
+    *,
+    bounds: dict | None = None,
+    n_starts: int = 1,
+    spread: float = 2.0,
+    seed: int = 0,
+    max_iter: int = 100,
+    xtol: float = 1e-8,
+    ftol: float = 1e-10,
+    gtol: float = 1e-10,
+    max_rse: float = 0.5,
+    progress: Callable | None = None,
+    mesh=None,
+) -> list[FitResult]:
     """:func:`fit` for many datasets at once (a fleet of trucks), in one vmapped computation:
     every dataset of the same kind and shape (channels, samples, time step or frequencies).
     ``model`` is one model (the common start) or one per dataset (same topology). ``mesh``: a
@@ -809,7 +961,9 @@ def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence
         raise ValueError(f"{len(models)} models for {len(datasets)} datasets")
     for m in models[1:]:
         if m.topology != models[0].topology:
-            raise ValueError(f"{m.source}: every model of a batch must have the same bodies, mounts and points as {models[0].source}")
+            raise ValueError(
+                f"{m.source}: every model of a batch must have the same bodies, mounts and points as {models[0].source}"
+            )
     if not (isinstance(n_starts, int) and n_starts >= 1):
         raise ValueError(f"n_starts must be an integer >= 1, got {n_starts!r}")
     if not spread > 1:
@@ -820,7 +974,9 @@ def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence
     spec = problems[0][0]
     for d, pr in zip(loaded[1:], problems[1:]):
         if pr[0] != spec or pr[2]["measured"].shape != problems[0][2]["measured"].shape:
-            raise ValueError(f"{d.source}: a batch needs datasets of the same kind, channels, length and time step (or frequencies) as {loaded[0].source}")
+            raise ValueError(
+                f"{d.source}: a batch needs datasets of the same kind, channels, length and time step (or frequencies) as {loaded[0].source}"
+            )
     rng = np.random.default_rng(seed)
     code = np.asarray(spec.bound_code)
     starts = []  # (dataset, z0) per batch member
@@ -850,10 +1006,16 @@ def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence
         n_members = len(starts)
         it = 0
         while it <= max_iter:  # the first call evaluates the starts
-            state = _single_step_jit(spec, tol, base, data_b, state) if single else _sharded_step(spec, tol, mesh)(base, data_b, state)[0]
+            state = (
+                _single_step_jit(spec, tol, base, data_b, state)
+                if single
+                else _sharded_step(spec, tol, mesh)(base, data_b, state)[0]
+            )
             done = sharding.gather(state.done).reshape(-1)[:n_members]
             if progress is not None and it > 0:
-                progress(it, float(np.min(sharding.gather(state.cost).reshape(-1)[:n_members])), int(done.sum()), len(done))
+                progress(
+                    it, float(np.min(sharding.gather(state.cost).reshape(-1)[:n_members])), int(done.sum()), len(done)
+                )
             if done.all():
                 break
             it += 1
@@ -866,16 +1028,36 @@ def fit_batch(model: Model | Sequence[Model], datasets: Sequence, free: Sequence
         pool = ok if ok else members
         best = min(pool, key=lambda k: st.cost[k])
         if not np.isfinite(st.cost[best]):
-            raise ValueError(f"{d.source}: the model's response at the starting values is not finite (e.g. an FRF at a frequency where a rigid-body mode responds without bound)")
+            raise ValueError(
+                f"{d.source}: the model's response at the starting values is not finite (e.g. an FRF at a frequency where a rigid-body mode responds without bound)"
+            )
         note = []
         if len(members) > 1:
             reached = [k for k in members if st.cost[k] <= st.cost[best] * (1 + 1e-6) + 1e-12]
             if len(reached) < len(members):
-                note.append(f"multi-start: {len(reached)} of {len(members)} starts reached the best cost {st.cost[best]:.6g}; the others stopped at higher costs (up to {np.max(costs):.6g}): local minima")
+                note.append(
+                    f"multi-start: {len(reached)} of {len(members)} starts reached the best cost {st.cost[best]:.6g}; the others stopped at higher costs (up to {np.max(costs):.6g}): local minima"
+                )
         lo, hi, why = _bounds(mdl, names, bounds)
         p0 = np.array([_value(mdl.params, p) for p in spec.params])
-        res = _finish(mdl, names, d, spec, problems[b][2], st.z[best], st.r[best], st.J[best], p0, int(st.n_iter[best]) - 1,
-                      bool(st.converged[best]), lo, hi, why, max_rse, note)
+        res = _finish(
+            mdl,
+            names,
+            d,
+            spec,
+            problems[b][2],
+            st.z[best],
+            st.r[best],
+            st.J[best],
+            p0,
+            int(st.n_iter[best]) - 1,
+            bool(st.converged[best]),
+            lo,
+            hi,
+            why,
+            max_rse,
+            note,
+        )
         res.starts = len(members)
         results.append(res)
     return results
