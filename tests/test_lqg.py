@@ -12,7 +12,7 @@ from scipy.linalg import solve_discrete_lyapunov
 import vehjax
 from vehjax import comfort, control
 from vehjax.assembly import as_jax
-from vehjax.simulate import SimConfig, _system_jit, initial_state, observe, step
+from vehjax.simulate import SimConfig, discrete_system, initial_state, observe, step
 
 DT = 0.01
 
@@ -21,7 +21,7 @@ DT = 0.01
 def truck():
     model = vehjax.load_model("truck48")
     with jax.enable_x64(True):
-        sys, disc = _system_jit(model.topology, as_jax(model.params), DT)
+        sys, disc = discrete_system(model.topology, as_jax(model.params), DT)
         sys, disc = (jax.tree_util.tree_map(np.asarray, t) for t in (sys, disc))
     seat = model.topology.point_names.index("driver_seat")
     return model, sys, disc, np.asarray(sys.P[seat, 2])
@@ -121,8 +121,9 @@ def test_kalman_estimate_tracks_the_true_state():
     key = jax.random.PRNGKey(1003)
     for mode in ("estimated", "privileged"):
         model, spec, params = core.make_cached(make_config(observation=mode, duration=4.0))
-        reset = jax.jit(lambda: core.reset(spec, params, key, vehjax.road.iso8608_gd0("C"), 60 / 3.6))
-        stepf = jax.jit(lambda st, a: core.step(spec, params, st, a))
+        # both used within this iteration only: binding the loop variables late is what is meant
+        reset = jax.jit(lambda: core.reset(spec, params, key, vehjax.road.iso8608_gd0("C"), 60 / 3.6))  # noqa: B023
+        stepf = jax.jit(lambda st, a: core.step(spec, params, st, a))  # noqa: B023
         o, st = reset()
         rng = np.random.default_rng(0)
         out = []
@@ -166,7 +167,7 @@ def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agree
     _, state = core.reset(spec, params, keys[0], gd0[0], speed[0])
     road = np.asarray(state.road, np.float64)
     with jax.enable_x64(True):
-        sys, disc = _system_jit(model.topology, as_jax(model.params), config.dt)
+        sys, disc = discrete_system(model.topology, as_jax(model.params), config.dt)
         lqg64 = {k: jnp.asarray(v, jnp.float64) for k, v in lqg.items()}
         sim = SimConfig(dt=config.dt, damper_lag=config.damper_lag, velocity_tau=config.velocity_tau)
         traj = vehjax.simulate.rollout(sys, disc, sim, jnp.asarray(road), control.lqg(), lqg64)

@@ -2,9 +2,12 @@ r"""Baseline semi-active damper controllers, pure JAX.
 
 A :class:`Controller` is a pair of pure functions over a parameter pytree ``params``:
 ``init(params, n_dampers) -> state`` and ``apply(params, obs, state) -> (command, state)``, where
-``obs`` is a :class:`vehjax.simulate.Observation` (per damper, along its axis) and ``command`` the
+``obs`` is a :class:`vehjax.controller.Observation` (per damper, along its axis) and ``command`` the
 damping coefficients (N s/m). Commands are held for one control step and clipped to each damper's
-[min, max] by the simulator. Parameters are arrays, so a batch of gains is one ``vmap``.
+[min, max] by the simulator. Parameters are arrays, so a batch of gains is one ``vmap``. The
+protocol, the observation and the passive law live in :mod:`vehjax.controller` (below the
+simulator, which defaults to the passive law); this module re-exports :class:`Controller`,
+:func:`passive` and :func:`passive_params` and holds every other law.
 
 Sign convention (Karnopp): the damper's ``body`` end is the sprung side (the cab, velocity
 :math:`\dot z_s` = ``obs.v_body``), its ``to`` end the unsprung side (the frame, :math:`\dot z_u` =
@@ -29,33 +32,14 @@ side with :math:`-c\,v`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Callable
-from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 
+from .controller import Controller, passive, passive_params
 from .model import Model
-from .simulate import DEFAULT_DAMPER_LAG, Discrete, LinearSystem
-
-
-@dataclasses.dataclass(frozen=True)
-class Controller:
-    """A semi-active control law: ``init(params, n) -> state``, ``apply(params, obs, state) ->
-    (command, state)``. Hashable (a static argument of ``jit``). ``observes``: False for a law
-    whose commands never depend on the sensor signals of ``obs`` (its bounds ``c_min``/``c_max``
-    aside): a rollout then runs it open loop (:func:`vehjax.simulate.rollout_from`: the same
-    trajectory, faster), handing it an ``obs`` whose sensor signals are NaN. Mark only laws that
-    do not read them: a comparison with NaN is False, so a switching law marked so would quietly
-    command its fallback, not fail."""
-
-    name: str
-    apply: Callable[[Any, Any, Any], tuple]
-    init: Callable[[Any, int], Any] = lambda params, n: ()
-    observes: bool = True
-
+from .simulate import DEFAULT_DAMPER_LAG, Discrete, LinearSystem, system
 
 _TINY = 1e-12  # m^2/s^2: guards c = F / v at v = 0 (the result is clipped to c_max there)
 
@@ -64,10 +48,6 @@ def _ratio(force_per_gain, v):
     """``force / v`` where the sign condition ``force * v > 0`` holds, else 0."""
     ok = force_per_gain * v > 0
     return jnp.where(ok, force_per_gain * v / (v * v + _TINY), 0.0)
-
-
-def _passive(params, obs, state):
-    return jnp.broadcast_to(params["c"], obs.v_rel.shape), state
 
 
 def _skyhook(params, obs, state):
@@ -132,11 +112,6 @@ def _alternating(params, obs, state):
     return jnp.where(state % 2 == 0, obs.c_min, obs.c_max), state + 1
 
 
-def passive() -> Controller:
-    """Fixed damping ``params = {"c": (n,) or scalar}`` (N s/m)."""
-    return _PASSIVE
-
-
 def skyhook() -> Controller:
     """Continuous clipped skyhook, ``params = {"c_sky": gain}`` (N s/m)."""
     return _SKYHOOK
@@ -168,7 +143,7 @@ def alternating() -> Controller:
     return _ALTERNATING
 
 
-_PASSIVE = Controller("passive", _passive, observes=False)
+_PASSIVE = passive()  # vehjax.controller's: the same object, so BY_NAME["passive"] is control.passive()
 _SKYHOOK = Controller("skyhook", _skyhook)
 _SKYHOOK_ONOFF = Controller("skyhook_onoff", _skyhook_onoff)
 _GROUNDHOOK = Controller("groundhook", _groundhook)
@@ -179,18 +154,13 @@ _ALTERNATING = Controller("alternating", _alternating, init=lambda params, n: jn
 BY_NAME = {c.name: c for c in (_PASSIVE, _SKYHOOK, _SKYHOOK_ONOFF, _GROUNDHOOK, _HYBRID, _LQG, _ALTERNATING)}
 
 
-def passive_params(model: Model) -> dict:
-    """The model file's passive setting of each semi-active damper."""
-    p = model.params["mount"]["damping"]
-    return {"c": np.array([p[s.mount, s.axis] for s in model.topology.semi_active])}
-
-
 def default_params(name: str, model: Model) -> dict:
     """Untuned but sensible gains: skyhook/groundhook gains at each damper's maximum (for ``lqg``,
     which needs the step and the point it minimises, :func:`lqg_default_params`)."""
     if name == "lqg":
         raise ValueError(
-            "the lqg controller's parameters are a design for a step and a seat: use control.lqg_default_params(model, dt)"
+            "the lqg controller's parameters are a design for a step and a seat: "
+            "use control.lqg_default_params(model, dt)"
         )
     c_max = model.params["semi_active"]["max"]
     return {
@@ -231,7 +201,7 @@ def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weightin
               y_k = C_y X_k + D_y g^-_k, \qquad e_{k+1} = H X_k + G g_k + J w_k
 
     with y the sensors at :math:`t_k^-` (the damper ends' accelerations, body then to, the strokes
-    and stroke rates, :class:`vehjax.simulate.Observation`; :math:`g^-_k` the force deviation just
+    and stroke rates, :class:`vehjax.controller.Observation`; :math:`g^-_k` the force deviation just
     before the step) and e the costed outputs at :math:`t_{k+1}^-`: the weighted output
     (``weighting`` applied to ``output_row @ q̈``, m/s²) then the strokes (m). ``A`` is the
     simulator's exact step (:mod:`vehjax.simulate`) for a force deviation held over the step; the
@@ -382,8 +352,6 @@ def lqg_default_params(
     ``stroke_limit``, m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2;
     ``weights`` overrides them). Float64 arrays."""
     from . import comfort
-    from .assembly import as_jax
-    from .simulate import _system_jit
 
     topo = model.topology
     if seat not in topo.point_names:
@@ -396,7 +364,7 @@ def lqg_default_params(
     import jax
 
     with jax.enable_x64(True):
-        sys, disc = _system_jit(topo, as_jax(model.params), dt)
+        sys, disc = system(model, dt)
         row = np.asarray(sys.P[topo.point_names.index(seat), 2])
         return lqg_design(
             sys,

@@ -20,7 +20,8 @@ and the Van Loan blocks (computed as φ-functions of A dt, :func:`phi_functions`
 The road enters exactly (it *is* piecewise linear). The damper deviation g is taken as linear
 over the step between its values at both ends, the end value implicit:
 
-.. math::  x_{k+1} = \Phi x_k + (\Gamma_0-\Gamma_1)(B_u u_k + E g_k^+) + \Gamma_1 (B_u u_{k+1} + E g_{k+1}^-) + \Gamma_0 B_v \dot u_k,
+.. math::  x_{k+1} = \Phi x_k + (\Gamma_0-\Gamma_1)(B_u u_k + E g_k^+)
+           + \Gamma_1 (B_u u_{k+1} + E g_{k+1}^-) + \Gamma_0 B_v \dot u_k,
 
 solved through an ns × ns system per step. This is exact for the passive setting (g = 0) and
 second-order accurate and unconditionally stable for any coefficients in the ranges; the damper
@@ -55,6 +56,7 @@ from .assembly import (
     road_coupling,
     road_lift,
 )
+from .controller import Observation, passive, passive_params
 from .model import AXES, Model, Topology
 
 DEFAULT_DAMPER_LAG = 0.015  # s: response time of an MR damper
@@ -193,7 +195,8 @@ def discretize(sys: LinearSystem, dt: float) -> Discrete:
     """Pure: Φ = e^{A dt}, Γ0 = dt φ1(A dt), Γ1 = dt φ2(A dt) (the Van Loan blocks of the module
     docstring) from φ-functions of the 2n × 2n state matrix: agrees with ``scipy.linalg.expm`` of the
     6n × 6n Van Loan matrix on truck48 to 2e-14 (Φ) and 5e-13 (Γ0, Γ1) relative, and its
-    derivatives cost a tenth of differentiating that exponential."""
+    derivatives cost far less than differentiating that exponential (a 2n × 2n series instead of a
+    6n × 6n one; docs/performance.md, "Design measurements")."""
     n = sys.M.shape[0]
     dtype = sys.M.dtype
     Minv = sys.Minv
@@ -210,6 +213,22 @@ def discretize(sys: LinearSystem, dt: float) -> Discrete:
     return Discrete(Phi=Phi, Gu0=(G0 - G1) @ Bu, Gu1=G1 @ Bu, Gv=G0 @ Bv, E0=(G0 - G1) @ E, E1=E1, V=V, S=V @ E1)
 
 
+@functools.partial(jax.jit, static_argnames=("topology", "dt"))
+def discrete_system(topology: Topology, params: dict, dt: float) -> tuple[LinearSystem, Discrete]:
+    """``(linear_system(topology, params), its discretize at dt)``, jitted: ``topology`` and ``dt``
+    (s) static, pure over ``params`` (a parameter pytree of arrays; jit, vmap and grad over it).
+    Computed in the precision of ``params`` (float32 unless JAX runs in float64)."""
+    sys = linear_system(topology, params)
+    return sys, discretize(sys, dt)
+
+
+def system(model: Model, dt: float) -> tuple[LinearSystem, Discrete]:
+    """:func:`discrete_system` of a model file at step ``dt`` (s), its parameters converted with
+    :func:`vehjax.assembly.as_jax`: computed in the current precision, float32 by default. Call it
+    under ``jax.enable_x64(True)`` for float64 (what :func:`simulate` and the LQG design do)."""
+    return discrete_system(model.topology, as_jax(model.params), dt)
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static settings of a simulation. ``damper_lag`` (s): time constant of the first-order lag
@@ -219,36 +238,19 @@ class SimConfig:
     each step of the closed loop (a controller that observes) in reverse mode (less memory for long
     gradients); the open loop (:func:`_open_loop`) keeps its rows, about the trajectory's size,
     either way. ``unroll``: steps per iteration of the rollout's loops (``lax.scan``'s ``unroll``):
-    the same results to rounding at up to 1.8x the compile time. In the closed loop 4-8 make
-    reverse-mode gradients faster (the cotangents of the step's matrices, the same at every step,
-    are summed once per iteration instead of once per step); the open loop's derivative holds them
-    constant anyway, and 8 gains nothing there (`python -m vehjax.bench`'s ``grad`` rows: its
-    gradient 5-8 % slower in two runs, its forward run 15 % slower in one, the same in the other).
-    Forward runs, in a trial: batched ones gain a little (N = 1024: 10-15 % with 2), a single
-    environment loses (N = 1: 8-40 % slower)."""
+    the same results to rounding, at a longer compile time (the loop body is copied). In the closed
+    loop 4-8 make reverse-mode gradients faster (the cotangents of the step's matrices, the same at
+    every step, are summed once per iteration instead of once per step); the open loop's derivative
+    holds them constant anyway, and unrolling gains nothing there. Forward runs: batched ones gain
+    a little from a small unroll, a single environment loses. The figures behind each of these:
+    docs/performance.md, "Design measurements" (``python -m vehjax.bench --only grad`` measures the
+    gradient's and the compile times)."""
 
     dt: float = 0.01
     damper_lag: float = DEFAULT_DAMPER_LAG
     velocity_tau: float = DEFAULT_VELOCITY_TAU
     checkpoint: bool = False
     unroll: int = 1
-
-
-class Observation(NamedTuple):
-    """What a semi-active controller sees at step k, per damper along its axis, sampled at t_k⁻.
-    Velocities m/s, displacements m, accelerations m/s², coefficients N s/m. ``v_body``/``v_to`` are
-    the absolute velocities of the damper's ``body`` end (e.g. the cab: skyhook's sprung velocity)
-    and ``to`` end (e.g. the frame: groundhook's unsprung velocity), estimated or true per
-    :class:`SimConfig`; ``v_rel = v_body - v_to`` (extension positive) is measured directly."""
-
-    d_rel: jnp.ndarray
-    v_rel: jnp.ndarray
-    v_body: jnp.ndarray
-    v_to: jnp.ndarray
-    a_body: jnp.ndarray
-    a_to: jnp.ndarray
-    c_min: jnp.ndarray
-    c_max: jnp.ndarray
 
 
 class SimState(NamedTuple):
@@ -374,8 +376,8 @@ def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = 
 def _thin_product(a, M):
     """``a @ M`` for a short contraction (M with at most 8 rows): unrolled as broadcasts, which
     fuse with their consumers into one loop under ``vmap``. A GEMM call with K = ns costs far more
-    than its flops on CPU: the passive truck48 scan at N = 1024 took 0.28 s per 1000 steps with
-    the two of a step as GEMMs, 0.20 s with them unrolled (2-core Xeon, float32)."""
+    than its flops on CPU, and the step has two such products, ``w @ corr`` and ``u̇ @ lᵀ``
+    (docs/performance.md, "Design measurements")."""
     if M.shape[0] == 0:
         return jnp.zeros(a.shape[:-1] + M.shape[1:], jnp.result_type(a, M))
     if M.shape[0] > 8:
@@ -496,9 +498,10 @@ class Trajectory(NamedTuple):
 
 def rollout(sys: LinearSystem, disc: Discrete, config: SimConfig, road, controller, ctrl_params, c0=None) -> Trajectory:
     """Simulate from rest over the road samples ``road`` (N+1, n_road) with a controller
-    (:class:`vehjax.control.Controller`) and its parameters. Pure: jit with sys/disc/params traced
-    (passed as arguments: closed over as constants, a batched truck48 rollout ran 3x slower in a
-    trial, XLA compiling the matrices into the program)."""
+    (:class:`vehjax.controller.Controller`) and its parameters. Pure: jit with sys/disc/params
+    traced (passed as arguments: closed over as constants, XLA compiles the matrices into the
+    program, which runs a batched rollout markedly slower; docs/performance.md, "Design
+    measurements")."""
     state = initial_state(sys, c0)
     traj, _, _ = rollout_from(
         sys, disc, config, road, controller, ctrl_params, state, controller.init(ctrl_params, sys.b.shape[0])
@@ -579,7 +582,7 @@ def _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, 
     x_last = v_last[: disc.Phi.shape[0]]
     nan = jnp.full_like(state.a_end, jnp.nan)
     # V x of the last state from x (equal to the loop's z to rounding: carrying z out of the loop
-    # beside the row made the passive stepping 45 % slower in a trial)
+    # beside the row slowed the passive stepping; docs/performance.md, "Design measurements")
     last = state._replace(x=x_last, c=c1s[-1], udot=udots[-1], vx=disc.V @ x_last, a_end=nan, v_est=nan)
     return (*_trajectory(sys, road, xs, c0s, udots, last), cstate)
 
@@ -609,8 +612,9 @@ def _open_loop(unroll, v0, big, corr, lT, dc1s, inverses, after):
 
     Each state is written into the trajectory in place, as the loop makes it: stacked as the
     scan's outputs instead, a batch's states were written time-major, then transposed to the
-    batch's layout and copied again to append the last one (a passive truck48 batch at N = 1024,
-    394 MB of float32 states: 0.53 s against 0.42 s, the stepping alone 0.16 s; 2-core Xeon, trial).
+    batch's layout and copied again to append the last one: two more passes over the whole
+    trajectory's memory, which a large batch pays for in time (docs/performance.md, "Design
+    measurements").
 
     Its derivative is a rule of its own (:func:`_open_loop_jvp`), which also keeps that in-place
     write out of differentiation (reverse mode copied the cotangent buffer at every step): the step
@@ -741,15 +745,13 @@ def simulate(
     ``config.dt`` and return ``(names, values)``, values (N+1, n_outputs) NumPy in
     :func:`output_names` order. Default controller: passive at the model file's setting. Long runs
     go in chunks of ``chunk`` steps (one compilation), calling ``progress(steps_done, n_steps)``."""
-    from . import control
-
     if controller is None:
-        controller, ctrl_params = control.passive(), control.passive_params(model)
+        controller, ctrl_params = passive(), passive_params(model)
     road = np.asarray(road, dtype=float)
     n_steps = road.shape[0] - 1
     with jax.enable_x64(True):
-        params, cp = as_jax(model.params), as_jax(ctrl_params)
-        sys, disc = _system_jit(model.topology, params, config.dt)
+        cp = as_jax(ctrl_params)
+        sys, disc = system(model, config.dt)
         state, cstate = initial_state(sys), controller.init(cp, sys.b.shape[0])
         pieces = []
         for start in range(0, n_steps, chunk):
@@ -769,11 +771,8 @@ def simulate(
         return output_names(model.topology), np.concatenate(pieces)
 
 
-def _system(topology, params, dt):
-    sys = linear_system(topology, params)
-    return sys, discretize(sys, dt)
-
-
-_system_jit = jax.jit(_system, static_argnums=(0, 2))
 _chunk_jit = jax.jit(rollout_from, static_argnums=(2, 4))
 _outputs_jit = jax.jit(outputs)
+
+# temporary: removed once envs/core.py and bench.py use discrete_system
+_system_jit = discrete_system
