@@ -24,7 +24,8 @@ import pytest
 import tomli_w
 
 from vehjax import cli
-from vehjax.model import Model, ModelError, load_model, parse_model, preset_names
+from vehjax.model import Model, ModelError
+from vehjax.modelfile import load_model, parse_model, preset_names
 
 PRESETS = ("cab6", "cabframe12", "truck48")
 SQRT1_2 = 0.70710678  # cos 45 deg, 8 significant digits
@@ -973,8 +974,9 @@ def test_gravity_with_vertical_support_loads(tmp_path):
     assert model.topology.gravity is True
 
 
-# This was to be xfail(strict=True, reason="gravity check pending"), but vehjax/model.py gained
-# _Parser.check_weight_carried while these tests were written, so it is a plain test now.
+# This was to be xfail(strict=True, reason="gravity check pending"), but the model file reader gained
+# the weight check (vehjax.assembly.check_weight_carried, called by vehjax.modelfile.parse_model)
+# while these tests were written, so it is a plain test now.
 @pytest.mark.parametrize(
     "doc, dof",
     [

@@ -18,6 +18,7 @@ from vehjax import road as road_mod
 from vehjax import simulate as sim
 from vehjax.cli import main
 from vehjax.data import DataError, FrfMeasurements, Measurements, read_csv, write_csv, write_frf_csv
+from vehjax.sysid import parameters as sysid_params
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "sysid_truck48"
@@ -112,7 +113,7 @@ def make_frf_data(model, f, channels, seed=0, noise=0.05):
 
 
 def guesses(model, names, factors):
-    truth = np.array([sysid._value(model.params, p) for p in sysid._lookup(model.topology, names)])
+    truth = np.array([sysid_params.value(model.params, p) for p in sysid_params.lookup(model.topology, names)])
     return sysid.set_parameters(model, dict(zip(names, truth * factors))), truth
 
 
@@ -144,7 +145,7 @@ def test_set_parameters_updates_params_and_document(mini, tmp_path):
     assert fitted.params["mount"]["stiffness"][4, 2] == 12345.5 and mini.params["mount"]["stiffness"][4, 2] == 2e4
     assert fitted.params["body"]["inertia"][1, 1, 1] == 456.0 and fitted.params["body"]["mass"][0] == 2100.0
     path = tmp_path / "fitted.toml"
-    sysid.write_model(path, fitted, comment="first line\nsecond line")
+    vehjax.write_model(path, fitted, comment="first line\nsecond line")
     back = vehjax.load_model(path)
     assert path.read_text().startswith("# first line\n# second line\n")
     for group in ("body", "mount", "point", "semi_active"):
@@ -157,13 +158,13 @@ def test_set_parameters_updates_params_and_document(mini, tmp_path):
         truck.document["body"][0]["inertia"] == [900.0, 1100.0, 975.0]
         and truck.params["body"]["inertia"][0, 2, 2] == 975.0
     )
-    assert vehjax.parse_model(sysid.dumps_model(truck.document)).params["mount"]["damping"][-1, 2] == 1.0
+    assert vehjax.parse_model(vehjax.dumps_model(truck.document)).params["mount"]["damping"][-1, 2] == 1.0
     with pytest.raises(ValueError, match="unknown parameter 'cab.cg.x'"):
         sysid.set_parameters(mini, {"cab.cg.x": 1.0})
     # params changed behind the document's back are refused, not silently dropped
     stale = mini.replace_params(fitted.params)
     with pytest.raises(vehjax.ModelError, match="does not hold"):
-        sysid.write_model(tmp_path / "stale.toml", stale)
+        vehjax.write_model(tmp_path / "stale.toml", stale)
 
 
 @pytest.mark.parametrize("source", ["cab6", "cabframe12", "truck48", "random"])
@@ -174,7 +175,7 @@ def test_toml_writer_round_trips(source, presets):
         model = model_from(doc)
     else:
         model = presets[source]
-    back = vehjax.parse_model(sysid.dumps_model(model.document))
+    back = vehjax.parse_model(vehjax.dumps_model(model.document))
     assert back.topology == model.topology and back.document == model.document
     for group in model.params:
         for leaf, arr in model.params[group].items():
@@ -267,7 +268,7 @@ def test_jacobian_matches_finite_differences(mini):
         )
         np.testing.assert_allclose(J.T @ r, g_fd, rtol=1e-5, atol=1e-8 * np.abs(g_fd).max())
     # the bounded coordinates map back to the model's values at z0
-    start = [sysid._value(mini.params, p) for p in sysid._lookup(mini.topology, free)]
+    start = [sysid_params.value(mini.params, p) for p in sysid_params.lookup(mini.topology, free)]
     for pr in problems:
         np.testing.assert_allclose(np.exp(pr.log_values(pr.z0)), start, rtol=1e-12)
 
@@ -612,9 +613,14 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     under 60 s (compilation included)."""
     guess = vehjax.load_model(EXAMPLE / "truck48_guess.toml")
     truth = np.array(
-        [sysid._value(presets["truck48"].params, p) for p in sysid._lookup(guess.topology, sysid.select(guess, FREE))]
+        [
+            sysid_params.value(presets["truck48"].params, p)
+            for p in sysid_params.lookup(guess.topology, sysid.select(guess, FREE))
+        ]
     )
-    start = np.array([sysid._value(guess.params, p) for p in sysid._lookup(guess.topology, sysid.select(guess, FREE))])
+    start = np.array(
+        [sysid_params.value(guess.params, p) for p in sysid_params.lookup(guess.topology, sysid.select(guess, FREE))]
+    )
     np.testing.assert_allclose(start / truth, FACTORS)
     out = tmp_path / "fitted.toml"
     t0 = time.perf_counter()
@@ -646,7 +652,7 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     assert len(progress) == d["iterations"] >= 3
     fitted = vehjax.load_model(out)
     np.testing.assert_allclose(
-        [sysid._value(fitted.params, p) for p in sysid._lookup(fitted.topology, names)], value, rtol=1e-12
+        [sysid_params.value(fitted.params, p) for p in sysid_params.lookup(fitted.topology, names)], value, rtol=1e-12
     )
     assert fitted.topology == guess.topology
 
@@ -720,7 +726,9 @@ def test_cli_fit(mini_files, tmp_path, capsys):
     assert list(d["parameters"]) == ["cab_FL.stiffness.z", "cab_FR.stiffness.z", "cab_FL.damping.y", "cab.mass"]
     for name, p in d["parameters"].items():
         assert set(p) == {"initial", "value", "stderr", "ci95"}
-        assert p["initial"] == pytest.approx(sysid._value(model.params, sysid._lookup(model.topology, [name])[0]))
+        assert p["initial"] == pytest.approx(
+            sysid_params.value(model.params, sysid_params.lookup(model.topology, [name])[0])
+        )
         # the data were made by the model itself: the fit stays at the truth, within its intervals
         assert p["ci95"][0] < p["initial"] < p["ci95"][1] and p["value"] == pytest.approx(p["initial"], rel=0.03)
     assert (

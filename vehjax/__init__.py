@@ -12,7 +12,8 @@ batches and differentiates; importing vehjax changes no JAX configuration.
 """
 
 from .assembly import assemble, batched_matrices, matrices, road_input_matrices
-from .model import Model, ModelError, Topology, load_model, parse_model, preset_names
+from .model import Model, ModelError, Topology
+from .modelfile import dumps_model, load_model, parse_model, preset_names, write_model
 from .modes import ModalResult, modes
 
 __all__ = [
@@ -22,11 +23,13 @@ __all__ = [
     "Topology",
     "assemble",
     "batched_matrices",
+    "dumps_model",
     "load_model",
     "matrices",
     "modes",
     "parse_model",
     "preset_names",
     "road_input_matrices",
+    "write_model",
 ]
 __version__ = "0.1.0"

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Model, Topology
+from .model import Model, ModelError, Topology
 
 STANDARD_GRAVITY = 9.80665  # m/s^2
 
@@ -241,6 +241,24 @@ def static_deflection(model: Model):
         f_g = gravity_load(model.topology, params)
         q0 = jnp.linalg.lstsq(K, f_g)[0]
         return np.asarray(f_g), np.asarray(f_g - K @ q0)
+
+
+def check_weight_carried(model: Model) -> None:
+    """With gravity on (``gravity = true``), the mounts must hold every body's weight: the gravity
+    load must lie in the range of the elastic stiffness (no zero-stiffness motion that gravity does
+    work on). Raises :class:`~vehjax.model.ModelError` naming the DOF nothing holds; does nothing
+    for a model without gravity. :func:`vehjax.modelfile.parse_model` calls it on every file."""
+    if not model.topology.gravity:
+        return
+    load, residual = static_deflection(model)
+    r = np.abs(residual)
+    if r.max() > 1e-6 * np.abs(load).max():
+        dof = model.dofs[int(np.argmax(r))]
+        raise ModelError.at(
+            model.source,
+            "top level",
+            f"field 'gravity': the mounts cannot carry the model's weight (no stiffness holds {dof} against gravity)",
+        )
 
 
 def assemble(model: Model):

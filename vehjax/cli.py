@@ -12,8 +12,9 @@ import sys
 import numpy as np
 
 from .assembly import assemble
-from .data import DataError
-from .model import ModelError, load_model
+from .data import DataError, FrfMeasurements
+from .model import ModelError
+from .modelfile import load_model, write_model
 from .modes import modes
 
 
@@ -191,7 +192,10 @@ def _simulate(args) -> int:
         name, rms, v, label, aw = pick
         damper_strokes = [f"{topo.mount_names[s.mount]}.stroke{'xyz'[s.axis]}" for s in topo.semi_active]
         strokes = {n: y[:, names.index(n)] for n in damper_strokes if n in names}
-        title = f"{model.source}: {source}, {args.controller}\n{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
+        title = (
+            f"{model.source}: {source}, {args.controller}\n"
+            f"{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
+        )
         time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
     return 0
 
@@ -220,22 +224,14 @@ def _fit(args) -> int:
         tail = f", {done}/{total} starts done" if total > 1 else ""
         print(f"fit: iteration {iteration}: cost {cost:.8g}{tail}", file=sys.stderr, flush=True)
 
-    result = sysid.fit(
-        model,
-        data,
-        args.free,
-        bounds=bounds or None,
-        n_starts=args.starts,
-        seed=args.seed,
-        max_iter=args.max_iter,
-        progress=progress,
-    )
+    options = sysid.FitOptions(bounds=bounds or None, n_starts=args.starts, seed=args.seed, max_iter=args.max_iter)
+    result = sysid.fit(model, data, args.free, options, progress=progress)
     if args.out:
-        sysid.write_model(args.out, result.model, comment=result.comment())
+        write_model(args.out, result.model, comment=result.comment())
     if args.plot:
         from .plot import fit_figure
 
-        frf_data = isinstance(data, sysid.FrfMeasurements)
+        frf_data = isinstance(data, FrfMeasurements)
         fit_figure(
             data.f_hz if frf_data else data.t,
             data.H if frf_data else data.values,
@@ -323,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         metavar="PATTERN",
-        help="parameters to fit (repeatable): <mount>.stiffness|damping[.x|y|z], <body>.mass, <body>.inertia[.xx|yy|zz]; shell patterns, e.g. 'cab_*.stiffness.z'",
+        help="parameters to fit (repeatable): <mount>.stiffness|damping[.x|y|z], <body>.mass, "
+        "<body>.inertia[.xx|yy|zz]; shell patterns, e.g. 'cab_*.stiffness.z'",
     )
     p.add_argument(
         "--bound",

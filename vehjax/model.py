@@ -1,6 +1,8 @@
-"""Vehicle model files (TOML, schema v1): loading, validation and the model pytree.
+"""The vehicle model: its types, the model pytree and the conventions every module shares.
 
-A model is rigid bodies joined to each other or to ground by 3-axis viscoelastic mounts.
+A model is rigid bodies joined to each other or to ground by 3-axis viscoelastic mounts. Model
+files (TOML, schema v1) are read and written by :mod:`vehjax.modelfile`; this module imports nothing
+else of the package, so every other module can import it.
 
 Coordinates: vehicle axes, x forward, y left, z up, SI units (m, kg, N, s). Every position in a
 model file (CGs, mount points, points of interest) is written in these axes, from one common origin.
@@ -27,12 +29,6 @@ the mount's local x, y, z axes in vehicle coordinates; ``stiffness``/``damping``
 from __future__ import annotations
 
 import dataclasses
-import math
-import re
-import tomllib
-from importlib import resources
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -40,15 +36,17 @@ GROUND = "ground"
 DOF_SUFFIXES = ("x", "y", "z", "roll", "pitch", "yaw")
 AXES = ("x", "y", "z")
 SCHEMA_VERSION = 1
-_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*\Z")
-_RESERVED = (GROUND, "road")
-# Tolerances for checks on user-written numbers (relative to the quantity's scale).
-_ORTHO_TOL = 1e-6
-_SYM_TOL = 1e-9
 
 
 class ModelError(ValueError):
     """A model file is invalid. The message is one line: ``<file>: <entry>: <field>: <problem>``."""
+
+    @classmethod
+    def at(cls, source: str, where: str, msg: str) -> ModelError:
+        """The error ``<source>: <where>: <msg>``, on one line even when a name or key from the file
+        holds a newline or other control character (written as its escape)."""
+        text = f"{source}: {where}: {msg}"
+        return cls("".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,308 +112,3 @@ class Model:
     def replace_params(self, params: dict) -> Model:
         """The same model with another parameter pytree (e.g. fitted values)."""
         return dataclasses.replace(self, params=params)
-
-
-# ---------------------------------------------------------------------------------------------
-# Loading
-
-
-def preset_names() -> tuple[str, ...]:
-    """Names of the models shipped inside the package (``vehjax/presets/*.toml``)."""
-    files = resources.files("vehjax") / "presets"
-    return tuple(sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml")))
-
-
-def load_model(path_or_name: str | Path) -> Model:
-    """Load a model from a TOML file path or a preset name (``"cab6"``, ``"cabframe12"``, ``"truck48"``).
-
-    Raises :class:`ModelError` (one line naming the file, entry and field) for any invalid input.
-    """
-    path = Path(path_or_name)
-    if path.is_file():
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise ModelError(f"{path}: cannot read: {err}") from None
-        return parse_model(text, source=str(path))
-    name = str(path_or_name)
-    if name in preset_names():
-        text = (resources.files("vehjax") / "presets" / f"{name}.toml").read_text(encoding="utf-8")
-        return parse_model(text, source=f"preset:{name}")
-    raise ModelError(f"{name}: no such model file or preset (presets: {', '.join(preset_names())})")
-
-
-def parse_model(text: str, source: str = "<string>") -> Model:
-    """Parse and validate the text of a TOML model file. ``source`` names it in error messages."""
-    try:
-        doc = tomllib.loads(text)
-    except (ValueError, RecursionError) as err:  # TOMLDecodeError, an integer over 4300 digits, deep nesting
-        raise ModelError(f"{source}: invalid TOML: {err}") from None
-    return _Parser(source).model(doc)
-
-
-class _Parser:
-    """Validates one document; every error names ``source: entry: field``."""
-
-    def __init__(self, source: str):
-        self.source = source
-
-    def fail(self, where: str, msg: str):
-        text = f"{self.source}: {where}: {msg}"
-        # One line even when a name or key from the file holds a newline or other control character.
-        raise ModelError("".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text))
-
-    # -- generic field readers ------------------------------------------------------------
-
-    def keys(self, where: str, table: Any, required: set[str], optional: set[str]):
-        if not isinstance(table, dict):
-            self.fail(where, f"must be a table, got {type(table).__name__}")
-        for key in table:
-            if key not in required | optional:
-                allowed = ", ".join(sorted(required | optional))
-                self.fail(where, f"unknown key '{key}' (allowed: {allowed})")
-        for key in sorted(required):
-            if key not in table:
-                self.fail(where, f"missing required field '{key}'")
-
-    def number(self, where: str, field: str, value: Any) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(where, f"field '{field}': must be a number, got {_show(value)}")
-        try:
-            finite = math.isfinite(value)
-        except OverflowError:  # a TOML integer too large for a float
-            finite = False
-        if not finite:
-            self.fail(where, f"field '{field}': must be finite, got {_show(value)}")
-        return float(value)
-
-    def vector(self, where: str, field: str, value: Any, n: int = 3) -> np.ndarray:
-        if not isinstance(value, list) or len(value) != n:
-            self.fail(where, f"field '{field}': must be a list of {n} numbers, got {_show(value)}")
-        return np.array([self.number(where, f"{field}[{i}]", v) for i, v in enumerate(value)])
-
-    def matrix3(self, where: str, field: str, value: Any) -> np.ndarray:
-        if not isinstance(value, list) or len(value) != 3:
-            self.fail(where, f"field '{field}': must be a 3x3 list of lists, got {_show(value)}")
-        return np.stack([self.vector(where, f"{field}[{i}]", row) for i, row in enumerate(value)])
-
-    def name(self, where: str, value: Any, field: str = "name") -> str:
-        if not isinstance(value, str):
-            self.fail(where, f"field '{field}': must be a string, got {_show(value)}")
-        return value
-
-    def entries(self, doc: dict, key: str) -> list:
-        value = doc.get(key, [])
-        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-            self.fail(key, f"must be an array of tables ([[{key}]])")
-        return value
-
-    # -- the schema -----------------------------------------------------------------------
-
-    def model(self, doc: dict) -> Model:
-        self.keys("top level", doc, set(), {"schema", "name", "description", "gravity", "body", "mount", "point"})
-        if "schema" in doc and (isinstance(doc["schema"], bool) or doc["schema"] != SCHEMA_VERSION):
-            self.fail(
-                "top level", f"field 'schema': only schema {SCHEMA_VERSION} is supported, got {_show(doc['schema'])}"
-            )
-        for key in ("name", "description"):
-            if key in doc and not isinstance(doc[key], str):
-                self.fail("top level", f"field '{key}': must be a string, got {_show(doc[key])}")
-        gravity = doc.get("gravity", False)
-        if not isinstance(gravity, bool):
-            self.fail("top level", f"field 'gravity': must be true or false, got {_show(gravity)}")
-
-        names: dict[str, str] = {}  # every name -> the entry that defined it (names are global)
-
-        def claim(where: str, value: Any) -> str:
-            name = self.name(where, value)
-            if not _NAME_RE.match(name):
-                self.fail(
-                    where,
-                    f"field 'name': '{name}' must start with a letter or '_' and contain only letters, digits, '_' or '-'",
-                )
-            if name in _RESERVED:
-                self.fail(where, f"field 'name': '{name}' is reserved")
-            if name in names:
-                self.fail(where, f"field 'name': duplicate name '{name}' (already used by {names[name]})")
-            names[name] = where
-            return name
-
-        bodies = self.entries(doc, "body")
-        if not bodies:
-            self.fail("top level", "a model needs at least one [[body]]")
-        body_names, mass, cg, inertia = [], [], [], []
-        for i, b in enumerate(bodies):
-            where = f"body[{i}]"
-            self.keys(where, b, {"name", "mass", "cg", "inertia"}, set())
-            where = f"body[{i}] '{b['name']}'" if isinstance(b["name"], str) else where
-            body_names.append(claim(where, b["name"]))
-            m = self.number(where, "mass", b["mass"])
-            if m <= 0:
-                self.fail(where, f"field 'mass': must be > 0 kg, got {m}")
-            mass.append(m)
-            cg.append(self.vector(where, "cg", b["cg"]))
-            inertia.append(self.inertia(where, b["inertia"]))
-        body_index = {n: i for i, n in enumerate(body_names)}
-
-        mounts = self.entries(doc, "mount")
-        m_names, m_body, m_to, m_road, roads = [], [], [], [], []
-        at, axes, stiff, damp, semi, smin, smax = [], [], [], [], [], [], []
-        attached = set()
-        for i, m in enumerate(mounts):
-            where = f"mount[{i}]"
-            self.keys(where, m, {"name", "body", "to", "at", "stiffness"}, {"damping", "axes", "semi_active", "road"})
-            where = f"mount[{i}] '{m['name']}'" if isinstance(m["name"], str) else where
-            m_names.append(claim(where, m["name"]))
-            body = self.name(where, m["body"], "body")
-            if body not in body_index:
-                self.fail(where, f"field 'body': unknown body '{body}' (bodies: {', '.join(body_names)})")
-            to = self.name(where, m["to"], "to")
-            if to != GROUND and to not in body_index:
-                self.fail(where, f"field 'to': unknown body '{to}' (bodies: {', '.join(body_names)}, or \"ground\")")
-            if to == body:
-                self.fail(where, f"field 'to': a mount cannot join body '{body}' to itself")
-            m_body.append(body_index[body])
-            m_to.append(-1 if to == GROUND else body_index[to])
-            attached.update({body, to})
-            at.append(self.vector(where, "at", m["at"]))
-            k = self.vector(where, "stiffness", m["stiffness"])
-            c = self.vector(where, "damping", m.get("damping", [0.0, 0.0, 0.0]))
-            for field, v in (("stiffness", k), ("damping", c)):
-                for j in np.flatnonzero(v < 0):
-                    self.fail(where, f"field '{field}[{j}]': must be >= 0, got {v[j]}")
-            stiff.append(k)
-            damp.append(c)
-            axes.append(self.axes(where, m["axes"]) if "axes" in m else np.eye(3))
-            if "road" in m:
-                road = self.name(where, m["road"], "road")
-                if to != GROUND:
-                    self.fail(where, "field 'road': only a mount with to = \"ground\" can have a road input")
-                if not _NAME_RE.match(road):
-                    self.fail(where, f"field 'road': '{road}' must contain only letters, digits, '_' or '-'")
-                if road not in roads:
-                    roads.append(road)
-                m_road.append(roads.index(road))
-            else:
-                m_road.append(-1)
-            if "semi_active" in m:
-                sa = m["semi_active"]
-                self.keys(f"{where}: field 'semi_active'", sa, {"axis", "min", "max"}, set())
-                if sa["axis"] not in AXES:
-                    self.fail(where, f"field 'semi_active.axis': must be one of x, y, z, got {_show(sa['axis'])}")
-                axis = AXES.index(sa["axis"])
-                lo = self.number(where, "semi_active.min", sa["min"])
-                hi = self.number(where, "semi_active.max", sa["max"])
-                if not 0 <= lo <= hi:
-                    self.fail(where, f"field 'semi_active': need 0 <= min <= max, got min={lo}, max={hi}")
-                if not lo <= c[axis] <= hi:
-                    self.fail(
-                        where,
-                        f"field 'damping': passive setting {c[axis]} along {sa['axis']} must lie in semi_active [min, max] = [{lo}, {hi}]",
-                    )
-                semi.append(SemiActive(mount=i, axis=axis))
-                smin.append(lo)
-                smax.append(hi)
-
-        for i, name in enumerate(body_names):
-            if name not in attached:
-                self.fail(f"body[{i}] '{name}'", "nothing is attached to this body (no mount has it as 'body' or 'to')")
-
-        points = self.entries(doc, "point")
-        p_names, p_body, p_at = [], [], []
-        for i, p in enumerate(points):
-            where = f"point[{i}]"
-            self.keys(where, p, {"name", "body", "at"}, set())
-            where = f"point[{i}] '{p['name']}'" if isinstance(p["name"], str) else where
-            p_names.append(claim(where, p["name"]))
-            body = self.name(where, p["body"], "body")
-            if body not in body_index:
-                self.fail(where, f"field 'body': unknown body '{body}' (bodies: {', '.join(body_names)})")
-            p_body.append(body_index[body])
-            p_at.append(self.vector(where, "at", p["at"]))
-
-        topology = Topology(
-            body_names=tuple(body_names),
-            mount_names=tuple(m_names),
-            mount_body=tuple(m_body),
-            mount_to=tuple(m_to),
-            mount_road=tuple(m_road),
-            road_channels=tuple(roads),
-            point_names=tuple(p_names),
-            point_body=tuple(p_body),
-            semi_active=tuple(semi),
-            gravity=gravity,
-        )
-        params = {
-            "body": {"mass": np.array(mass), "cg": _stack(cg, (3,)), "inertia": _stack(inertia, (3, 3))},
-            "mount": {
-                "at": _stack(at, (3,)),
-                "axes": _stack(axes, (3, 3)),
-                "stiffness": _stack(stiff, (3,)),
-                "damping": _stack(damp, (3,)),
-            },
-            "point": {"at": _stack(p_at, (3,))},
-            "semi_active": {"min": np.array(smin, dtype=float), "max": np.array(smax, dtype=float)},
-        }
-        model = Model(topology=topology, params=params, source=self.source, document=doc)
-        if gravity:
-            self.check_weight_carried(model)
-        return model
-
-    def check_weight_carried(self, model: Model):
-        """With gravity on, the mounts must hold every body's weight: the gravity load must lie in
-        the range of the elastic stiffness (no zero-stiffness motion that gravity does work on)."""
-        from .assembly import static_deflection  # assembly imports this module
-
-        load, residual = static_deflection(model)
-        r = np.abs(residual)
-        if r.max() > 1e-6 * np.abs(load).max():
-            dof = model.dofs[int(np.argmax(r))]
-            self.fail(
-                "top level",
-                f"field 'gravity': the mounts cannot carry the model's weight (no stiffness holds {dof} against gravity)",
-            )
-
-    def inertia(self, where: str, value: Any) -> np.ndarray:
-        if isinstance(value, list) and len(value) == 3 and all(not isinstance(v, list) for v in value):
-            moments = self.vector(where, "inertia", value)
-            J = np.diag(moments)
-        else:
-            J = self.matrix3(where, "inertia", value)
-            scale = np.max(np.abs(J))
-            if np.max(np.abs(J - J.T)) > _SYM_TOL * scale:
-                self.fail(where, "field 'inertia': 3x3 tensor must be symmetric")
-        moments = np.linalg.eigvalsh(J)
-        if moments[0] <= 0:
-            self.fail(where, f"field 'inertia': must be positive definite (principal moments {_fmt(moments)} kg m^2)")
-        i1, i2, i3 = moments
-        if i1 + i2 < i3 * (1 - 1e-9):
-            self.fail(
-                where,
-                f"field 'inertia': principal moments {_fmt(moments)} violate the triangle inequality (I1 + I2 >= I3): not a physical body",
-            )
-        return J
-
-    def axes(self, where: str, value: Any) -> np.ndarray:
-        R = self.matrix3(where, "axes", value)
-        if np.max(np.abs(R @ R.T - np.eye(3))) > _ORTHO_TOL:
-            self.fail(
-                where,
-                "field 'axes': rows must be orthonormal unit vectors (to 1e-6; write at least 7 significant digits)",
-            )
-        if np.linalg.det(R) < 0:
-            self.fail(where, "field 'axes': rows must form a right-handed set (det = +1), got det = -1")
-        return R
-
-
-def _stack(rows: list, shape: tuple) -> np.ndarray:
-    return np.stack(rows) if rows else np.zeros((0, *shape))
-
-
-def _fmt(v) -> str:
-    return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
-
-
-def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."

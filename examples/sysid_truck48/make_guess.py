@@ -21,7 +21,7 @@ for mount, (fk, fc) in FACTORS.items():
     values[f"{mount}.damping.z"] = fc * float(truth.params["mount"]["damping"][i, 2])
 guess = sysid.set_parameters(truth, values)
 guess.document["description"] = "truck48 with guessed cab mounts: vertical stiffness and damping 50 % off"
-sysid.write_model(
+vehjax.write_model(
     Path(__file__).with_name("truck48_guess.toml"),
     guess,
     comment="truck48 (vehjax preset) with the cab mounts' vertical stiffness and damping 50 % off:\n"

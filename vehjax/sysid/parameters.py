@@ -1,0 +1,256 @@
+r"""The free parameters of a fit: their names, their log-parametrisation, setting them in a model.
+
+Names: ``<mount>.stiffness.<x|y|z>`` (N/m), ``<mount>.damping.<x|y|z>`` (N s/m), both along the
+mount's local axes, ``<body>.mass`` (kg) and ``<body>.inertia.<xx|yy|zz>`` (kg m², the diagonal of
+the body's inertia block). ``free`` takes shell patterns of these (``"cab_*.stiffness.z"``; a
+pattern without the last part takes every axis: ``"cab_FL.damping"``); the model file's values are
+the starting point.
+
+Parametrisation. Each free parameter :math:`p_i > 0` is fitted as :math:`\log p_i` (positive, and
+every parameter on the same relative scale), through an unconstrained coordinate :math:`z_i`: a
+logistic map where bounded on both sides, :math:`\log p = a + (b - a)\,\sigma(z)` for bounds
+:math:`[e^a, e^b]`, a softplus where bounded on one (:math:`a + \mathrm{softplus}(z)`,
+:math:`b - \mathrm{softplus}(z)`), :math:`\log p = z` where free. The bound code of a parameter is
+0 (no bound), 1 (both), 2 (lower only) or 3 (upper only). The damping of a semi-active damper is
+bounded by its ``[min, max]`` (the model file requires its passive setting there).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import fnmatch
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model import AXES, Model
+
+_INERTIA_AXES = ("xx", "yy", "zz")
+FITTABLE_FORMS = "<mount>.stiffness.<x|y|z>, <mount>.damping.<x|y|z>, <body>.mass, <body>.inertia.<xx|yy|zz>"
+
+
+# ---------------------------------------------------------------------------------------------
+# Names, selection, values
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One fittable parameter: its name and where it lives in the params pytree."""
+
+    name: str
+    leaf: str  # "mass" | "inertia" | "stiffness" | "damping"
+    index: tuple[int, ...]  # into params["body"][leaf] or params["mount"][leaf]
+
+
+def _all_params(topology) -> list[Param]:
+    out = []
+    for i, m in enumerate(topology.mount_names):
+        for leaf in ("stiffness", "damping"):
+            out += [Param(f"{m}.{leaf}.{ax}", leaf, (i, j)) for j, ax in enumerate(AXES)]
+    for i, b in enumerate(topology.body_names):
+        out.append(Param(f"{b}.mass", "mass", (i,)))
+        out += [Param(f"{b}.inertia.{ax}", "inertia", (i, j, j)) for j, ax in enumerate(_INERTIA_AXES)]
+    return out
+
+
+def parameter_names(topology) -> tuple[str, ...]:
+    """Every parameter :func:`vehjax.sysid.fit` can free, in model-file order."""
+    return tuple(p.name for p in _all_params(topology))
+
+
+def _matches(name: str, pattern: str) -> bool:
+    return fnmatch.fnmatchcase(name, pattern) or fnmatch.fnmatchcase(name, pattern + ".*")
+
+
+def select(model: Model, free: Sequence[str]) -> tuple[str, ...]:
+    """The parameter names ``free`` patterns pick (pattern order, model-file order within one,
+    each once). Raises ValueError for a pattern that matches nothing or a parameter that starts at
+    0 (the fit works on its logarithm)."""
+    if isinstance(free, str):
+        free = [free]
+    if not free:
+        raise ValueError("no free parameters: give at least one pattern (e.g. 'cab_*.stiffness.z')")
+    params = _all_params(model.topology)
+    chosen: list[Param] = []
+    for pattern in free:
+        hits = [p for p in params if _matches(p.name, pattern)]
+        if not hits:
+            example = model.topology.mount_names[0] if model.topology.mount_names else "m"
+            raise ValueError(
+                f"free parameter '{pattern}': matches no parameter of the model (parameters are "
+                f"{FITTABLE_FORMS}; e.g. {example}.stiffness.z)"
+            )
+        chosen += [p for p in hits if p not in chosen]
+    for p in chosen:
+        if not value(model.params, p) > 0:
+            raise ValueError(
+                f"free parameter '{p.name}': starts at {value(model.params, p):g}; the fit works "
+                "on log(value), so give it a positive starting value in the model file"
+            )
+    return tuple(p.name for p in chosen)
+
+
+def lookup(topology, names) -> tuple[Param, ...]:
+    """The :class:`Param` of each name. Raises ValueError for a name that is no parameter."""
+    by_name = {p.name: p for p in _all_params(topology)}
+    for n in names:
+        if n not in by_name:
+            raise ValueError(f"unknown parameter '{n}' (parameters are {FITTABLE_FORMS})")
+    return tuple(by_name[n] for n in names)
+
+
+def value(params, p: Param) -> float:
+    """Parameter ``p``'s value in the params pytree ``params``."""
+    group = "body" if p.leaf in ("mass", "inertia") else "mount"
+    return float(np.asarray(params[group][p.leaf])[p.index])
+
+
+def with_values(params, plist: tuple[Param, ...], values):
+    """The params pytree with the listed parameters replaced by ``values`` (pure; traced values ok)."""
+    params = {k: dict(v) for k, v in params.items()}
+    for leaf in ("mass", "inertia", "stiffness", "damping"):
+        sel = [(j, p) for j, p in enumerate(plist) if p.leaf == leaf]
+        if not sel:
+            continue
+        group = "body" if leaf in ("mass", "inertia") else "mount"
+        idx = tuple(np.array([p.index[d] for _, p in sel]) for d in range(len(sel[0][1].index)))
+        arr = jnp.asarray(params[group][leaf])
+        params[group][leaf] = arr.at[idx].set(values[np.array([j for j, _ in sel])].astype(arr.dtype))
+    return params
+
+
+def set_parameters(model: Model, values: dict) -> Model:
+    """``model`` with parameters set by name (``{"cab_FL.stiffness.z": 5e4, …}``): the params
+    pytree and the TOML document both (so :func:`vehjax.modelfile.write_model` writes them)."""
+    plist = lookup(model.topology, list(values))
+    vals = np.array([float(values[p.name]) for p in plist])
+    params = jax.tree.map(np.array, model.params)
+    for p, v in zip(plist, vals):
+        group = "body" if p.leaf in ("mass", "inertia") else "mount"
+        params[group][p.leaf][p.index] = v
+    doc = copy.deepcopy(model.document)
+    for p, v in zip(plist, vals):
+        if p.leaf in ("mass", "inertia"):
+            entry = doc["body"][p.index[0]]
+            if p.leaf == "mass":
+                entry["mass"] = v
+            else:
+                j = p.index[1]
+                inertia = entry["inertia"]
+                if isinstance(inertia[0], list):
+                    inertia[j][j] = v
+                else:
+                    inertia[j] = v
+        else:
+            entry = doc["mount"][p.index[0]]
+            entry.setdefault(p.leaf, [0.0, 0.0, 0.0])[p.index[1]] = v
+    return dataclasses.replace(model, params=params, document=doc)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bounds and the log-parametrisation
+
+
+class Bounds(NamedTuple):
+    """Per free parameter: ``lo``, ``hi`` in parameter units (0 / inf where none) and ``why``, a
+    note on where each came from ("bounds", "semi-active range", both or "")."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    why: list[str]
+
+
+def parameter_bounds(model: Model, names, bounds) -> Bounds:
+    """The :class:`Bounds` of the free parameters ``names``: user ``bounds`` ({pattern: (lo, hi)}
+    in parameter units, None for a free side) and semi-active ranges. Raises ValueError for a
+    pattern that matches no free parameter, an empty range or a start outside its range."""
+    topo = model.topology
+    plist = lookup(topo, names)
+    lo, hi = np.zeros(len(names)), np.full(len(names), np.inf)
+    why = [""] * len(names)
+    sa = {(s.mount, s.axis): j for j, s in enumerate(topo.semi_active)}
+    for k, p in enumerate(plist):
+        if p.leaf == "damping" and p.index in sa:
+            j = sa[p.index]
+            lo[k], hi[k] = float(model.params["semi_active"]["min"][j]), float(model.params["semi_active"]["max"][j])
+            why[k] = "semi-active range"
+    for pattern, (b_lo, b_hi) in (bounds or {}).items():
+        hits = [k for k, n in enumerate(names) if _matches(n, pattern)]
+        if not hits:
+            raise ValueError(f"bounds '{pattern}': matches no free parameter (free: {', '.join(names)})")
+        b_lo = 0.0 if b_lo is None else float(b_lo)
+        b_hi = math.inf if b_hi is None else float(b_hi)
+        if not (0 <= b_lo < b_hi) or math.isnan(b_hi):
+            raise ValueError(f"bounds '{pattern}': need 0 <= lo < hi, got [{b_lo:g}, {b_hi:g}]")
+        for k in hits:
+            lo[k], hi[k] = max(lo[k], b_lo), min(hi[k], b_hi)
+            why[k] = "bounds" if not why[k] else why[k] + " and bounds"
+            if not lo[k] < hi[k]:
+                raise ValueError(f"bounds '{pattern}': empty range for '{names[k]}' ({why[k]}: [{lo[k]:g}, {hi[k]:g}])")
+    for k, n in enumerate(names):
+        p0 = value(model.params, plist[k])
+        if not lo[k] <= p0 <= hi[k]:
+            raise ValueError(
+                f"bounds for '{n}': the starting value {p0:g} lies outside [{lo[k]:g}, {hi[k]:g}] ({why[k]})"
+            )
+    return Bounds(lo, hi, why)
+
+
+def log_bounds(lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(log lo, log hi, bound code)`` of bounds in parameter units (±inf where none)."""
+    with np.errstate(divide="ignore"):
+        llo, lhi = np.log(lo), np.log(hi)
+    code = np.where(
+        np.isfinite(llo) & np.isfinite(lhi), 1, np.where(np.isfinite(llo), 2, np.where(np.isfinite(lhi), 3, 0))
+    )
+    return llo, lhi, code
+
+
+def log_values(code, z, lo, hi):
+    """log p from the unconstrained z (JAX; ``lo``/``hi``: log bounds, ±inf where none)."""
+    code = np.asarray(code)
+    a = jnp.where(jnp.isfinite(lo), lo, 0.0)
+    b = jnp.where(jnp.isfinite(hi), hi, 0.0)
+    both = a + (b - a) * jax.nn.sigmoid(z)
+    lower = a + jax.nn.softplus(z)
+    upper = b - jax.nn.softplus(z)
+    return jnp.where(code == 1, both, jnp.where(code == 2, lower, jnp.where(code == 3, upper, z)))
+
+
+def log_values_np(code, z, llo, lhi):
+    """:func:`log_values` in NumPy (a stable logistic and ``logaddexp`` for the softplus)."""
+    a = np.where(np.isfinite(llo), llo, 0.0)
+    b = np.where(np.isfinite(lhi), lhi, 0.0)
+    z = np.asarray(z, float)
+    e = np.exp(-np.abs(z))
+    sig = np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    sp = np.logaddexp(0.0, z)
+    return np.where(code == 1, a + (b - a) * sig, np.where(code == 2, a + sp, np.where(code == 3, b - sp, z)))
+
+
+def z_from_log(code, logp, lo, hi):
+    """Inverse of :func:`log_values` (NumPy)."""
+    logp, lo, hi = np.asarray(logp, float), np.asarray(lo, float), np.asarray(hi, float)
+    z = logp.copy()
+    with np.errstate(all="ignore"):
+        s = (logp - lo) / (hi - lo)
+        z = np.where(code == 1, np.log(s) - np.log1p(-s), z)
+        z = np.where(code == 2, np.log(np.expm1(logp - lo)), z)
+        z = np.where(code == 3, np.log(np.expm1(hi - logp)), z)
+    return z
+
+
+def dlog_dz(code, z, lo, hi):
+    """d log p / d z (NumPy)."""
+    code, z = np.asarray(code), np.asarray(z, float)
+    e = np.exp(-np.abs(z))
+    sig = np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))  # stable logistic
+    with np.errstate(invalid="ignore"):
+        d = np.where(code == 1, (hi - lo) * e / (1.0 + e) ** 2, 1.0)
+    d = np.where(code == 2, sig, d)
+    return np.where(code == 3, -sig, d)
