@@ -5,8 +5,17 @@ take the fields of :class:`envs.core.CabRideConfig` as keyword arguments (``mode
 ``road_classes=``, ``speed_range=`` in km/h, ``duration=``, ``damper_lag=``, ``observation=``, …).
 
 ``reset(seed=…, options=…)``: ``options`` may fix ``"road_class"`` (a letter), ``"speed"`` (km/h,
-within ``speed_range``) and ``"road_seed"`` (an int: the road's PRNG key), e.g. for evaluation.
-Actions outside [-1, 1] are clipped; NaN or inf raise ``ValueError``.
+within ``speed_range``) and ``"road_seed"`` (an int: the road's PRNG key), e.g. for evaluation;
+the vector env also takes Gymnasium's ``"reset_mask"`` (reset only those sub-envs). Actions outside
+[-1, 1] are clipped; NaN or inf raise ``ValueError``.
+
+What callers read, by public name: ``config`` (the :class:`~envs.core.CabRideConfig`), ``model``,
+``core_spec`` and ``params`` (the :mod:`envs.core` spec and arrays, for its pure functions) and
+``state`` (the current :class:`~envs.core.EnvState`, batched in the vector env).
+
+Random episodes draw their road seeds at or above :data:`RESERVED_ROAD_SEEDS`: the seeds below it
+are left to named road sets (``train.common``: evaluation, tuning, fitting), which pass them as
+``road_seed``.
 """
 
 from __future__ import annotations
@@ -26,6 +35,9 @@ from vehjax import road as road_mod
 
 from . import core
 
+RESERVED_ROAD_SEEDS = 100_000  # road seeds below this are never drawn at random
+_MAX_SEED = 2**31 - 1
+
 
 def make_config(**kwargs) -> core.CabRideConfig:
     """A :class:`CabRideConfig` from keyword arguments (lists and arrays become tuples), naming unknown keys."""
@@ -33,11 +45,13 @@ def make_config(**kwargs) -> core.CabRideConfig:
     unknown = sorted(set(kwargs) - fields)
     if unknown:
         raise TypeError(f"CabRide: unknown option(s) {', '.join(unknown)} (valid: {', '.join(sorted(fields))})")
-    kwargs = {
-        k: tuple(v.tolist() if isinstance(v, np.ndarray) else v) if isinstance(v, (list, np.ndarray)) else v
-        for k, v in kwargs.items()
-    }
-    return core.CabRideConfig(**kwargs)
+
+    def plain(v):
+        if isinstance(v, np.ndarray):
+            return tuple(v.tolist())
+        return tuple(v) if isinstance(v, list) else v
+
+    return core.CabRideConfig(**{k: plain(v) for k, v in kwargs.items()})
 
 
 def _spaces(spec: core.EnvSpec):
@@ -59,20 +73,24 @@ def check_action(action, n: int) -> np.ndarray:
 class EpisodeSampler:
     """Draws each episode's road class, speed and road key from a NumPy generator (or options)."""
 
+    OPTIONS = ("road_class", "speed", "road_seed")
+
     def __init__(self, config: core.CabRideConfig):
         self.config = config
 
     def draw(self, rng: np.random.Generator, options: dict | None = None):
         """``(key, gd0, speed_m_s, info)`` for one episode."""
         options = dict(options or {})
-        unknown = set(options) - {"road_class", "speed", "road_seed"}
+        unknown = set(options) - set(self.OPTIONS)
         if unknown:
             raise ValueError(
-                f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: road_class, speed, road_seed)"
+                f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: {', '.join(self.OPTIONS)})"
             )
         cls = self.config.road_classes[int(rng.integers(len(self.config.road_classes)))]
         speed = float(rng.uniform(*self.config.speed_range))
-        seed = int(rng.integers(2**31 - 1))
+        seed = int(rng.integers(_MAX_SEED))
+        if seed < RESERVED_ROAD_SEEDS:  # (one draw in 21 000 lands here: the named sets' seeds are never drawn)
+            seed += RESERVED_ROAD_SEEDS
         cls = options.get("road_class", cls)
         gd0 = road_mod.iso8608_gd0(cls)
         speed = float(options.get("speed", speed))
@@ -91,34 +109,22 @@ def _select(mask, new, old):
 
 # jitted once per EnvSpec (static, hashable) and shared by every instance with that spec. A step
 # donates the state it replaces: the state holds the episode's road, which the step returns
-# unchanged, and without donation every step copied it (at N = 4096 that copy was 17 ms of a
-# 20 ms vector step, 2-core Xeon). The shells never touch a state after stepping it.
+# unchanged, and without donation every step copies it (docs/performance.md). The shells never
+# touch a state after stepping it.
 _reset = jax.jit(core.reset, static_argnums=0)
 _step = jax.jit(core.step, static_argnums=0, donate_argnums=2)
 _vreset = jax.jit(jax.vmap(core.reset, in_axes=(None, None, 0, 0, 0)), static_argnums=0)
 _vstep = jax.jit(jax.vmap(core.step, in_axes=(None, None, 0, 0)), static_argnums=0, donate_argnums=2)
+_vselect = jax.jit(_select, donate_argnums=2)
 
 
-class _Compiled:
-    """The jitted core functions bound to one spec and its params, shared by the shells."""
-
-    def __init__(self, spec: core.EnvSpec, params: core.EnvParams):
-        self.spec, self.params = spec, params
-        self.reset = lambda key, gd0, speed: _reset(spec, params, key, gd0, speed)
-        self.step = lambda state, action: _step(spec, params, state, action)
-        self.vreset = lambda keys, gd0, speed: _vreset(spec, params, keys, gd0, speed)
-        self.vstep = lambda state, actions: _vstep(spec, params, state, actions)
-        self.select = jax.jit(_select, donate_argnums=2)
-
-
-def _info_dict(info: core.StepInfo, index=None) -> dict:
-    pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])
+def _info_dict(info: core.StepInfo) -> dict:
     return {
-        "weighted_acceleration": float(pick(info.weighted_acceleration)),
-        "strokes": pick(info.strokes),
-        "damper_forces": pick(info.damper_forces),
-        "running_weighted_rms": float(pick(info.running_weighted_rms)),
-        "diverged": bool(pick(info.diverged)),
+        "weighted_acceleration": float(info.weighted_acceleration),
+        "strokes": np.array(info.strokes),
+        "damper_forces": np.array(info.damper_forces),
+        "running_weighted_rms": float(info.running_weighted_rms),
+        "diverged": bool(info.diverged),
     }
 
 
@@ -134,34 +140,34 @@ class CabRideEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.config = make_config(**kwargs)
-        self.model, self.spec_, params = core.make_cached(self.config)
-        self._fn = _Compiled(self.spec_, params)
-        self.observation_space, self.action_space = _spaces(self.spec_)
+        self.model, self.core_spec, self.params = core.make_cached(self.config)
+        self.observation_space, self.action_space = _spaces(self.core_spec)
         self.render_mode = render_mode
         self._sampler = EpisodeSampler(self.config)
         self._state = None
         self._renderer = None
 
     @property
-    def params(self) -> core.EnvParams:
-        return self._fn.params
+    def state(self) -> core.EnvState | None:
+        """The current :class:`envs.core.EnvState` (None before the first reset)."""
+        return self._state
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         key, gd0, speed, info = self._sampler.draw(self.np_random, options)
-        obs, self._state = self._fn.reset(key, gd0, speed)
+        obs, self._state = _reset(self.core_spec, self.params, key, gd0, speed)
         if self.render_mode == "human":
             self.render()
-        return np.asarray(obs), info
+        return np.array(obs), info
 
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        a = check_action(action, self.spec_.n_dampers)
-        obs, self._state, reward, truncated, info = self._fn.step(self._state, jnp.asarray(a))
+        a = jnp.asarray(check_action(action, self.core_spec.n_dampers))
+        obs, self._state, reward, truncated, info = _step(self.core_spec, self.params, self._state, a)
         if self.render_mode == "human":
             self.render()
-        return np.asarray(obs), float(reward), False, bool(truncated), _info_dict(info)
+        return np.array(obs), float(reward), False, bool(truncated), _info_dict(info)
 
     def render(self):
         if self.render_mode is None:
@@ -170,7 +176,7 @@ class CabRideEnv(gym.Env):
         from .render import Renderer
 
         if self._renderer is None:
-            self._renderer = Renderer(self.model, self.spec_, self._fn.params)
+            self._renderer = Renderer(self.model, self.core_spec, self.params)
         frame = self._renderer.draw(self._state)
         if self.render_mode == "human":
             self._renderer.show(frame)
@@ -186,20 +192,29 @@ class CabRideEnv(gym.Env):
 class CabRideVectorEnv(VectorEnv):
     """N CabRide environments stepped in one jitted, vmapped call (no Python loop, no subprocess).
 
-    Gymnasium 1.x next-step autoreset: after a sub-env's episode ends, its next ``step`` resets it
-    (ignoring its action) and returns the first observation with reward 0. ``reset(seed=s)`` seeds
-    sub-env i with s + i, so each sub-env reproduces ``CabRideEnv`` reset with that seed."""
+    Autoreset (Gymnasium 1.x), by ``autoreset_mode``: ``NEXT_STEP`` (default) — after a sub-env's
+    episode ends, its next ``step`` resets it (ignoring its action) and returns the first
+    observation with reward 0; ``SAME_STEP`` — the step that ends an episode resets the sub-env and
+    returns the new episode's first observation, the last one in ``info["final_obs"]`` (rows
+    flagged by ``info["_final_obs"]``). ``reset(seed=s)`` seeds sub-env i with s + i, so each
+    sub-env reproduces ``CabRideEnv`` reset with that seed; a list seeds each (None: keep its
+    generator). Observations are writable float32 NumPy arrays."""
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
+    def __init__(
+        self, num_envs: int = 1, render_mode: str | None = None, autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs
+    ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        autoreset_mode = AutoresetMode(autoreset_mode)
+        if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode}")
+        self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
         self.num_envs = num_envs
         self.config = make_config(**kwargs)
-        self.model, self.spec_, params = core.make_cached(self.config)
-        self._fn = _Compiled(self.spec_, params)
-        self.single_observation_space, self.single_action_space = _spaces(self.spec_)
+        self.model, self.core_spec, self.params = core.make_cached(self.config)
+        self.single_observation_space, self.single_action_space = _spaces(self.core_spec)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = render_mode
@@ -208,9 +223,14 @@ class CabRideVectorEnv(VectorEnv):
         self._state = None
         self._needs_reset = np.zeros(num_envs, bool)
 
+    @property
+    def state(self) -> core.EnvState | None:
+        """The current batched :class:`envs.core.EnvState` (leading axis: the sub-envs)."""
+        return self._state
+
     def _draw(self, which, options=None):
         """Episode draws for the sub-envs in ``which`` (from their own generators only); the other
-        rows are placeholders that :meth:`step` discards."""
+        rows are placeholders that :meth:`_reset_where` discards."""
         keys = np.zeros((self.num_envs, 2), np.uint32)
         gd0 = np.full(self.num_envs, road_mod.iso8608_gd0(self.config.road_classes[0]), np.float32)
         speed = np.full(self.num_envs, self.config.speed_range[0] * core.KMH, np.float32)
@@ -220,36 +240,65 @@ class CabRideVectorEnv(VectorEnv):
             infos.append(info)
         return jnp.asarray(keys), jnp.asarray(gd0), jnp.asarray(speed), infos
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+    def _reset_where(self, mask: np.ndarray, options=None):
+        """Reset the sub-envs of ``mask`` (the others keep their state): the whole batch's
+        observations (new where reset) and the reset ones' draw infos. The one autoreset of both
+        modes, of ``reset_mask`` and of the SB3 adapter."""
+        which = np.flatnonzero(mask)
+        keys, gd0, speed, infos = self._draw(which, options)
+        obs, state = _vreset(self.core_spec, self.params, keys, gd0, speed)
+        if self._state is None or mask.all():
+            self._state = state
+        else:
+            self._state = _vselect(jnp.asarray(mask), state, self._state)
+        self._needs_reset[mask] = False
+        return np.asarray(obs), infos
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if mask is None:
+            mask = np.ones(self.num_envs, bool)
+        elif self._state is None:
+            raise RuntimeError("reset_mask needs a first reset() of every sub-env")
+        mask = np.asarray(mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
+            raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},) with a True")
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
-        keys, gd0, speed, infos = self._draw(range(self.num_envs), options)
-        obs, self._state = self._fn.vreset(keys, gd0, speed)
-        self._needs_reset[:] = False
-        return np.asarray(obs), {k: np.array([i[k] for i in infos]) for k in infos[0]}
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed: expected {self.num_envs} seeds, got {len(seeds)}")
+            for i in np.flatnonzero(mask):
+                if seeds[i] is not None:
+                    self._rngs[i] = seeding.np_random(seeds[i])[0]
+        obs, infos = self._reset_where(mask, options)
+        return np.array(obs), {k: np.array([i[k] for i in infos]) for k in infos[0]}
 
     def step(self, actions):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        a = check_action(actions, self.spec_.n_dampers)
-        if a.shape != (self.num_envs, self.spec_.n_dampers):
-            raise ValueError(f"actions must have shape {(self.num_envs, self.spec_.n_dampers)}, got {a.shape}")
-        obs, state, reward, truncated, info = self._fn.vstep(self._state, jnp.asarray(a))
-        obs, reward, truncated = np.asarray(obs), np.asarray(reward), np.asarray(truncated)
-        if self._needs_reset.any():
-            keys, gd0, speed, _ = self._draw(np.flatnonzero(self._needs_reset))
-            obs_r, state_r = self._fn.vreset(keys, gd0, speed)
-            mask = jnp.asarray(self._needs_reset)
-            state = self._fn.select(mask, state_r, state)
-            obs = np.where(self._needs_reset[:, None], np.asarray(obs_r), obs)
-            reward = np.where(self._needs_reset, 0.0, reward).astype(np.float32)
-            truncated = np.where(self._needs_reset, False, truncated)
-        self._state = state
-        self._needs_reset = truncated.copy()
+        a = check_action(actions, self.core_spec.n_dampers)
+        if a.shape != (self.num_envs, self.core_spec.n_dampers):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.core_spec.n_dampers)}, got {a.shape}")
+        obs, self._state, reward, truncated, info = _vstep(self.core_spec, self.params, self._state, jnp.asarray(a))
+        obs, reward, truncated = np.array(obs), np.array(reward), np.array(truncated)
         infos = {
-            "weighted_acceleration": np.asarray(info.weighted_acceleration),
-            "running_weighted_rms": np.asarray(info.running_weighted_rms),
-            "diverged": np.asarray(info.diverged),
+            "weighted_acceleration": np.array(info.weighted_acceleration),
+            "running_weighted_rms": np.array(info.running_weighted_rms),
+            "diverged": np.array(info.diverged),
         }
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+            if truncated.any():
+                infos["final_obs"], infos["_final_obs"] = obs.copy(), truncated.copy()
+                obs_r, _ = self._reset_where(truncated)
+                obs[truncated] = obs_r[truncated]
+        elif self._needs_reset.any():
+            ended = self._needs_reset.copy()
+            obs_r, _ = self._reset_where(ended)
+            obs[ended] = obs_r[ended]
+            reward[ended] = 0.0
+            truncated[ended] = False
+            self._needs_reset = truncated.copy()
+        else:
+            self._needs_reset = truncated.copy()
         return obs, reward, np.zeros(self.num_envs, bool), truncated, infos

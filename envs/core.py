@@ -35,8 +35,8 @@ block  signal (along the damper axis; sampled before the action, t_k⁻)       s
 6      the previous action (the command now acting through the lag)           1
 ====  =====================================================================  ======
 
-then one element: speed / 25 m/s. Every element is clipped to ±100 (the observation space's bounds). Blocks 4–5 are what a real controller estimates; skyhook and
-groundhook (:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the
+then one element: speed / 25 m/s. Every element is clipped to ±100 (the observation space's
+bounds). Blocks 4–5 are what a real controller estimates; skyhook and groundhook (:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the
 simulator's state, q / 0.05 and q̇ / 0.5, the previous action and the speed, for research.
 ``observation="privileged"`` (a diagnostic: what a feedback policy could do if it knew
 everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇ / 0.5, the road
@@ -49,8 +49,8 @@ slope and filter state: what a real controller with a model of the truck can kno
 filter of the clipped-optimal LQG controller (:func:`vehjax.control.lqg_design` through
 :func:`design_lqg`, arrays in ``EnvParams.lqg``), carried in ``EnvState.estimate`` and predicted
 through each step with the damping the action commands.
-``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for ``"privileged"`` and ``"estimated"``) of the K previous
-steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
+``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two
+for ``"privileged"`` and ``"estimated"``) of the K previous steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
 signals' recent course (the rates a filter or observer would use) without a recurrent network.
 
 Reward. :math:`r = -\big(a_{wz}^2 + w_y a_{wy}^2 + (w_\phi \ddot\phi_{we})^2 + (w_\theta
@@ -63,14 +63,30 @@ semi-active damper against its bump stop ``stroke_limit`` with penalty weight p.
 is the driver seat's Wk-weighted r.m.s. of the passive setting on a class-C road at 60 km/h
 (from its PSD), so passive scores about −1 per step there.
 
+The reward's weights (``stroke_penalty``, ``w_lateral``, ``w_roll``, ``w_pitch``) are traced
+arrays, ``EnvParams.reward`` (:class:`RewardWeights`), not compiled constants: a sweep over them is a
+``vmap`` over ``params``, and configs differing only in them share one compiled step.
+
 Divergence. A non-finite or absurd state (|x| > 1e3) ends the episode with ``truncated``,
 ``diverged``, a zero observation and zero reward, never NaN.
+
+Rollout and objective. A policy is a pure function ``policy(policy_params, obs, policy_state, key)
+-> (action, policy_state)``; :func:`rollout` scans :func:`step` over an episode under it (jit-,
+vmap- and grad-able) and :func:`episode_cost` is the training objective of every trainer and tuner
+of ``train/``: minus the mean reward per step divided by the root of the road's severity.
+
+The step is assembled from pieces chosen by the config: an observation encoder per
+``observation`` kind (:data:`OBSERVATIONS`), an action map per ``action`` kind (:data:`ACTIONS`),
+and the Kalman estimator where the observation or the action needs it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -84,14 +100,15 @@ from vehjax.assembly import as_jax
 from vehjax.simulate import (
     Discrete,
     LinearSystem,
+    Observation,
     SimConfig,
     SimState,
     StepMatrices,
+    discrete_system,
     initial_state,
     observe,
     step_matrices,
 )
-from vehjax.simulate import _system_jit as system_jit
 from vehjax.simulate import step as sim_step
 
 KMH = 1 / 3.6
@@ -100,14 +117,14 @@ ACC_SCALE = 5.0  # m/s^2
 VEL_SCALE = 0.5  # m/s
 DIVERGED = 1e3  # |x| (m, rad, m/s, rad/s) beyond which a run is called diverged
 OBS_BOUND = 100.0  # observations are clipped to ±OBS_BOUND (normal values are of order one)
-OBSERVATIONS = ("sensors", "full", "privileged", "estimated")
-ACTIONS = ("damping", "lqg_residual")
 ROAD_SCALE = 0.05  # m
+REWARD_FIELDS = ("stroke_penalty", "w_lateral", "w_roll", "w_pitch")  # traced: EnvParams.reward
 
 
 @dataclasses.dataclass(frozen=True)
 class CabRideConfig:
-    """Static settings of CabRide (hashable; see the module docstring)."""
+    """Settings of CabRide (hashable; see the module docstring). All but the reward's weights
+    (:data:`REWARD_FIELDS`, carried as arrays in ``EnvParams.reward``) are static."""
 
     model: str = "truck48"
     road_classes: tuple[str, ...] = ("B", "C", "D")
@@ -126,18 +143,36 @@ class CabRideConfig:
     history: int = 0  # previous steps' signal blocks appended to the observation
     action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
-    lqg_gain: str = (
-        ""  # a train.fit_gain JSON file: its fitted K replaces the regulator's (read once per config: make_cached)
-    )
+    lqg_gain: str = ""  # a train.fit_gain JSON file: its K replaces the regulator's (read once per config)
 
     @property
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
 
+    def static(self) -> CabRideConfig:
+        """This config with the reward's weights set to None: what the compiled step may depend on
+        (the weights are read from ``EnvParams.reward``)."""
+        return dataclasses.replace(self, **dict.fromkeys(REWARD_FIELDS))
+
+
+class RewardWeights(NamedTuple):
+    """The reward's weights (float32 scalars, traced): bump-stop penalty, lateral, roll and pitch
+    weights of the module docstring's reward."""
+
+    stroke_penalty: jnp.ndarray
+    w_lateral: jnp.ndarray
+    w_roll: jnp.ndarray  # m/rad
+    w_pitch: jnp.ndarray  # m/rad
+
+    @classmethod
+    def of(cls, config: CabRideConfig) -> RewardWeights:
+        return cls(*(jnp.asarray(getattr(config, f), jnp.float32) for f in REWARD_FIELDS))
+
 
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
-    """The static part of one CabRide instance: its config and the model's geometry and sizes."""
+    """The static part of one CabRide instance: its config (:meth:`CabRideConfig.static`) and the
+    model's geometry and sizes."""
 
     config: CabRideConfig
     x_tyre: tuple[float, ...]  # road channel positions (m), for the road's wheelbase delays
@@ -150,15 +185,16 @@ class EnvSpec:
     @property
     def frame_size(self) -> int:
         """Length of the signal blocks (the part of the observation that ``history`` repeats)."""
-        sensors, state = 6 * self.n_dampers, 2 * self.n_dof
-        everything = sensors + state + 2 * self.n_road + self.n_filter_states
-        return {"full": state, "sensors": sensors, "privileged": everything, "estimated": everything}[
-            self.config.observation
-        ]
+        return OBSERVATIONS[self.config.observation].size(self)
 
     @property
     def obs_size(self) -> int:
         return (1 + self.config.history) * self.frame_size + self.n_dampers + 1
+
+    @property
+    def estimates(self) -> bool:
+        """Whether the step runs the Kalman estimator (the observation or the action reads it)."""
+        return OBSERVATIONS[self.config.observation].estimated or ACTIONS[self.config.action].estimated
 
 
 class EnvParams(NamedTuple):
@@ -171,7 +207,8 @@ class EnvParams(NamedTuple):
     rot_rows: jnp.ndarray  # (2, n) roll and pitch acceleration of the seat's body from q̈
     a_ref: jnp.ndarray  # () m/s²
     filters: tuple  # Wk, Wd, We discrete filters
-    lqg: dict  # observation "estimated": vehjax.control.lqg_design's arrays (its Kalman filter), else {}
+    lqg: dict  # when the step estimates: vehjax.control.lqg_design's arrays (its Kalman filter), else {}
+    reward: RewardWeights
 
 
 class EnvState(NamedTuple):
@@ -184,16 +221,11 @@ class EnvState(NamedTuple):
     sum_aw2: jnp.ndarray  # () running Σ a_wz² (for the running weighted r.m.s.)
     diverged: jnp.ndarray  # () bool
     history: jnp.ndarray  # (config.history, frame_size) previous steps' signal blocks, newest first
-    estimate: (
-        tuple  # observation "estimated": the Kalman filter's (X_k given y_k, expected damper coefficients), else ()
-    )
+    estimate: tuple  # when the step estimates: the Kalman filter's (X_k given y_k, expected coefficients), else ()
 
 
 def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
     """The gain ``K`` (float64) of a ``python -m train.fit_gain`` JSON file, checked against ``shape``."""
-    import json
-    from pathlib import Path
-
     try:
         K = np.asarray(json.loads(Path(path).read_text())["K"], np.float64)
     except (OSError, ValueError, KeyError, TypeError) as err:
@@ -211,67 +243,77 @@ def _finite_nonneg(v) -> bool:
     )
 
 
-def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
-    """Build an environment's static spec and arrays (validates the config, and the model: it
+def validate(config: CabRideConfig, model: vehjax.Model) -> None:
+    """A clear ``ValueError`` for a config that does not fit together or does not fit the model (it
     needs semi-active dampers, road channels and the seat point)."""
-    model = vehjax.load_model(config.model) if model is None else model
     topo = model.topology
     if not topo.semi_active:
         raise ValueError(f"{model.source}: CabRide needs a model with semi-active dampers (a mount with semi_active)")
     if not topo.road_channels:
         raise ValueError(f"{model.source}: CabRide needs road channels (a ground mount with road = ...)")
     if config.seat not in topo.point_names:
-        raise ValueError(
-            f"{model.source}: no point named '{config.seat}' (points: {', '.join(topo.point_names) or 'none'})"
-        )
+        points = ", ".join(topo.point_names) or "none"
+        raise ValueError(f"{model.source}: no point named '{config.seat}' (points: {points})")
     if config.observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {', '.join(map(repr, OBSERVATIONS))}, got {config.observation!r}")
     if config.action not in ACTIONS:
         raise ValueError(f"action must be one of {', '.join(map(repr, ACTIONS))}, got {config.action!r}")
-    if config.action == "lqg_residual" and config.observation != "estimated":
+    if ACTIONS[config.action].estimated and not OBSERVATIONS[config.observation].estimated:
         raise ValueError(
             f"action='lqg_residual' adds to the LQG command, which needs observation='estimated' (its Kalman filter), "
             f"got observation={config.observation!r}"
         )
-    if not (
-        isinstance(config.lqg_weights, tuple)
-        and len(config.lqg_weights) == 2
-        and all(_finite_nonneg(w) for w in config.lqg_weights)
-    ):
-        raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {config.lqg_weights!r}")
-    if not _finite_nonneg(config.stroke_penalty):
-        raise ValueError(f"stroke_penalty must be finite and >= 0, got {config.stroke_penalty!r}")
+    weights = config.lqg_weights
+    if not (isinstance(weights, tuple) and len(weights) == 2 and all(_finite_nonneg(w) for w in weights)):
+        raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {weights!r}")
+    for name in REWARD_FIELDS:
+        if not _finite_nonneg(getattr(config, name)):
+            raise ValueError(f"{name} must be finite and >= 0, got {getattr(config, name)!r}")
     if config.lqg_gain and config.observation != "estimated":
         raise ValueError(
-            f"lqg_gain replaces the gain of the LQG, which needs observation='estimated', got observation={config.observation!r}"
+            f"lqg_gain replaces the gain of the LQG, which needs observation='estimated', "
+            f"got observation={config.observation!r}"
         )
-    if isinstance(config.history, bool) or not isinstance(config.history, (int, np.integer)) or config.history < 0:
-        raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {config.history!r}")
+    history = config.history
+    if isinstance(history, bool) or not isinstance(history, (int, np.integer)) or history < 0:
+        raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {history!r}")
     for c in config.road_classes:
         road_mod.iso8608_gd0(c)  # raises a clear error for a bad class
     lo, hi = config.speed_range
     if not 0 < lo <= hi:
         raise ValueError(f"speed_range must satisfy 0 < min <= max (km/h), got {config.speed_range}")
+
+
+def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvSpec, EnvParams]:
+    """Build an environment's static spec and arrays (validating the config against the model)."""
+    model = vehjax.load_model(config.model) if model is None else model
+    validate(config, model)
+    topo = model.topology
     x, y = model.road_channel_positions()
     seat = topo.point_names.index(config.seat)
     body = topo.point_body[seat]
+    spec_config = config.static()
     with jax.enable_x64(True):
-        sys64, disc64 = system_jit(topo, as_jax(model.params), config.dt)
+        sys64, disc64 = discrete_system(topo, as_jax(model.params), config.dt)
         a_ref = frf.road_weighted_rms(
             model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500)
         )
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
-        lqg = design_lqg(config, model, a_ref) if config.observation == "estimated" else {}
+        estimates = OBSERVATIONS[config.observation].estimated or ACTIONS[config.action].estimated
+        lqg = design_lqg(config, model, a_ref) if estimates else {}
         if config.lqg_gain:
             lqg["K"] = load_lqg_gain(config.lqg_gain, lqg["K"].shape)
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
-    to32 = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
+
+    def to32(tree):
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), tree)
+
     filters = tuple(to32(comfort.design_discrete(w, config.dt)) for w in ("Wk", "Wd", "We"))
     spec = EnvSpec(
-        config,
+        spec_config,
         tuple(map(float, x)),
         tuple(map(float, y)),
         n,
@@ -288,6 +330,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         a_ref=jnp.asarray(a_ref, jnp.float32),
         filters=filters,
         lqg=to32(lqg),
+        reward=RewardWeights.of(config),
     )
     return spec, params
 
@@ -324,6 +367,21 @@ def road_severity(road, dt: float):
     return (slope**2).mean(axis=(-2, -1))
 
 
+def road_scale(road, dt: float):
+    """The root of :func:`road_severity` (m/s, floored at 1e-6): the divisor of the training
+    objective. The environment's reward weighs a road by its r.m.s.², so class-D roads would
+    dominate a plain mean 16:1 over class B at one speed; divided by this root each road counts
+    with its r.m.s., as the evaluation's mean r.m.s. weighs them (d rms = d(rms²) / (2 rms))."""
+    xp = jnp if isinstance(road, jax.Array) else np
+    return xp.sqrt(xp.maximum(road_severity(road, dt), 1e-12))
+
+
+def episode_cost(rewards, road, dt: float):
+    """The training objective of one episode (or a batch, leading axes): minus the mean reward per
+    step (``rewards`` (…, T)) divided by :func:`road_scale` of its road (…, T+1, n_road)."""
+    return -rewards.mean(axis=-1) / road_scale(road, dt)
+
+
 def sim_config(config: CabRideConfig) -> SimConfig:
     return SimConfig(dt=config.dt, damper_lag=config.damper_lag, velocity_tau=config.velocity_tau)
 
@@ -337,6 +395,125 @@ def action_to_damping(params: EnvParams, action):
 def damping_to_action(params: EnvParams, c):
     """The inverse map, for reference controllers that compute a damping coefficient."""
     return jnp.clip(2.0 * (c - params.sys.c_min) / (params.sys.c_max - params.sys.c_min) - 1.0, -1.0, 1.0)
+
+
+# --- the step's pieces -------------------------------------------------------------------------
+
+
+def sensors(spec: EnvSpec, params: EnvParams, state: EnvState) -> Observation:
+    """The dampers' sensor signals at t_k⁻ (:func:`vehjax.simulate.observe`)."""
+    return observe(params.sys, sim_config(spec.config), state.sim, state.road[state.k])
+
+
+def _sensor_blocks(spec, params, state):
+    o = sensors(spec, params, state)
+    return [
+        o.a_body / ACC_SCALE,
+        o.a_to / ACC_SCALE,
+        o.d_rel / spec.config.stroke_limit,
+        o.v_rel / VEL_SCALE,
+        o.v_body / VEL_SCALE,
+        o.v_to / VEL_SCALE,
+    ]
+
+
+def _encode_full(spec, params, state):
+    n = spec.n_dof
+    return [state.sim.x[:n] / 0.05, state.sim.x[n:] / VEL_SCALE]
+
+
+def _encode_privileged(spec, params, state):
+    x, n = state.sim.x, spec.n_dof
+    return _sensor_blocks(spec, params, state) + [
+        x[:n] / 0.05,
+        x[n:] / VEL_SCALE,
+        state.road[state.k] / ROAD_SCALE,
+        state.sim.udot / VEL_SCALE,
+        state.filt[0].reshape(-1),
+    ]
+
+
+def _encode_estimated(spec, params, state):  # the privileged quantities, as the Kalman filter estimates them
+    X, n, nr = state.estimate[0], spec.n_dof, spec.n_road
+    return _sensor_blocks(spec, params, state) + [
+        X[:n] / 0.05,
+        X[n : 2 * n] / VEL_SCALE,
+        X[2 * n : 2 * n + nr] / ROAD_SCALE,
+        X[2 * n + nr : 2 * n + 2 * nr] / VEL_SCALE,
+        X[2 * n + 2 * nr :],
+    ]
+
+
+class ObservationKind(NamedTuple):
+    """An observation kind: its signal blocks' length, their encoder ``(spec, params, state) -> list
+    of arrays`` (scaled, before clipping) and whether it reads the Kalman estimate."""
+
+    size: Callable[[EnvSpec], int]
+    encode: Callable
+    estimated: bool = False
+
+
+def _everything(spec):
+    return 6 * spec.n_dampers + 2 * spec.n_dof + 2 * spec.n_road + spec.n_filter_states
+
+
+OBSERVATIONS = {
+    "sensors": ObservationKind(lambda spec: 6 * spec.n_dampers, _sensor_blocks),
+    "full": ObservationKind(lambda spec: 2 * spec.n_dof, _encode_full),
+    "privileged": ObservationKind(_everything, _encode_privileged),
+    "estimated": ObservationKind(_everything, _encode_estimated, estimated=True),
+}
+
+
+class ActionKind(NamedTuple):
+    """An action kind: ``apply(spec, params, state, action) -> action`` (before clipping to [-1, 1])
+    and whether it reads the Kalman estimate."""
+
+    apply: Callable
+    estimated: bool = False
+
+
+def _lqg_residual(spec, params, state, action):
+    """The agent's action added to the clipped-optimal LQG command from the current estimate."""
+    command = control.lqg_command(params.lqg, sensors(spec, params, state), state.estimate[0])
+    return damping_to_action(params, command) + action
+
+
+ACTIONS = {
+    "damping": ActionKind(lambda spec, params, state, action: action),
+    "lqg_residual": ActionKind(_lqg_residual, estimated=True),
+}
+
+
+def _estimate_correct(spec, params, state, prediction):
+    """The Kalman filter's estimate of X_k given the sensors at t_k⁻ (from ``prediction`` = (X, c))."""
+    return (control.lqg_correct(params.lqg, sensors(spec, params, state), *prediction), prediction[1])
+
+
+def _estimate_init(spec, params, state):
+    return _estimate_correct(spec, params, state, control.lqg().init(params.lqg, spec.n_dampers))
+
+
+def _estimate_update(spec, params, old, new, command):
+    """Predict through the step with the commanded damping (from the sensors the estimate was
+    corrected with, at the old state), then correct with the new sensors."""
+    X, c = control.lqg_predict(params.lqg, sensors(spec, params, old), *old.estimate, command)
+    return _estimate_correct(spec, params, new, (X, c))
+
+
+def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
+    """The signal blocks of the observation (``frame_size``,), scaled, before clipping."""
+    return jnp.concatenate(OBSERVATIONS[spec.config.observation].encode(spec, params, state))
+
+
+def observation(spec: EnvSpec, params: EnvParams, state: EnvState):
+    """The observation vector (float32) of the module docstring."""
+    speed = jnp.reshape(state.speed / SPEED_SCALE, (1,))
+    obs = jnp.concatenate([signals(spec, params, state), state.last_action, speed, state.history.reshape(-1)])
+    return jnp.clip(jnp.where(state.diverged, 0.0, obs), -OBS_BOUND, OBS_BOUND).astype(jnp.float32)
+
+
+# --- reset and step ----------------------------------------------------------------------------
 
 
 def reset(spec: EnvSpec, params: EnvParams, key, gd0, speed):
@@ -361,90 +538,48 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
     ``speed`` (m/s), e.g. a deterministic bump. Returns ``(obs, state)``."""
     road = jnp.asarray(road, jnp.float32)
     sys = params.sys
-    filt = tuple(
-        comfort.filter_init(f, (), jnp.float32)
-        for f in (params.filters[0], params.filters[1], params.filters[2], params.filters[2])
-    )
+    wk, wd, we = params.filters
     state = EnvState(
         sim=initial_state(sys),
         road=road,
         speed=jnp.asarray(speed, jnp.float32),
         k=jnp.zeros((), jnp.int32),
-        filt=filt,
+        filt=tuple(comfort.filter_init(f, (), jnp.float32) for f in (wk, wd, we, we)),
         last_action=damping_to_action(params, sys.c_nom),
         sum_aw2=jnp.zeros((), jnp.float32),
         diverged=jnp.zeros((), bool),
         history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32),
         estimate=(),
     )
-    if spec.config.observation == "estimated":
-        X0, c0 = control.lqg().init(params.lqg, spec.n_dampers)
-        state = state._replace(estimate=(X0, c0))
-        state = state._replace(estimate=(_correct(spec, params, state), c0))
+    if spec.estimates:
+        state = state._replace(estimate=_estimate_init(spec, params, state))
     return observation(spec, params, state), state
-
-
-def _correct(spec: EnvSpec, params: EnvParams, state: EnvState):
-    """The Kalman filter's estimate of X_k given the sensors at t_k⁻ (from the prediction in ``state.estimate``)."""
-    o = observe(params.sys, sim_config(spec.config), state.sim, state.road[state.k])
-    return control.lqg_correct(params.lqg, o, *state.estimate)
-
-
-def signals(spec: EnvSpec, params: EnvParams, state: EnvState):
-    """The signal blocks of the observation (``frame_size``,), scaled, before clipping."""
-    config = spec.config
-    if config.observation == "full":
-        n = params.sys.M.shape[0]
-        x = state.sim.x
-        return jnp.concatenate([x[:n] / 0.05, x[n:] / VEL_SCALE])
-    u = state.road[state.k]
-    o = observe(params.sys, sim_config(config), state.sim, u)
-    blocks = [
-        o.a_body / ACC_SCALE,
-        o.a_to / ACC_SCALE,
-        o.d_rel / config.stroke_limit,
-        o.v_rel / VEL_SCALE,
-        o.v_body / VEL_SCALE,
-        o.v_to / VEL_SCALE,
-    ]
-    n, nr = params.sys.M.shape[0], spec.n_road
-    if config.observation == "privileged":
-        x = state.sim.x
-        blocks += [
-            x[:n] / 0.05,
-            x[n:] / VEL_SCALE,
-            u / ROAD_SCALE,
-            state.sim.udot / VEL_SCALE,
-            state.filt[0].reshape(-1),
-        ]
-    elif config.observation == "estimated":  # the same quantities, as the Kalman filter estimates them
-        X = state.estimate[0]
-        blocks += [
-            X[:n] / 0.05,
-            X[n : 2 * n] / VEL_SCALE,
-            X[2 * n : 2 * n + nr] / ROAD_SCALE,
-            X[2 * n + nr : 2 * n + 2 * nr] / VEL_SCALE,
-            X[2 * n + 2 * nr :],
-        ]
-    return jnp.concatenate(blocks)
-
-
-def observation(spec: EnvSpec, params: EnvParams, state: EnvState):
-    """The observation vector (float32) of the module docstring."""
-    speed = jnp.reshape(state.speed / SPEED_SCALE, (1,))
-    obs = jnp.concatenate([signals(spec, params, state), state.last_action, speed, state.history.reshape(-1)])
-    return jnp.clip(jnp.where(state.diverged, 0.0, obs), -OBS_BOUND, OBS_BOUND).astype(jnp.float32)
 
 
 class StepInfo(NamedTuple):
     """Per-step diagnostics (arrays): seat Wk-weighted vertical acceleration (m/s²), semi-active
-    strokes (m) and damper forces (N), the running weighted r.m.s. (m/s²), divergence flag."""
+    strokes (m) and damper forces (N), the running weighted r.m.s. (m/s²), divergence flag, the
+    seat's acceleration (vehicle axes, unweighted, m/s²) and the action as applied (clipped, the
+    LQG's command added for ``lqg_residual``), all at the end of the step."""
 
     weighted_acceleration: jnp.ndarray
     strokes: jnp.ndarray
     damper_forces: jnp.ndarray
     running_weighted_rms: jnp.ndarray
     diverged: jnp.ndarray
+    seat_acceleration: jnp.ndarray
+    action: jnp.ndarray
+
+
+def reward(weights: RewardWeights, a_ref, weighted, strokes, stroke_limit: float):
+    """The module docstring's reward from the weighted accelerations ``(a_wz, a_wy, roll, pitch)``
+    and the semi-active strokes (m)."""
+    az, ay, ar, ap = weighted
+    comfort_cost = (az**2 + weights.w_lateral * ay**2 + (weights.w_roll * ar) ** 2 + (weights.w_pitch * ap) ** 2) / (
+        a_ref**2
+    )
+    over = jnp.maximum(jnp.abs(strokes) / stroke_limit - 1.0, 0.0)
+    return -(comfort_cost + weights.stroke_penalty * jnp.sum(over**2))
 
 
 def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
@@ -453,31 +588,22 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     sys = params.sys
     k = state.k
     u0, u1 = state.road[k], state.road[k + 1]
-    if config.observation == "estimated":
-        o = observe(sys, sim_config(config), state.sim, u0)  # the sensors the estimate was corrected with
-    if config.action == "lqg_residual":
-        action = damping_to_action(params, control.lqg_command(params.lqg, o, state.estimate[0])) + action
-    action = jnp.clip(action, -1.0, 1.0)
+    action = jnp.clip(ACTIONS[config.action].apply(spec, params, state, action), -1.0, 1.0)
     command = action_to_damping(params, action)
     sim = sim_step(sys, params.disc, sim_config(config), state.sim, u0, u1, command, params.mats)
-    qdd = sim.qdd
-    seat_acc = params.seat_rows @ qdd
-    rot_acc = params.rot_rows @ qdd
+    seat_acc = params.seat_rows @ sim.qdd
+    rot_acc = params.rot_rows @ sim.qdd
     wk, wd, we = params.filters
     fz, az = comfort.filter_step(wk, state.filt[0], seat_acc[2])
     fy, ay = comfort.filter_step(wd, state.filt[1], seat_acc[1])
     fr, ar = comfort.filter_step(we, state.filt[2], rot_acc[0])
     fp, ap = comfort.filter_step(we, state.filt[3], rot_acc[1])
-    n = sys.M.shape[0]
+    n = spec.n_dof
     stroke = sys.b @ sim.x[:n] - sys.l @ u1
     force = sim.c * (sys.b @ sim.x[n:] - sys.l @ sim.udot)
-    comfort_cost = (
-        az**2 + config.w_lateral * ay**2 + (config.w_roll * ar) ** 2 + (config.w_pitch * ap) ** 2
-    ) / params.a_ref**2
-    over = jnp.maximum(jnp.abs(stroke) / config.stroke_limit - 1.0, 0.0)
-    reward = -(comfort_cost + config.stroke_penalty * jnp.sum(over**2))
+    r = reward(params.reward, params.a_ref, (az, ay, ar, ap), stroke, config.stroke_limit)
     diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
-    reward = jnp.where(diverged, 0.0, reward)
+    r = jnp.where(diverged, 0.0, r)
     sum_aw2 = state.sum_aw2 + az**2
     history = state.history
     if config.history > 0:
@@ -494,9 +620,45 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
         history=history,
         estimate=state.estimate,
     )
-    if config.observation == "estimated":
-        new = new._replace(estimate=control.lqg_predict(params.lqg, o, *state.estimate, command))
-        new = new._replace(estimate=(_correct(spec, params, new), new.estimate[1]))
+    if spec.estimates:
+        new = new._replace(estimate=_estimate_update(spec, params, state, new, command))
     truncated = (k + 1 >= config.n_steps) | diverged
-    info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged)
-    return observation(spec, params, new), new, reward.astype(jnp.float32), truncated, info
+    info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged, seat_acc, new.last_action)
+    return observation(spec, params, new), new, r.astype(jnp.float32), truncated, info
+
+
+# --- the episode -------------------------------------------------------------------------------
+
+
+class Rollout(NamedTuple):
+    """An episode under a policy: per-step rewards (T,) and :class:`StepInfo` (each field (T, …)),
+    the last observation, environment state and policy state, and (``keep_states``) the
+    environment state after every step (an :class:`EnvState` with a leading T axis), else None."""
+
+    rewards: jnp.ndarray
+    info: StepInfo
+    obs: jnp.ndarray
+    state: EnvState
+    policy_state: object
+    states: EnvState | None
+
+
+def rollout(
+    spec, params, policy, policy_params, policy_state, obs, state, key=None, *, n_steps=None, keep_states=False
+):
+    """Pure: ``n_steps`` steps (default the episode's, ``config.n_steps``) from ``(obs, state)`` (a
+    reset's output) under ``policy(policy_params, obs, policy_state, key) -> (action,
+    policy_state)``, one ``lax.scan``; ``key`` (default ``PRNGKey(0)``) is split into one key per
+    step for a stochastic policy. ``jit``, ``vmap`` (over roads, params, policy params) and ``grad``
+    (through the environment and the policy) apply. A diverged episode runs on with zero reward."""
+    n_steps = spec.config.n_steps if n_steps is None else n_steps
+    keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, n_steps)
+
+    def body(carry, key_t):
+        obs, state, pstate = carry
+        action, pstate = policy(policy_params, obs, pstate, key_t)
+        obs, state, r, _, info = step(spec, params, state, action)
+        return (obs, state, pstate), (r, info, state if keep_states else None)
+
+    (obs, state, policy_state), (rewards, info, states) = jax.lax.scan(body, (obs, state, policy_state), keys)
+    return Rollout(rewards, info, obs, state, policy_state, states)

@@ -2,8 +2,12 @@
 the same (estimated) sensor signals as a learned policy, with the SB3 ``predict`` shape, so one
 evaluation loop runs them all.
 
-``policy_action(spec, params, name, gains, obs)`` is the pure-JAX form (for batched tuning inside
-a scan); :class:`ReferencePolicy` wraps it as ``predict(obs) -> (actions, None)``.
+Each law is a pure policy of :func:`envs.core.rollout`'s protocol, ``policy(policy_params, obs,
+policy_state, key) -> (action, policy_state)``: :func:`reference` (the gains as its parameters),
+:func:`lqg` (the design's arrays as its parameters, its Kalman filter's state as its state,
+:func:`lqg_init`), :func:`open_loop` (a fixed action sequence) and :func:`zero`.
+:class:`ReferencePolicy` and :class:`LqgPolicy` are stateful shells over them with the SB3
+``predict`` shape and a batched ``act(obs)``.
 """
 
 from __future__ import annotations
@@ -75,6 +79,52 @@ def lqg_params(spec: core.EnvSpec, params: core.EnvParams, weights: dict | None 
     }
 
 
+def reference(spec, params, name: str):
+    """The pure policy of reference law ``name`` (stateless; ``policy_params``: its gains, one
+    per damper)."""
+    if name not in NAMES:
+        raise ValueError(f"unknown reference policy '{name}' (valid: {', '.join(NAMES)})")
+
+    def policy(gains, obs, state, key):
+        return policy_action(spec, params, name, gains, obs), state
+
+    return policy
+
+
+def gains_array(spec, gains: dict) -> dict:
+    """Gains as float32 arrays of one value per damper (a scalar is given to every damper)."""
+    return {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32), (spec.n_dampers,)) for k, v in gains.items()}
+
+
+def lqg(spec, params):
+    """The pure policy of the LQG controller (``policy_params``: :func:`lqg_params`' arrays;
+    ``policy_state``: :func:`lqg_init`)."""
+
+    def policy(lqg_arrays, obs, state, key):
+        return lqg_action(spec, params, lqg_arrays, obs, state)
+
+    return policy
+
+
+def lqg_init(spec, lqg_arrays: dict):
+    """The LQG controller's state at an episode's start (its Kalman filter's)."""
+    return control.lqg().init(lqg_arrays, spec.n_dampers)
+
+
+def open_loop(actions, obs, k, key):
+    """Pure policy: the actions (steps, dampers) of a fixed sequence, ``k`` (start at 0) the step."""
+    return actions[k], k + 1
+
+
+def zero(spec):
+    """Pure policy: a zero action (the LQG itself under ``action="lqg_residual"``)."""
+
+    def policy(_, obs, state, key):
+        return jnp.zeros(spec.n_dampers, jnp.float32), state
+
+    return policy
+
+
 def lqg_action(spec, params, lqg: dict, obs, state):
     """Pure: ``(action, state)`` of the LQG controller for one observation (``state``:
     ``control.lqg().init(lqg, n)`` at an episode's start)."""
@@ -88,7 +138,7 @@ class LqgPolicy:
 
     def __init__(self, spec, params, lqg: dict):
         self.lqg = lqg
-        self._init = jax.jit(jax.vmap(lambda _, p: control.lqg().init(p, spec.n_dampers), in_axes=(0, None)))
+        self._init = jax.jit(jax.vmap(lambda _, p: lqg_init(spec, p), in_axes=(0, None)))
         # the design's arrays as arguments, not constants compiled into the program (see vehjax.simulate.rollout)
         self._act = jax.jit(jax.vmap(lambda obs, st, p: lqg_action(spec, params, p, obs, st), in_axes=(0, 0, None)))
         self.state = None
@@ -113,9 +163,9 @@ class ReferencePolicy:
             raise ValueError(f"unknown reference policy '{name}' (valid: {', '.join(NAMES)})")
         base = getattr(env, "unwrapped", env)
         self.name = name
-        self.spec, self.params = base.spec_, base._fn.params
+        self.spec, self.params = base.core_spec, base.params
         g = default_gains(self.spec, self.params, name) if gains is None else gains
-        self.gains = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32), (self.spec.n_dampers,)) for k, v in g.items()}
+        self.gains = gains_array(self.spec, g)
         self._act = jax.jit(lambda obs, gains: policy_action(self.spec, self.params, name, gains, obs))
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):

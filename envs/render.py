@@ -130,11 +130,10 @@ def main(argv=None) -> int:
     import gymnasium as gym
     import matplotlib.image
 
-    import envs  # noqa: F401
-    from envs.policies import ReferencePolicy
+    from .policies import ReferencePolicy
 
     out = (argv if argv is not None else sys.argv[1:]) or ["cabride_frame.png"]
-    env = gym.make("CabRide-v0", render_mode="rgb_array")
+    env = gym.make("envs:CabRide-v0", render_mode="rgb_array")  # (by its id: this module lies below envs.cabride)
     obs, _ = env.reset(seed=0, options={"road_class": "C", "speed": 60.0, "road_seed": 1})
     policy = ReferencePolicy("skyhook", env, {"c_sky": 5400.0})
     for _ in range(250):

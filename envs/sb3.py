@@ -2,16 +2,17 @@
 natively batched CabRide core, so SB3 algorithms train on thousands of environments in one process.
 
 SB3 conventions: an ended sub-env is reset inside the same ``step`` (its returned observation is
-the new episode's first), ``infos[i]["terminal_observation"]`` holds the last observation of the
-ended episode and ``infos[i]["TimeLimit.truncated"]`` is True (CabRide episodes only truncate).
-Works under ``VecMonitor`` and ``VecNormalize``. Seeds: ``seed(s)`` then ``reset()`` seeds sub-env i
-with s + i, like ``DummyVecEnv`` of ``CabRideEnv``.
+the new episode's first: the vector env's ``SAME_STEP`` autoreset), ``infos[i]["terminal_observation"]``
+holds the last observation of the ended episode and ``infos[i]["TimeLimit.truncated"]`` is True
+(CabRide episodes only truncate). Works under ``VecMonitor`` and ``VecNormalize``. Seeds:
+``seed(s)`` then ``reset()`` seeds sub-env i with s + i, like ``DummyVecEnv`` of ``CabRideEnv``.
+Observations and rewards are writable NumPy arrays (torch refuses read-only ones).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .cabride import CabRideVectorEnv, check_action
@@ -19,7 +20,7 @@ from .cabride import CabRideVectorEnv, check_action
 
 class CabRideVecEnv(VecEnv):
     def __init__(self, num_envs: int = 1, **env_kwargs):
-        self.venv = CabRideVectorEnv(num_envs=num_envs, **env_kwargs)
+        self.venv = CabRideVectorEnv(num_envs=num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions = None
         self.render_mode = None
@@ -29,53 +30,36 @@ class CabRideVecEnv(VecEnv):
         return self.venv.config
 
     def reset(self):
-        seeds = self._seeds
-        if any(s is not None for s in seeds):
-            self.venv._rngs = [
-                seeding.np_random(s)[0] if s is not None else rng for s, rng in zip(seeds, self.venv._rngs)
-            ]
+        seeds = self._seeds if any(s is not None for s in self._seeds) else None
         options = self._options[0] if self._options and self._options[0] else None
-        obs, info = self.venv.reset(options=options)
+        obs, info = self.venv.reset(seed=seeds, options=options)
         self.reset_infos = [{k: v[i] for k, v in info.items()} for i in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = check_action(actions, self.venv.spec_.n_dampers).reshape(self.num_envs, -1)
+        self._actions = check_action(actions, self.venv.core_spec.n_dampers).reshape(self.num_envs, -1)
 
     def step_wait(self):
-        v = self.venv
-        obs, state, reward, truncated, info = v._fn.vstep(v._state, self._actions)
-        obs, reward, done = np.asarray(obs), np.asarray(reward), np.asarray(truncated)
+        obs, reward, _, done, info = self.venv.step(self._actions)
         infos = [{} for _ in range(self.num_envs)]
-        if done.any():
-            ended = np.flatnonzero(done)
-            diverged = np.asarray(info.diverged)
-            rms = np.asarray(info.running_weighted_rms)
-            for i in ended:
-                infos[i] = {
-                    "terminal_observation": obs[i].copy(),
-                    "TimeLimit.truncated": True,
-                    "diverged": bool(diverged[i]),
-                    "episode_weighted_rms": float(rms[i]),
-                }
-            keys, gd0, speed, _ = v._draw(ended)
-            obs_r, state_r = v._fn.vreset(keys, gd0, speed)
-            state = v._fn.select(done, state_r, state)
-            obs = np.where(done[:, None], np.asarray(obs_r), obs)
-        v._state = state
+        for i in np.flatnonzero(done):
+            infos[i] = {
+                "terminal_observation": info["final_obs"][i],
+                "TimeLimit.truncated": True,
+                "diverged": bool(info["diverged"][i]),
+                "episode_weighted_rms": float(info["running_weighted_rms"][i]),
+            }
         return obs, reward, done, infos
 
     def close(self) -> None:
         pass
 
     def _indices(self, indices):
-        return (
-            list(range(self.num_envs))
-            if indices is None
-            else ([indices] if isinstance(indices, int) else list(indices))
-        )
+        if indices is None:
+            return list(range(self.num_envs))
+        return [indices] if isinstance(indices, int) else list(indices)
 
     def get_attr(self, attr_name, indices=None):
         return [getattr(self.venv, attr_name)] * len(self._indices(indices))
@@ -95,5 +79,6 @@ class CabRideVecEnv(VecEnv):
 
         from .render import Renderer
 
-        renderer = Renderer(self.venv.model, self.venv.spec_, self.venv._fn.params)
-        return [renderer.draw(jax.tree_util.tree_map(lambda a: a[i], self.venv._state)) for i in range(self.num_envs)]
+        v = self.venv
+        renderer = Renderer(v.model, v.core_spec, v.params)
+        return [renderer.draw(jax.tree_util.tree_map(lambda a, i=i: a[i], v.state)) for i in range(self.num_envs)]

@@ -93,3 +93,30 @@ def random_model(rng, n_bodies=3, n_mounts=8, ground_mounts=3, with_axes=True, r
 @pytest.fixture(scope="session")
 def presets():
     return {name: vehjax.load_model(name) for name in vehjax.preset_names()}
+
+
+def step_loop(spec, params, act, roads):
+    """An oracle for the one rollout (``envs.core.rollout``): the episodes of ``roads``
+    (``train.common.Roads``) stepped in a Python loop over the jitted, vmapped ``core.step``, the
+    actions from ``act(obs) -> actions`` (batched NumPy; ``act.reset(n)`` first where it has a
+    state): per-step weighted seat accelerations, strokes, rewards, vertical seat accelerations and
+    the actions as applied, (roads, steps, ...)."""
+    import jax.numpy as jnp
+
+    from envs import core
+
+    reset = jax.jit(jax.vmap(lambda k, g, s: core.reset(spec, params, k, g, s)))
+    step = jax.jit(jax.vmap(lambda st, a: core.step(spec, params, st, a)))
+    obs, state = reset(roads.keys, roads.gd0, roads.speed)
+    if hasattr(act, "reset"):
+        act.reset(len(roads.keys))
+    seat = jax.jit(jax.vmap(lambda st: params.seat_rows[2] @ st.sim.qdd))
+    out = {"aw": [], "stroke": [], "reward": [], "az": [], "action": []}
+    for _ in range(spec.config.n_steps):
+        obs, state, r, _, info = step(state, jnp.asarray(np.asarray(act(np.asarray(obs)), np.float32)))
+        out["aw"].append(np.asarray(info.weighted_acceleration))
+        out["stroke"].append(np.asarray(info.strokes))
+        out["reward"].append(np.asarray(r))
+        out["az"].append(np.asarray(seat(state)))
+        out["action"].append(np.asarray(state.last_action))
+    return {k: np.stack(v, axis=1) for k, v in out.items()}

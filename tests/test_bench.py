@@ -1,5 +1,6 @@
-"""The benchmark: ``python -m vehjax.bench --quick --json`` runs and prints the documented schema
-(speeds are not tested: the machine is shared and noisy), and its references are right."""
+"""The benchmark: ``python -m train.bench --quick --json`` (every row: the library's, ``vehjax.bench``,
+and the environments', ``envs.bench``) runs and prints the documented schema (speeds are not tested:
+the machine is shared and noisy), and its references are right."""
 
 import json
 import math
@@ -11,6 +12,8 @@ import numpy as np
 import pytest
 
 import vehjax
+from envs import bench as env_bench
+from train import bench as full_bench
 from vehjax import bench
 from vehjax.assembly import assemble
 
@@ -20,7 +23,7 @@ GROUPS = ("assembly/", "sim/", "limit/", "env/", "grad/", "compile/")
 @pytest.fixture(scope="module")
 def quick():
     proc = subprocess.run(
-        [sys.executable, "-m", "vehjax.bench", "--quick", "--json"], capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "train.bench", "--quick", "--json"], capture_output=True, text=True, timeout=600
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads(proc.stdout)
@@ -102,10 +105,16 @@ def test_measure_interleaves_and_takes_the_best():
 
 
 def test_unknown_group_is_an_error():
+    for module in ("vehjax.bench", "train.bench"):
+        proc = subprocess.run(
+            [sys.executable, "-m", module, "--only", "nope"], capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 2 and "unknown benchmark group" in proc.stderr, module
+    # the library's benchmark knows no environment rows (vehjax does not import envs)
     proc = subprocess.run(
-        [sys.executable, "-m", "vehjax.bench", "--only", "nope"], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "vehjax.bench", "--only", "env"], capture_output=True, text=True, timeout=300
     )
-    assert proc.returncode == 2 and "unknown benchmark group" in proc.stderr
+    assert proc.returncode == 2 and "valid: assembly, sim, grad, f64" in proc.stderr
 
 
 def test_targets_read_the_ratios_off_the_rows():
@@ -127,7 +136,9 @@ def test_targets_read_the_ratios_off_the_rows():
         row("grad/forward-unroll8", 1, 10.0),
         row("grad/reverse-unroll8", 1, 2.5),
     ]
-    checks = bench.targets({"machine": {}, "rows": rows})
+    result = {"machine": {}, "rows": rows}
+    checks = full_bench.targets(result)
+    assert checks == bench.targets(result) + env_bench.targets(result) and len(env_bench.targets(result)) == 2
     got = {t["target"]: (t["measured"], t["pass"]) for t in checks}
     limit = {t["target"]: t["limit"] for t in checks}
     assert len(got) == 10  # the N = 4096 rows are missing: left out

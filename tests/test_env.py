@@ -41,8 +41,8 @@ def test_spaces_and_documented_observation(env):
         obs, *_ = env.step(np.zeros(4, np.float32))
     # block 3 (relative velocity) equals the cab-minus-frame velocity difference of blocks 4-5 only
     # loosely (estimates leak), but the stroke block matches the simulator's true stroke exactly
-    state = env.unwrapped._state
-    spec, params = env.unwrapped.spec_, env.unwrapped.params
+    state = env.unwrapped.state
+    spec, params = env.unwrapped.core_spec, env.unwrapped.params
     n = spec.n_dof
     stroke = np.asarray(params.sys.b @ state.sim.x[:n])
     np.testing.assert_allclose(obs[8:12] * spec.config.stroke_limit, stroke, rtol=1e-4, atol=1e-7)
@@ -83,7 +83,7 @@ def test_privileged_observation_is_the_sensors_then_the_state_road_and_filter():
     tyres and its last slope, the Wk filter state, scaled as documented, then the previous action
     and the speed; the dynamics, the reward and a reference policy's actions are the sensor env's."""
     plain, priv = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", observation="privileged", **SHORT)
-    spec = priv.unwrapped.spec_
+    spec = priv.unwrapped.core_spec
     n, n_f = spec.n_dof, spec.n_filter_states
     assert n_f > 0 and spec.n_road == 4
     assert priv.observation_space.shape == (24 + 2 * n + 8 + n_f + 5,)
@@ -94,7 +94,7 @@ def test_privileged_observation_is_the_sensors_then_the_state_road_and_filter():
     close(rew_v, rew_p)
     close(obs_v[:, :24], obs_p[:, :24])
     close(obs_v[:, -5:], obs_p[:, -5:])
-    state = priv.unwrapped._state  # after the last step
+    state = priv.unwrapped.state  # after the last step
     x = np.asarray(state.sim.x)
     k = int(state.k)
     last = obs_v[-1]
@@ -129,7 +129,7 @@ def test_estimated_observation_is_the_kalman_filter_of_the_lqg_controller():
     from envs.policies import LqgPolicy
 
     plain, est = gym.make("CabRide-v0", **SHORT), gym.make("CabRide-v0", observation="estimated", **SHORT)
-    spec, params = est.unwrapped.spec_, est.unwrapped._fn.params
+    spec, params = est.unwrapped.core_spec, est.unwrapped.params
     n, nr = spec.n_dof, spec.n_road
     assert est.observation_space.shape == (24 + 2 * n + 2 * nr + spec.n_filter_states + 5,)
     policy = LqgPolicy(spec, params, params.lqg)
@@ -190,7 +190,7 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
     weights = (0.8, 0.2)
     res = gym.make("CabRide-v0", observation="estimated", action="lqg_residual", lqg_weights=weights, **SHORT)
     plain = gym.make("CabRide-v0", observation="estimated", **SHORT)
-    spec, params = res.unwrapped.spec_, res.unwrapped._fn.params
+    spec, params = res.unwrapped.core_spec, res.unwrapped.params
     lqg = LqgPolicy(spec, params, lqg_params(spec, params, {"stroke_weight": weights[0], "force_weight": weights[1]}))
     lqg.reset(1)
     rng = np.random.default_rng(3)
@@ -229,11 +229,11 @@ def test_lqg_gain_file_replaces_the_regulator_gain(tmp_path):
     a missing file, a wrong shape or a non-estimated observation is a one-line error naming it."""
     import json
 
-    base = gym.make("CabRide-v0", observation="estimated", **SHORT).unwrapped._fn.params.lqg
+    base = gym.make("CabRide-v0", observation="estimated", **SHORT).unwrapped.params.lqg
     K = np.asarray(base["K"]) * 1.5
     path = tmp_path / "gain.json"
     path.write_text(json.dumps({"K": K.tolist(), "lqg_weights": [0.3, 0.3]}))
-    got = gym.make("CabRide-v0", observation="estimated", lqg_gain=str(path), **SHORT).unwrapped._fn.params.lqg
+    got = gym.make("CabRide-v0", observation="estimated", lqg_gain=str(path), **SHORT).unwrapped.params.lqg
     np.testing.assert_allclose(np.asarray(got["K"]), K, rtol=1e-6)
     for name in ("A", "L", "Cy"):
         np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(base[name]))

@@ -9,8 +9,9 @@ import pytest
 
 from envs import core
 from envs.cabride import make_config
-from train.evaluate import evaluation_roads
-from train.fit_gain import DEFAULT_OUT, closed_loop_cost, fit, main
+from train.common import LQG_FITTED as DEFAULT_OUT
+from train.common import roads_by_seed
+from train.fit_gain import closed_loop_cost, fit, main
 
 WEIGHTS = (0.42, 0.22)
 CONFIG = make_config(
@@ -21,8 +22,8 @@ CONFIG = make_config(
 @pytest.fixture(scope="module")
 def problem():
     _, spec, params = core.make_cached(CONFIG)
-    keys, gd0, speed, _ = evaluation_roads(CONFIG, [20000, 20001])
-    cost = jax.jit(lambda K: closed_loop_cost(spec, params, K, keys, gd0, speed))
+    roads = roads_by_seed(CONFIG, [20000, 20001])
+    cost = jax.jit(lambda K: closed_loop_cost(spec, params, K, roads))
     return spec, params, cost
 
 
@@ -46,22 +47,24 @@ def test_gradient_matches_finite_differences(problem):
 
 def test_zero_residual_cost_is_the_lqg_episode(problem):
     """J at the design's K is the LQG controller's road-scaled episode cost, computed here from the
-    environment's rewards step by step (the damping env driven by the LQG running its own filter)."""
+    environment's rewards step by step in a Python loop (the damping env driven by the LQG running its
+    own filter), the road severity computed here."""
+    from conftest import step_loop
+
     from envs.policies import LqgPolicy, lqg_params
-    from train.evaluate import run_episodes
 
     spec, params, cost = problem
     plain_config = make_config(observation="estimated", duration=0.5, stroke_penalty=25.0)
     _, pspec, pparams = core.make_cached(plain_config)
-    keys, gd0, speed, _ = evaluation_roads(CONFIG, [20000, 20001])
+    roads = roads_by_seed(CONFIG, [20000, 20001])
     lqg = LqgPolicy(
         pspec, pparams, lqg_params(pspec, pparams, {"stroke_weight": WEIGHTS[0], "force_weight": WEIGHTS[1]})
     )
-    out = run_episodes(pspec, pparams, lqg, keys, gd0, speed)
-    sev = [
-        float(core.road_severity(core.reset(pspec, pparams, k, g, s)[1].road, 0.01))
-        for k, g, s in zip(keys, gd0, speed)
-    ]
+    out = step_loop(pspec, pparams, lqg, roads)
+    sev = []
+    for k, g, s in zip(roads.keys, roads.gd0, roads.speed):
+        road = np.asarray(core.reset(pspec, pparams, k, g, s)[1].road, np.float64)
+        sev.append(np.mean((np.diff(road, axis=0) / 0.01) ** 2))
     expected = np.mean(-out["reward"].mean(axis=1) / np.sqrt(sev))
     assert float(cost(params.lqg["K"])) == pytest.approx(expected, rel=2e-3)
 

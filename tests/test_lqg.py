@@ -1,8 +1,6 @@
 """The clipped-optimal LQG controller: its model against the simulator, its gain against the cost
 it claims to minimise, its Kalman filter against the true state, and its ride against skyhook."""
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,22 +142,21 @@ def test_kalman_estimate_tracks_the_true_state():
 def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agrees():
     """On held-out roads the tuned LQG beats tuned skyhook in the seat's Wk r.m.s.; and
     vehjax.simulate.rollout with control.lqg() (float64) gives the environment's LQG ride."""
-    from envs import core
+    from envs import core, policies
     from envs.cabride import make_config
-    from envs.policies import LqgPolicy, lqg_params
-    from train.evaluate import evaluation_roads, reference, run_episodes, summarise
-    from train.tune_baselines import DEFAULT_OUT
+    from train.common import roads_by_seed, tuned_controllers
+    from train.evaluate import Controller, run, summarise
 
     config = make_config(duration=6.0)
     model, spec, params = core.make_cached(config)
-    tuned = json.loads(DEFAULT_OUT.read_text())["controllers"]
-    keys, gd0, speed, _ = evaluation_roads(config, [1001, 1004, 1008])
-    lqg = lqg_params(spec, params, tuned["lqg"]["gains"], model)
+    tuned = tuned_controllers()
+    roads = roads_by_seed(config, [1001, 1004, 1008])
+    keys, gd0, speed = roads.keys, roads.gd0, roads.speed
+    lqg = policies.lqg_params(spec, params, tuned["lqg"]["gains"], model)
+    skyhook = policies.gains_array(spec, tuned["skyhook"]["gains"])
     runs = {
-        "lqg": run_episodes(spec, params, LqgPolicy(spec, params, lqg), keys, gd0, speed),
-        "skyhook": run_episodes(
-            spec, params, reference(spec, params, "skyhook", tuned["skyhook"]["gains"]), keys, gd0, speed
-        ),
+        "lqg": run(Controller(spec, params, policies.lqg(spec, params), lqg, policies.lqg_init(spec, lqg)), roads),
+        "skyhook": run(Controller(spec, params, policies.reference(spec, params, "skyhook"), skyhook), roads),
     }
     rms = {k: summarise(v, config, config.dt)["weighted_rms"] for k, v in runs.items()}
     assert np.all(rms["lqg"] < 0.97 * rms["skyhook"]), rms

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from train.__main__ import main as train_main
+from train.common import LQG_FITTED as FITTED
+from train.common import TUNED_BASELINES as DEFAULT_OUT
 from train.evaluate import CONTROLLERS, parse_seeds
 from train.evaluate import main as evaluate_main
-from train.fit_gain import DEFAULT_OUT as FITTED
-from train.tune_baselines import DEFAULT_OUT
 
 TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1", "--history", "1"]
 
@@ -155,11 +155,12 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     run.json; here with ``--stroke-penalty``); train.evaluate runs the policy in that environment
     (the others in the damping one): a zero residual there drives exactly the LQG controller with
     the fitted gain running its own filter on the same roads."""
-    from envs import core
+    from envs import core, policies
     from envs.cabride import make_config
-    from envs.policies import LqgPolicy, lqg_params
-    from train.evaluate import evaluate, evaluation_roads, run_episodes
-    from train.tune_baselines import DEFAULT_OUT as baselines
+    from envs.policies import lqg_params
+    from train.common import TUNED_BASELINES as baselines
+    from train.common import roads_by_seed
+    from train.evaluate import Controller, evaluate, run
 
     out = tmp_path / "res"
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "-1", "--out", str(out)]) == 2
@@ -203,7 +204,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     assert np.isfinite(json.loads(capsys.readouterr().out)["controllers"]["policy"]["weighted_rms"])
     assert (plots / "bump.png").stat().st_size > 0  # the bump trace drives the policy in its own environment
     _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=0.5)
-    policy_spec, _ = ctx[-1]
+    policy_spec = ctx[-1]["policy"].spec
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
     assert env["lqg_gain"] == str(FITTED)
     config = make_config(
@@ -214,26 +215,26 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
         lqg_gain=env["lqg_gain"],
     )
     _, spec, params = core.make_cached(config)
-    keys, gd0, speed, _ = evaluation_roads(config, [1000, 1001])
-    zero = run_episodes(
-        spec, params, lambda obs: np.zeros((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed
-    )
+    roads = roads_by_seed(config, [1000, 1001])
+    zero = run(Controller(spec, params, policies.zero(spec), ()), roads)
     _, plain_spec, plain_params = core.make_cached(make_config(duration=0.5, observation="estimated"))
     K = jnp.asarray(json.loads(FITTED.read_text())["K"], jnp.float32)
-    lqg = LqgPolicy(plain_spec, plain_params, {**lqg_params(plain_spec, plain_params, gains), "K": K})
-    ref = run_episodes(plain_spec, plain_params, lqg, keys, gd0, speed)
+
+    def lqg(arrays):
+        return Controller(
+            plain_spec,
+            plain_params,
+            policies.lqg(plain_spec, plain_params),
+            arrays,
+            policies.lqg_init(plain_spec, arrays),
+        )
+
+    ref = run(lqg({**lqg_params(plain_spec, plain_params, gains), "K": K}), roads)
     # two float32 programs of the same filter round differently and its recursion carries that (~3e-4 by step 30
     # with the fitted gain); the design's own gain, which the zero residual must not be driving, is off by far more
     np.testing.assert_allclose(zero["action"], ref["action"], rtol=0, atol=1e-3)
     np.testing.assert_allclose(zero["reward"], ref["reward"], rtol=1e-3, atol=1e-6)
-    design = run_episodes(
-        plain_spec,
-        plain_params,
-        LqgPolicy(plain_spec, plain_params, lqg_params(plain_spec, plain_params, gains)),
-        keys,
-        gd0,
-        speed,
-    )
+    design = run(lqg(lqg_params(plain_spec, plain_params, gains)), roads)
     assert np.abs(design["action"] - zero["action"]).max() > 0.05
 
 
@@ -265,9 +266,9 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     severities = []
     for t in range(3 * n_steps):
         if t % n_steps == 0:  # a new episode's roads (the same seeds in both)
-            severities.append(np.asarray(road_severity(base._state.road, dt)))
+            severities.append(np.asarray(road_severity(base.state.road, dt)))
             assert np.all(severities[-1] > 0)
-        a = rng.uniform(-1, 1, (4, base.spec_.n_dampers)).astype(np.float32)
+        a = rng.uniform(-1, 1, (4, base.core_spec.n_dampers)).astype(np.float32)
         _, r_plain, done_p, _ = plain.step(a)
         _, r_scaled, done_s, _ = scaled.step(a)
         assert np.array_equal(done_p, done_s)

@@ -3,7 +3,7 @@
     python -m train [--profile quick|full] [--algo ppo|sac] [--out DIR] [--resume] [--seed 0]
 
 Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, the road-scaled
-training reward of :func:`envs.core.road_severity`, VecNormalize) → algorithm → imitation warm start → learn
+training reward of :func:`envs.core.road_scale`, VecNormalize) → algorithm → imitation warm start → learn
 with checkpoints → final policy. Everything a run writes lies in ``--out``
 (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the final policy and its
 observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
@@ -82,16 +82,13 @@ def atomic_save(save, path: Path) -> None:
 def _road_scaled_reward_class():
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    from envs.core import road_severity
+    from envs.core import road_scale
 
     class RoadScaledReward(VecEnvWrapper):
-        """Training reward = CabRide reward / sqrt(severity of the episode's road) (:func:`envs.core.road_severity`,
-        relative to 1 m²/s²; VecNormalize rescales anyway). The environment's reward weighs each road by
-        its r.m.s.² (a class-D road 16× a class-B one at the same speed); the evaluation averages r.m.s.
-        over roads. Dividing by the root of the severity makes the training objective scale with each
-        road's r.m.s. (a class-D return 4× a class-B one instead of 16×), so its gradient weighs the
-        roads like the evaluation's mean r.m.s. (d rms = d(rms²) / (2 rms)). Logged episode rewards
-        (VecMonitor, below this wrapper) stay the environment's."""
+        """Training reward = CabRide reward / :func:`envs.core.road_scale` of the episode's road (the
+        per-step form of :func:`envs.core.episode_cost`, the training objective; VecNormalize
+        rescales anyway). Logged episode rewards (VecMonitor, below this wrapper) stay the
+        environment's."""
 
         def __init__(self, venv):
             super().__init__(venv)
@@ -100,7 +97,7 @@ def _road_scaled_reward_class():
 
         def _scales(self):
             v = self.base.venv
-            return np.sqrt(np.maximum(road_severity(v._state.road, v.config.dt), 1e-12))
+            return road_scale(np.asarray(v.state.road), v.config.dt)
 
         def reset(self):
             obs = self.venv.reset()
@@ -167,14 +164,6 @@ def make_algo(name: str, env, profile: dict, seed: int, out: Path):
     )
 
 
-def teacher_lqg_weights() -> list[float]:
-    """The LQG's (stroke, force) weights tuned for the road-scaled training reward (``teacher_gains``)."""
-    from .tune_baselines import DEFAULT_OUT
-
-    gains = json.loads(DEFAULT_OUT.read_text())["controllers"]["lqg"]["teacher_gains"]
-    return [float(gains["stroke_weight"]), float(gains["force_weight"])]
-
-
 def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> None:
     """Warm start: behaviour-clone the tuned ``teacher`` controller (``train/tuned_baselines.json``)
     into the policy's mean action and fit the value function to the teacher's discounted returns,
@@ -183,18 +172,18 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
 
     from envs.policies import LqgPolicy, ReferencePolicy, lqg_params
 
-    from .tune_baselines import DEFAULT_OUT
+    from .common import tuned_controllers
 
-    tuned = json.loads(DEFAULT_OUT.read_text())["controllers"][teacher]
+    tuned = tuned_controllers()[teacher]
     gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
     residual = base.config.action == "lqg_residual"
     if residual and teacher != "lqg":
         raise ValueError(f"action='lqg_residual' imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}")
     if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
-        policy = lambda obs: np.zeros((obs.shape[0], base.venv.spec_.n_dampers), np.float32)  # noqa: E731
+        policy = lambda obs: np.zeros((obs.shape[0], base.venv.core_spec.n_dampers), np.float32)  # noqa: E731
     elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
-        spec, params = base.venv.spec_, base.venv._fn.params
+        spec, params = base.venv.core_spec, base.venv.params
         lqg = LqgPolicy(spec, params, lqg_params(spec, params, gains))
         policy = lambda obs: lqg(obs)  # noqa: E731
     else:
@@ -293,6 +282,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    from .common import LQG_FITTED, teacher_lqg_weights
 
     profile = dict(PROFILES[args.profile])
     if args.timesteps is not None:
@@ -325,9 +315,7 @@ def main(argv=None) -> int:
     if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
     if profile["env"].get("lqg_gain") == "fitted":
-        from .fit_gain import DEFAULT_OUT as fitted
-
-        profile["env"]["lqg_gain"] = str(fitted)
+        profile["env"]["lqg_gain"] = str(LQG_FITTED)
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)

@@ -2,10 +2,11 @@
 
     python -m train.evaluate POLICY [--seeds 1000-1049] [--json] [--baselines FILE] [--plots DIR]
 
-Held-out roads: seed s (never used in training, whose seeds are ≥ 10 000 or drawn at random by
-the environment) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
-mod 3. On every road each controller drives the same episode: ``policy`` (the SB3 policy with
-its VecNormalize statistics, in an environment with the observation and action options (``history``,
+Held-out roads: seed s (of the evaluation's range, :mod:`train.common`, never used in training,
+tuning or fitting) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
+mod 3. On every road each controller drives the same episode, all of them pure JAX policies in
+:func:`envs.core.rollout` (one compiled scan per controller): ``policy`` (the SB3 policy with
+its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment with the observation and action options (``history``,
 ``observation``, ``action``, ``lqg_weights``, ``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
 ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned`` (the
 clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``),
@@ -32,24 +33,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
+import pickle
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import core
-from envs.cabride import EpisodeSampler, make_config
-from envs.policies import LqgPolicy, default_gains, lqg_params, policy_action
+from envs import core, policies
+from envs.cabride import make_config
 from vehjax import comfort
 
-from .fit_gain import DEFAULT_OUT as DEFAULT_FITTED
+from .common import LQG_FITTED, TUNED_BASELINES, Roads, roads_by_seed, run_episodes, tuned_controllers
 from .optim import adam_keep_best
-from .tune_baselines import DEFAULT_OUT as DEFAULT_BASELINES
+from .sb3_policy import from_sb3
 
 CONTROLLERS = (
     "policy",
@@ -63,7 +64,6 @@ CONTROLLERS = (
     "lqg_fitted",
     "bound",
 )
-CLASSES, SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -81,70 +81,71 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def evaluation_roads(config, seeds):
-    sampler = EpisodeSampler(config)
-    draws = [
-        sampler.draw(
-            np.random.default_rng(0), {"road_class": CLASSES[s % 3], "speed": SPEEDS[(s // 3) % 3], "road_seed": s}
-        )
-        for s in seeds
-    ]
-    return (
-        jnp.asarray(np.stack([d[0] for d in draws])),
-        jnp.asarray([d[1] for d in draws], jnp.float32),
-        jnp.asarray([d[2] for d in draws], jnp.float32),
-        [d[3] for d in draws],
+class Controller(NamedTuple):
+    """A controller to evaluate: the environment it acts in (spec, params: the policy's own, for
+    its action's meaning) and a pure policy with its parameters and initial state."""
+
+    spec: core.EnvSpec
+    params: core.EnvParams
+    policy: object
+    policy_params: object
+    policy_state: object = ()
+
+
+def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
+    """One episode per road under ``controller``: per-step weighted seat accelerations, strokes,
+    rewards, raw vertical seat accelerations and the actions as applied, (roads, steps, ...) NumPy.
+    ``per_road``: the policy's parameters have a leading road axis."""
+    c = controller
+    r = run_episodes(
+        c.spec,
+        c.params,
+        c.policy,
+        c.policy_params,
+        c.policy_state,
+        roads.keys,
+        roads.gd0,
+        roads.speed,
+        per_road=per_road,
     )
+    info = r.info
+    out = {
+        "aw": info.weighted_acceleration,
+        "stroke": info.strokes,
+        "reward": r.rewards,
+        "az": info.seat_acceleration[..., 2],
+        "action": info.action,
+    }
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
-def run_episodes(spec, params, act, keys, gd0, speed):
-    """Run one batched episode per road with ``act(obs) -> actions`` (NumPy, batched; a controller
-    with a state has ``act.reset(n)``, called first); returns per-step weighted seat accelerations,
-    strokes, rewards, raw seat accelerations and the actions as applied."""
-    reset = jax.jit(jax.vmap(lambda k, g, s: core.reset(spec, params, k, g, s)))
-    step = jax.jit(jax.vmap(lambda st, a: core.step(spec, params, st, a)))
-    obs, state = reset(keys, gd0, speed)
-    if hasattr(act, "reset"):
-        act.reset(len(keys))
-    out = {"aw": [], "stroke": [], "reward": [], "az": [], "action": []}
-    seat = jax.jit(jax.vmap(lambda st: params.seat_rows[2] @ st.sim.qdd))
-    for _ in range(spec.config.n_steps):
-        obs, state, r, _, info = step(state, jnp.asarray(np.asarray(act(np.asarray(obs)), np.float32)))
-        out["aw"].append(np.asarray(info.weighted_acceleration))
-        out["stroke"].append(np.asarray(info.strokes))
-        out["reward"].append(np.asarray(r))
-        out["az"].append(np.asarray(seat(state)))
-        out["action"].append(
-            np.asarray(state.last_action)
-        )  # as applied: clipped, the LQG's command added for lqg_residual
-    return {k: np.stack(v, axis=1) for k, v in out.items()}  # (roads, steps, ...)
+def optimise_bound(spec, params, roads: Roads, init_actions, iters=200, lr=0.05, log=None):
+    """Per-road open-loop actions minimising each road's episode cost (:func:`envs.core.episode_cost`;
+    Adam on z, a = tanh z), from ``init_actions`` (roads, steps, dampers). Keeps each road's best
+    iterate, so the result is never worse than the start."""
+    zero = jnp.zeros((), jnp.int32)
 
+    def cost(z):
+        r = run_episodes(spec, params, _tanh_schedule, z, zero, roads.keys, roads.gd0, roads.speed, per_road=True)
+        return core.episode_cost(r.rewards, r.state.road, spec.config.dt)
 
-def episode_cost(spec, params, z, key, gd0, speed):
-    """Pure: minus the mean reward of one episode driven by actions tanh(z) (steps, dampers)."""
-    _, state = core.reset(spec, params, key, gd0, speed)
+    def value_and_grad(z):
+        c, vjp = jax.vjp(cost, z)
+        return c, vjp(jnp.ones_like(c))[0]  # the roads are independent: one pass gives each road's gradient
 
-    def body(st, zt):
-        _, st, r, _, _ = core.step(spec, params, st, jnp.tanh(zt))
-        return st, r
-
-    _, rewards = jax.lax.scan(body, state, z)
-    return -rewards.mean()
-
-
-def optimise_bound(spec, params, keys, gd0, speed, init_actions, iters=200, lr=0.05, log=None):
-    """Per-road open-loop actions minimising the episode cost (Adam on z, a = tanh z), from
-    ``init_actions`` (roads, steps, dampers). Keeps each road's best iterate, so the result is never
-    worse than the start."""
-    vg = jax.jit(jax.vmap(jax.value_and_grad(lambda z, k, g, s: episode_cost(spec, params, z, k, g, s))))
     z = jnp.arctanh(jnp.clip(jnp.asarray(init_actions, jnp.float32), -0.995, 0.995))
 
     def progress(i, cost, best):
         if log is not None and (i % 25 == 0 or i == 1):
             log(f"bound: iteration {i}/{iters}, mean cost {float(jnp.mean(best)):.4f}")
 
-    best_z, _ = adam_keep_best(lambda z: vg(z, keys, gd0, speed), z, iters, lr, 1e-8, progress)
+    best_z, _ = adam_keep_best(jax.jit(value_and_grad), z, iters, lr, 1e-8, progress)
     return np.asarray(jnp.tanh(best_z))
+
+
+def _tanh_schedule(z, obs, k, key):
+    """The bound's open-loop policy: actions tanh(z) (steps, dampers)."""
+    return jnp.tanh(z[k]), k + 1
 
 
 def summarise(run, config, dt):
@@ -163,11 +164,10 @@ def summarise(run, config, dt):
 
 
 class LearnedPolicy:
-    """An SB3 policy with the observation normalisation it was trained with."""
+    """An SB3 policy file with the observation normalisation it was trained with and the
+    environment options it was trained on (``run.json`` beside it), as a pure JAX policy."""
 
     def __init__(self, path: Path):
-        import pickle
-
         from stable_baselines3 import PPO, SAC
 
         path = Path(path)
@@ -183,12 +183,10 @@ class LearnedPolicy:
         if algo is None:
             raise ValueError(f"{path}: not a PPO or SAC policy file")
         self.algo = algo
-        norm = (
-            path.with_name("vecnormalize.pkl")
-            if path.name == "policy.zip"
-            else path.with_name(path.stem + "_vecnormalize.pkl")
-        )
+        name = "vecnormalize.pkl" if path.name == "policy.zip" else path.stem + "_vecnormalize.pkl"
+        norm = path.with_name(name)
         self.norm = pickle.loads(norm.read_bytes()) if norm.exists() else None
+        self.policy, self.policy_params = from_sb3(algo, self.norm)
         # the observation options it was trained with (run.json of python -m train), for the evaluation env
         run = path.with_name("run.json")
         try:
@@ -209,29 +207,51 @@ class LearnedPolicy:
         shape = tuple(self.algo.observation_space.shape)
         if shape != (spec.obs_size,):
             raise ValueError(
-                f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) (history={spec.config.history})"
+                f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) "
+                f"(history={spec.config.history})"
             )
 
-    def __call__(self, obs):
-        if self.norm is not None:
-            obs = self.norm.normalize_obs(obs)
-        return self.algo.predict(obs, deterministic=True)[0]
 
+def controllers(spec, params, tuned: dict, fitted_path=None) -> dict[str, Controller]:
+    """The reference controllers of the module docstring (all but ``policy`` and ``bound``)."""
+    reference = {name: policies.reference(spec, params, name) for name in policies.NAMES}
 
-def reference(spec, params, name, gains):
-    g = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32), (spec.n_dampers,)) for k, v in gains.items()}
-    f = jax.jit(lambda obs: policy_action(spec, params, name, g, obs))
-    return lambda obs: f(jnp.asarray(obs))
+    def gains(g):
+        return policies.gains_array(spec, g)
+
+    out = {
+        "passive_nominal": Controller(
+            spec, params, reference["passive"], gains(policies.default_gains(spec, params, "passive"))
+        )
+    }
+    for name in ("passive", "skyhook", "groundhook", "hybrid"):
+        out[f"{name}_tuned"] = Controller(spec, params, reference[name], gains(tuned[name]["gains"]))
+    lqg = policies.lqg(spec, params)  # one policy: the three LQGs share one compiled episode
+
+    def lqg_controller(arrays):
+        return Controller(spec, params, lqg, arrays, policies.lqg_init(spec, arrays))
+
+    if "lqg" in tuned:  # (absent from a baselines file written before it existed)
+        out["lqg_tuned"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["gains"]))
+        if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
+            out["lqg_teacher"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
+    if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped loop
+        fitted = json.loads(Path(fitted_path).read_text())
+        weights = {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]}
+        design = policies.lqg_params(spec, params, weights)
+        K = jnp.asarray(core.load_lqg_gain(fitted_path, design["K"].shape), jnp.float32)
+        out["lqg_fitted"] = lqg_controller({**design, "K": K})
+    return out
 
 
 def evaluate(
     policy_path,
     seeds,
-    baselines_path=DEFAULT_BASELINES,
+    baselines_path=TUNED_BASELINES,
     bound_iters=200,
     log=print,
     duration=None,
-    fitted_path=DEFAULT_FITTED,
+    fitted_path=LQG_FITTED,
 ):
     learned = LearnedPolicy(policy_path) if policy_path is not None else None
     options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
@@ -239,38 +259,16 @@ def evaluate(
     _, spec, params = core.make_cached(config)
     if learned is not None:
         learned.check(spec)  # (the action options do not change the observation)
-    # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
-    policy_env = (
-        (spec, params)
-        if learned is None
-        else core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))[1:]
-    )
-    keys, gd0, speed, roads = evaluation_roads(config, seeds)
-    tuned = json.loads(Path(baselines_path).read_text())["controllers"] if Path(baselines_path).exists() else None
-    if tuned is None:
-        raise ValueError(f"{baselines_path}: no tuned baselines (run python -m train.tune_baselines)")
-    acts = {"passive_nominal": reference(spec, params, "passive", default_gains(spec, params, "passive"))}
-    for name in ("passive", "skyhook", "groundhook", "hybrid"):
-        acts[f"{name}_tuned"] = reference(spec, params, name, tuned[name]["gains"])
-    if "lqg" in tuned:  # (absent from a baselines file written before it existed)
-        acts["lqg_tuned"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["gains"]))
-        if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
-            acts["lqg_teacher"] = LqgPolicy(spec, params, lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
-    if (
-        fitted_path is not None and Path(fitted_path).exists()
-    ):  # python -m train.fit_gain: K fitted to the clipped closed loop
-        fitted = json.loads(Path(fitted_path).read_text())
-        design = lqg_params(
-            spec, params, {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]}
-        )
-        K = jnp.asarray(core.load_lqg_gain(fitted_path, design["K"].shape), jnp.float32)
-        acts["lqg_fitted"] = LqgPolicy(spec, params, {**design, "K": K})
+    roads = roads_by_seed(config, seeds)
+    acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path)
     if learned is not None:
-        acts = {"policy": learned, **acts}
+        # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
+        _, pspec, pparams = core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))
+        acts = {"policy": Controller(pspec, pparams, learned.policy, learned.policy_params), **acts}
     runs = {}
-    for name, act in acts.items():
+    for name, controller in acts.items():
         t0 = time.perf_counter()
-        runs[name] = run_episodes(*(policy_env if name == "policy" else (spec, params)), act, keys, gd0, speed)
+        runs[name] = run(controller, roads)
         log(f"{name}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
     if bound_iters > 0:
         rewards = np.stack([runs[n]["reward"].mean(axis=1) for n in runs])  # (controllers, roads)
@@ -279,46 +277,39 @@ def evaluate(
         init = np.stack([runs[names[b]]["action"][i] for i, b in enumerate(best)])
         # open loop, the observation unread: the plain sensor environment (the same dynamics and reward)
         _, plain_spec, plain_params = core.make_cached(dataclasses.replace(config, observation="sensors", history=0))
-        actions = optimise_bound(plain_spec, plain_params, keys, gd0, speed, init, iters=bound_iters, log=log)
-        runs["bound"] = run_episodes_open_loop(plain_spec, plain_params, actions, keys, gd0, speed)
-    per = {name: summarise(run, config, config.dt) for name, run in runs.items()}
+        actions = optimise_bound(plain_spec, plain_params, roads, init, iters=bound_iters, log=log)
+        schedule = Controller(
+            plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
+        )
+        runs["bound"] = run(schedule, roads, per_road=True)
+    per = {name: summarise(r, config, config.dt) for name, r in runs.items()}
     nominal = per["passive_nominal"]["weighted_rms"]
-    result = {"roads": roads, "controllers": {}}
+    result = {"roads": roads.infos, "controllers": {}}
     for name, m in per.items():
         change = 100 * (m["weighted_rms"] / nominal - 1)
         entry = {k: float(np.mean(v)) for k, v in m.items()}
         entry["change_vs_nominal"] = float(np.mean(change))
         entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
-        entry["max_stroke_by_class"] = _by_class(roads, m["max_stroke"])
+        entry["max_stroke_by_class"] = _by_class(roads.infos, m["max_stroke"])
         entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
         result["controllers"][name] = entry
     # the least stroke any damper setting gives, for scale: every damper held at its maximum
-    stiff = run_episodes(
-        spec, params, lambda obs: np.ones((obs.shape[0], spec.n_dampers), np.float32), keys, gd0, speed
-    )
-    result["max_stroke_at_max_damping"] = _by_class(roads, summarise(stiff, config, config.dt)["max_stroke"])
+    ones = jnp.ones((config.n_steps, spec.n_dampers), jnp.float32)
+    stiff = run(Controller(spec, params, policies.open_loop, ones, jnp.zeros((), jnp.int32)), roads)
+    result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, config, config.dt)["max_stroke"])
     c = result["controllers"]
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
-        c["policy"]["gap_closed"] = (
-            float((c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]) / gap) if gap > 0 else None
-        )
-    return result, runs, (spec, params, keys, gd0, speed, acts, policy_env)
+        closed = c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]
+        c["policy"]["gap_closed"] = float(closed / gap) if gap > 0 else None
+    return result, runs, (spec, params, acts)
 
 
 def _by_class(roads, values):
     """The largest of ``values`` (one per road) on each road class."""
-    return {
-        cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls))
-        for cls in sorted({r["road_class"] for r in roads})
-    }
-
-
-def run_episodes_open_loop(spec, params, actions, keys, gd0, speed):
-    """:func:`run_episodes` with a fixed action sequence per road."""
-    counter = iter(range(actions.shape[1]))
-    return run_episodes(spec, params, lambda obs: actions[:, next(counter)], keys, gd0, speed)
+    classes = sorted({r["road_class"] for r in roads})
+    return {cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls)) for cls in classes}
 
 
 def table(result) -> str:
@@ -353,13 +344,16 @@ def table(result) -> str:
     return "\n".join(rows)
 
 
+_bump_trace = jax.jit(core.rollout, static_argnums=(0, 2), static_argnames=("n_steps",))
+
+
 def plots(result, runs, ctx, out: Path, policy_path) -> None:
     """PSD per controller with |Wk|², time trace over a bump, training curve."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from scipy.signal import welch
 
-    spec, params, *_, acts, policy_env = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
+    spec, params, acts = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
     dt = spec.config.dt
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(8, 4.5), layout="constrained")
@@ -396,22 +390,13 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     n_trace = min(300, spec.config.n_steps)  # 3 s, or the whole of a shorter episode
-    envs = {"reference": (spec, params), "policy": policy_env}  # (the policy's: its action's meaning)
-    steps = {k: jax.jit(functools.partial(core.step, *e)) for k, e in envs.items()}  # compiled when first called
     for name in ("passive_nominal", "skyhook_tuned", "lqg_tuned", "policy"):
         if name not in acts:
             continue
-        act = acts[name]
-        which = "policy" if name == "policy" else "reference"
-        obs, st = core.reset_with_road(*envs[which], bump_road, speed)
-        step = steps[which]
-        if hasattr(act, "reset"):
-            act.reset(1)
-        az = []
-        for _ in range(n_trace):
-            obs, st, *_ = step(st, jnp.asarray(np.asarray(act(np.asarray(obs)[None]))[0]))
-            az.append(float(params.seat_rows[2] @ st.sim.qdd))
-        ax.plot(t[1 : n_trace + 1], az, label=name, lw=1)
+        c = acts[name]  # in its own environment (the policy's: its action's meaning)
+        obs, state = core.reset_with_road(c.spec, c.params, bump_road, speed)
+        trace = _bump_trace(c.spec, c.params, c.policy, c.policy_params, c.policy_state, obs, state, n_steps=n_trace)
+        ax.plot(t[1 : n_trace + 1], np.asarray(trace.info.seat_acceleration[:, 2]), label=name, lw=1)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("seat vertical acceleration [m/s²]")
     ax.set_title("60 mm bump at 40 km/h")
@@ -460,10 +445,10 @@ def main(argv=None) -> int:
         "--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)"
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
-    parser.add_argument("--baselines", default=str(DEFAULT_BASELINES), help="tuned baselines file")
+    parser.add_argument("--baselines", default=str(TUNED_BASELINES), help="tuned baselines file")
     parser.add_argument(
         "--fitted",
-        default=str(DEFAULT_FITTED),
+        default=str(LQG_FITTED),
         help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row)",
     )
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")

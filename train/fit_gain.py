@@ -11,9 +11,9 @@ closed loop is not what it optimises. Here K itself is fitted to that closed loo
 
 (:math:`\\bar r` the mean CabRide reward per step of the episode driven by the LQG with gain K and
 its own filter, with bump-stop penalty ``--stroke-penalty``; :math:`S_{road}` the road's severity,
-:func:`envs.core.road_severity`: the training reward of ``python -m train``), over ``--roads``
-training roads (seeds from 20 000, class and speed by seed as ``train.evaluate`` maps its own; never
-the evaluation's seeds), the gradient taken through the simulator, the filter and the clip (zero
+:func:`envs.core.episode_cost`: the training objective of ``python -m train``), over ``--roads``
+roads of the fitting set (:mod:`train.common`: seeds from 20 000, class and speed by seed as the
+evaluation maps its own; never the evaluation's seeds), the gradient taken through the simulator, the filter and the clip (zero
 where a damper is clipped). The filter and the starting K are the design at the LQG's
 ``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the training roads is kept.
 ``train.evaluate`` reports the result as ``lqg_fitted``.
@@ -31,43 +31,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import core
+from envs import core, policies
 from envs.cabride import make_config
 
+from .common import FITTING_SEEDS, LQG_FITTED, Roads, episodes, roads_by_seed, teacher_lqg_weights
 from .optim import adam_keep_best
 
-DEFAULT_OUT = Path(__file__).with_name("lqg_fitted.json")
-FIRST_SEED = 20_000  # training roads: disjoint from train.evaluate's held-out 1000-1049 and python -m train's draws
 
-
-def closed_loop_cost(spec, params, K, keys, gd0, speed):
-    """Pure: J(K) of the module docstring over the roads ``(keys, gd0, speed)``; ``spec`` an
-    ``observation="estimated", action="lqg_residual"`` environment (zero residual: the LQG itself)."""
-
-    def episode(key, g, s):
-        p = params._replace(lqg={**params.lqg, "K": K})
-        _, state = core.reset(spec, p, key, g, s)
-        zero = jnp.zeros(spec.n_dampers, jnp.float32)
-
-        def body(st, _):
-            _, st, r, _, _ = core.step(spec, p, st, zero)
-            return st, r
-
-        _, rewards = jax.lax.scan(body, state, None, length=spec.config.n_steps)
-        return -rewards.mean() / jnp.sqrt(jnp.maximum(core.road_severity(state.road, spec.config.dt), 1e-12))
-
-    return jnp.mean(jax.vmap(episode)(keys, gd0, speed))
+def closed_loop_cost(spec, params, K, roads: Roads):
+    """Pure: J(K) of the module docstring over ``roads``; ``spec`` an ``observation="estimated",
+    action="lqg_residual"`` environment (a zero residual: the LQG itself)."""
+    p = params._replace(lqg={**params.lqg, "K": K})
+    r = episodes(spec, p, policies.zero(spec), (), (), roads.keys, roads.gd0, roads.speed)
+    return jnp.mean(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
 
 
 def fit(config, roads=64, iters=60, lr=0.01, log=print):
-    """Fit K from the design at the config's ``lqg_weights`` (stroke, force) on ``roads`` training
-    roads of ``config`` (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps of ``lr`` times the mean |K|
-    of the start. Returns ``(K, K0, costs)``: the best and the starting gain (float32) and J per iteration."""
-    from .evaluate import evaluation_roads
-
+    """Fit K from the design at the config's ``lqg_weights`` (stroke, force) on ``roads`` roads of
+    the fitting set for ``config`` (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps
+    of ``lr`` times the mean |K| of the start. Returns ``(K, K0, costs)``: the best and the starting
+    gain (float32) and J per iteration."""
     _, spec, params = core.make_cached(config)
-    keys, gd0, speed, _ = evaluation_roads(config, list(range(FIRST_SEED, FIRST_SEED + roads)))
-    value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, keys, gd0, speed)))
+    train_roads = roads_by_seed(config, FITTING_SEEDS[:roads])
+    value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, train_roads)))
     K0 = params.lqg["K"]
 
     def progress(i, cost, best):
@@ -81,7 +67,7 @@ def fit(config, roads=64, iters=60, lr=0.01, log=print):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.fit_gain", description=__doc__.split("\n\n")[0])
     parser.add_argument("--iters", type=int, default=60)
-    parser.add_argument("--roads", type=int, default=64, help="training roads (seeds from 20000)")
+    parser.add_argument("--roads", type=int, default=64, help="roads of the fitting set (seeds from 20000)")
     parser.add_argument("--duration", type=float, default=10.0, help="episode length in s")
     parser.add_argument(
         "--stroke-penalty",
@@ -90,7 +76,7 @@ def main(argv=None) -> int:
         help="bump-stop penalty of the fitted cost (the environment's is 10)",
     )
     parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--out", type=Path, default=LQG_FITTED)
     args = parser.parse_args(argv)
     for name, value, ok in (
         ("--iters", args.iters, args.iters >= 1),
@@ -102,8 +88,6 @@ def main(argv=None) -> int:
         if not ok:
             print(f"fit_gain: error: {name} must be positive (a penalty may be 0), got {value}", file=sys.stderr)
             return 2
-    from .__main__ import teacher_lqg_weights
-
     weights = teacher_lqg_weights()
     config = make_config(
         observation="estimated",

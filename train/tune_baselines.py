@@ -8,8 +8,8 @@ every (grid point, road) episode in ONE jitted, vmapped call per controller; the
 LQG's cost weights (stroke_weight, force_weight: :func:`envs.core.design_lqg`) on a log grid, one
 design per point (and, as ``teacher_gains``, the weights that maximise the road-scaled reward
 ``python -m train`` trains on: its imitation teacher). The score is the mean
-episode reward (what a learned policy maximises: comfort and the bump-stop penalty). Training
-roads use seeds ≥ 10_000 (evaluation seeds are 1000–1999). The file written is what
+episode reward (what a learned policy maximises: comfort and the bump-stop penalty). The roads
+are the tuning set of :mod:`train.common` (seeds from 10 000, disjoint from the evaluation's). The file written is what
 ``python -m train.evaluate`` reads: the tuned baselines are what a learned policy has to beat.
 """
 
@@ -26,79 +26,42 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import core
-from envs.cabride import EpisodeSampler, make_config
-from envs.policies import lqg_action, lqg_params, policy_action
-from vehjax import control
+from envs import core, policies
+from envs.cabride import make_config
 
-DEFAULT_OUT = Path(__file__).with_name("tuned_baselines.json")
-TRAIN_SEED_BASE = 10_000
+from .common import TUNED_BASELINES, Roads, episodes, roads_spread
 
 
-def training_roads(config: core.CabRideConfig, n_roads: int, seed_base: int = TRAIN_SEED_BASE):
-    """``n_roads`` episodes (key, gd0, speed) cycling through the classes, speeds spread over the range."""
-    sampler = EpisodeSampler(config)
-    classes = itertools.cycle(config.road_classes)
-    speeds = np.linspace(*config.speed_range, n_roads)
-    draws = [
-        sampler.draw(
-            np.random.default_rng(0), {"road_class": next(classes), "speed": float(s), "road_seed": seed_base + i}
-        )
-        for i, s in enumerate(speeds)
-    ]
-    keys = jnp.asarray(np.stack([d[0] for d in draws]))
-    return (
-        keys,
-        jnp.asarray([d[1] for d in draws], jnp.float32),
-        jnp.asarray([d[2] for d in draws], jnp.float32),
-        [d[3] for d in draws],
-    )
+def episode_scores(spec, params, policy, policy_params, policy_state, roads: Roads):
+    """Pure: per road, (mean reward per step, seat Wk-weighted r.m.s., minus the training
+    objective :func:`envs.core.episode_cost`: the road-scaled reward ``python -m train`` trains on)
+    of one episode under ``policy``."""
+    r = episodes(spec, params, policy, policy_params, policy_state, roads.keys, roads.gd0, roads.speed)
+    rms = jnp.sqrt(r.state.sum_aw2 / spec.config.n_steps)
+    return r.rewards.mean(axis=-1), rms, -core.episode_cost(r.rewards, r.state.road, spec.config.dt)
 
 
-def episode_score(spec, params, act, cstate, key, gd0, speed):
-    """Pure: (mean reward per step, seat Wk-weighted r.m.s., mean reward per step / the root of the
-    road's severity: the training reward of ``python -m train``'s ``--reward-scale road``) of one
-    episode under a controller ``act(obs, cstate) -> (action, cstate)`` from controller state ``cstate``."""
-    obs, state = core.reset(spec, params, key, gd0, speed)
-
-    def body(carry, _):
-        obs, state, cstate = carry
-        action, cstate = act(obs, cstate)
-        obs, state, reward, _, info = core.step(spec, params, state, action)
-        return (obs, state, cstate), reward
-
-    (_, state, _), rewards = jax.lax.scan(body, (obs, state, cstate), None, length=spec.config.n_steps)
-    scaled = rewards.mean() / jnp.sqrt(jnp.maximum(core.road_severity(state.road, spec.config.dt), 1e-12))
-    return rewards.mean(), jnp.sqrt(state.sum_aw2 / spec.config.n_steps), scaled
-
-
-def _scores(spec, params, name, gains, roads):
-    """Scores (n_grid,) of a stack of gains averaged over the roads (:func:`episode_score`'s three), in one vmapped call."""
-    keys, gd0, speed, _ = roads
+def grid_search(spec, params, name, grid: dict, roads: Roads):
+    """Scores (n_grid,) of every grid point averaged over the roads (:func:`episode_scores`' three),
+    in one vmapped call (for ``lqg``: one design per point, its arrays stacked)."""
+    n_points = len(next(iter(grid.values())))
     if name == "lqg":
-        act = lambda g: (lambda obs, cs: lqg_action(spec, params, g, obs, cs), control.lqg().init(g, spec.n_dampers))  # noqa: E731
+        designs = [policies.lqg_params(spec, params, {k: v[i] for k, v in grid.items()}) for i in range(n_points)]
+        gains = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *designs)
+        policy = policies.lqg(spec, params)
+        init = lambda g: policies.lqg_init(spec, g)  # noqa: E731
     else:
-        act = lambda g: (lambda obs, cs: (policy_action(spec, params, name, g, obs), cs), ())  # noqa: E731
+        gains = {
+            k: jnp.broadcast_to(jnp.asarray(v, jnp.float32)[:, None], (n_points, spec.n_dampers))
+            for k, v in grid.items()
+        }
+        policy = policies.reference(spec, params, name)
+        init = lambda g: ()  # noqa: E731
 
     def one(g):
-        r, rms, scaled = jax.vmap(lambda k, d, s: episode_score(spec, params, *act(g), k, d, s))(keys, gd0, speed)
-        return r.mean(), rms.mean(), scaled.mean()
+        return tuple(s.mean() for s in episode_scores(spec, params, policy, g, init(g), roads))
 
     return jax.jit(jax.vmap(one))(gains)
-
-
-def grid_search(spec, params, name, grid: dict, roads):
-    """Scores (n_grid,) of every grid point averaged over the roads, in one vmapped call (for
-    ``lqg``: one design per point, its arrays stacked)."""
-    n = spec.n_dampers
-    if name == "lqg":
-        designs = [
-            lqg_params(spec, params, {k: v[i] for k, v in grid.items()}) for i in range(len(next(iter(grid.values()))))
-        ]
-        gains = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *designs)
-    else:
-        gains = {k: jnp.broadcast_to(jnp.asarray(v, jnp.float32)[:, None], (len(v), n)) for k, v in grid.items()}
-    return _scores(spec, params, name, gains, roads)
 
 
 def grids(params, n: int) -> dict:
@@ -123,7 +86,7 @@ def grids(params, n: int) -> dict:
 
 def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=print) -> dict:
     spec, params = core.make(config)
-    roads = training_roads(config, n_roads)
+    roads = roads_spread(config, n_roads)
     result = {
         "config": {
             "model": config.model,
@@ -133,7 +96,7 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
             "damper_lag": config.damper_lag,
             "stroke_limit": config.stroke_limit,
         },
-        "training_roads": roads[3],
+        "training_roads": roads.infos,
         "score": "mean reward per step",
         "controllers": {},
     }
@@ -163,7 +126,9 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.tune_baselines", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"JSON file to write (default {DEFAULT_OUT})")
+    parser.add_argument(
+        "--out", type=Path, default=TUNED_BASELINES, help=f"JSON file to write (default {TUNED_BASELINES})"
+    )
     parser.add_argument("--roads", type=int, default=12, help="training roads per grid point (default 12)")
     parser.add_argument("--grid", type=int, default=16, help="grid points per gain (default 16)")
     parser.add_argument("--model", default="truck48", help="preset or TOML model (default truck48)")

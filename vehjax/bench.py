@@ -1,4 +1,7 @@
-r"""Benchmarks, side by side in one run: ``python -m vehjax.bench [--quick] [--json] [--out FILE]``.
+r"""The library's benchmarks, side by side in one run: ``python -m vehjax.bench [--quick] [--json]
+[--out FILE] [--only GROUPS]``. The environments' rows are in :mod:`envs.bench`; ``python -m
+train.bench`` runs every row of both in one process (the tables in the README and
+docs/performance.md come from it).
 
 Every row is measured in the same process on the same machine, so the ratios between rows are
 what to read (absolute times on a shared machine move with its load). Rows:
@@ -23,13 +26,11 @@ what to read (absolute times on a shared machine move with its load). Rows:
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
   simulator's overhead.
-- ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
-  the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments.
 - ``grad/*``: a 10 s time-domain loss (mean squared driver-seat acceleration, float64) and its
   gradient with respect to every mount stiffness and damping (reverse mode through the scan);
   ``-unroll8``: the same pair with ``SimConfig(unroll=8)``.
-- ``compile/*``: lowering + XLA compilation of each jitted entry point (``first-call`` for the
-  environments: the first reset and step), reported apart from the run times above.
+- ``compile/*``: lowering + XLA compilation of each jitted entry point, reported apart from the
+  run times above.
 
 Columns: ``seconds`` is the time of one unit of the row (one batched call; for ``env`` rows one
 vector step), the best of a few repeats, repeats of rows that are compared interleaved;
@@ -43,6 +44,7 @@ its overhead over the hardware limit, a baseline row's ratio is JAX's speed-up o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -230,11 +232,11 @@ def _roads(n: int, steps: int, seed: int = 0) -> np.ndarray:
 def _system(dtype):
     """The truck's continuous and discrete system (computed in float64), cast to ``dtype``."""
     from vehjax.assembly import as_jax
-    from vehjax.simulate import _system_jit
+    from vehjax.simulate import discrete_system
 
     model = _truck()
     with jax.enable_x64(True):
-        sys64, disc64 = _system_jit(model.topology, as_jax(model.params), DT)
+        sys64, disc64 = discrete_system(model.topology, as_jax(model.params), DT)
         sys_np = jax.tree_util.tree_map(np.asarray, sys64)
         disc_np = jax.tree_util.tree_map(np.asarray, disc64)
     cast = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), t)  # noqa: E731
@@ -532,7 +534,7 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
     command = np.asarray(control.passive_params(_truck())["c"], dtype)
     nps = NumpySim(sys, disc, cfg)
     all_roads = _roads(max(sizes), steps).astype(dtype)
-    ctx = jax.enable_x64(True) if dtype == np.float64 else _nullcontext()
+    ctx = jax.enable_x64(True) if dtype == np.float64 else contextlib.nullcontext()
     with ctx:
         sysj, discj = (jax.tree_util.tree_map(jnp.asarray, t) for t in (sys, disc))
         cp = {"c": jnp.asarray(command)}
@@ -662,118 +664,6 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
     return rows
 
 
-class _nullcontext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-# ---------------------------------------------------------------------------------------------
-# Environments
-
-
-def bench_env(s: Settings) -> list[Row]:
-    import gymnasium as gym
-
-    import envs  # noqa: F401  (registers CabRide-v0)
-
-    rows: list[Row] = []
-    rng = np.random.default_rng(0)
-
-    def timed_steps(step, actions, n_steps):
-        def run():
-            for k in range(n_steps):
-                step(actions[k % len(actions)])
-
-        return run
-
-    t0 = time.perf_counter()
-    gym.make("CabRide-v0").close()  # builds the shared spec/params (discretisation, a_ref) once
-    rows.append(
-        Row(
-            "compile/env-construction",
-            1,
-            time.perf_counter() - t0,
-            None,
-            note="first CabRide: model, discretisation, reference r.m.s. (shared by every later env)",
-        )
-    )
-    vec_keys = {}
-    for N in s.env_sizes:
-        actions = rng.uniform(-1, 1, (8, N, 4)).astype(np.float32)
-        env = gym.make_vec("CabRide-v0", num_envs=N)
-        t0 = time.perf_counter()
-        env.reset(seed=0)
-        env.step(actions[0])
-        rows.append(
-            Row(
-                "compile/env-make_vec-first-step",
-                N,
-                time.perf_counter() - t0,
-                None,
-                note="first reset + step (compiles them)",
-            )
-        )
-        from envs.sb3 import CabRideVecEnv
-
-        sb3 = CabRideVecEnv(num_envs=N)
-        sb3.seed(0)
-        sb3.reset()
-        sb3.step(actions[0])
-        t = measure(
-            {"vec": timed_steps(env.step, actions, s.env_steps), "sb3": timed_steps(sb3.step, actions, s.env_steps)},
-            s.repeats,
-            0.0,
-        )
-        key = f"env/make_vec@{N}"
-        vec_keys[N] = key
-        rows.append(
-            Row(
-                "env/make_vec",
-                N,
-                t["vec"] / s.env_steps,
-                N,
-                note="gym.make_vec: one jitted vmapped step; seconds per vector step",
-            )
-        )
-        rows.append(Row("env/sb3", N, t["sb3"] / s.env_steps, N, vs=key, note="envs.sb3.CabRideVecEnv.step"))
-        env.close()
-        sb3.close()
-    # Gymnasium's SyncVectorEnv of single environments
-    N = s.sync_n
-    actions = rng.uniform(-1, 1, (8, N, 4)).astype(np.float32)
-    sync = gym.vector.SyncVectorEnv([lambda: gym.make("CabRide-v0") for _ in range(N)])
-    t0 = time.perf_counter()
-    sync.reset(seed=0)
-    sync.step(actions[0])
-    rows.append(
-        Row(
-            "compile/env-single-first-step", N, time.perf_counter() - t0, None, note="SyncVectorEnv: first reset + step"
-        )
-    )
-    t = measure({"sync": timed_steps(sync.step, actions, s.sync_steps)}, s.repeats, 0.0)
-    ref = vec_keys.get(N) or vec_keys[min(vec_keys, key=lambda m: abs(m - N))]
-    rows.append(
-        Row(
-            "env/SyncVectorEnv",
-            N,
-            t["sync"] / s.sync_steps,
-            N,
-            vs=ref,
-            note="gym.vector.SyncVectorEnv of gym.make('CabRide-v0'): a Python loop of jitted single steps",
-        )
-    )
-    sync.close()
-    if len(vec_keys) > 1:
-        lo, hi = min(vec_keys), max(vec_keys)
-        for r in rows:
-            if r.key == vec_keys[hi]:
-                r.vs = vec_keys[lo]
-    return rows
-
-
 # ---------------------------------------------------------------------------------------------
 # Gradient
 
@@ -880,22 +770,29 @@ def _fill_ratios(rows: list[Row]) -> None:
             r.ratio = other.steps_per_s / r.steps_per_s
 
 
-GROUP_NAMES = ("assembly", "sim", "grad", "env", "f64")
+def bench_f64(s: Settings) -> list[Row]:
+    """The float64 simulation at ``f64_size`` (none in quick mode)."""
+    return [] if s.f64_size is None else bench_sim(s, np.float64, sizes=(s.f64_size,), baselines=False)
 
 
-def run(settings: Settings, progress=None, only: Sequence[str] | None = None) -> dict:
-    """Run the benchmarks (``only``: a subset of :data:`GROUP_NAMES`); returns
-    ``{"machine": ..., "rows": [...]}``."""
+GROUPS = {"assembly": bench_assembly, "sim": bench_sim, "grad": bench_grad, "f64": bench_f64}
+
+
+def run(settings: Settings, progress=None, only: Sequence[str] | None = None, groups: dict | None = None) -> dict:
+    """Run the benchmark groups (``groups``: name -> ``fn(settings) -> rows``, default the
+    library's :data:`GROUPS`; ``only``: a subset of their names); returns ``{"machine": ...,
+    "rows": [...]}``."""
+    groups = GROUPS if groups is None else groups
     say = progress or (lambda msg: None)
-    only = set(GROUP_NAMES if only is None else only)
-    unknown = only - set(GROUP_NAMES)
+    only = set(groups if only is None else only)
+    unknown = only - set(groups)
     if unknown:
-        raise ValueError(f"unknown benchmark group(s) {', '.join(sorted(unknown))} (valid: {', '.join(GROUP_NAMES)})")
+        raise ValueError(f"unknown benchmark group(s) {', '.join(sorted(unknown))} (valid: {', '.join(groups)})")
     info = machine_info(settings)
     rows: list[Row] = []
     t_start = time.perf_counter()
     _check_numpy_reference()
-    for label, fn in (("assembly", bench_assembly), ("sim", bench_sim), ("grad", bench_grad), ("env", bench_env)):
+    for label, fn in groups.items():
         if label not in only:
             continue
         say(f"{label} ...")
@@ -906,9 +803,6 @@ def run(settings: Settings, progress=None, only: Sequence[str] | None = None) ->
             say(f"  skipped: {e}")
             continue
         say(f"  {time.perf_counter() - t0:.0f} s")
-    if settings.f64_size is not None and "f64" in only:
-        say("sim, float64 ...")
-        rows += bench_sim(settings, np.float64, sizes=(settings.f64_size,), baselines=False)
     _fill_ratios(rows)
     info["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     info["total_seconds"] = round(time.perf_counter() - t_start, 1)
@@ -930,11 +824,7 @@ def targets(result: dict) -> list[dict]:
     ``limit``, for a speed-up over a NumPy loop: what a simulator that cost no more than the bare
     product (storing its trajectory, if it returns one) would measure against the same loop, the
     most that target can show on this machine; None for the others."""
-    by = {f"{r['name']}@{r['n']}": r for r in result["rows"]}
-
-    def slower(a, b):  # time per unit of work of row a over that of row b
-        return by[b]["steps_per_s"] / by[a]["steps_per_s"] if a in by and b in by else None
-
+    slower = slowdown(result)
     checks = []
     for n in (1024, 4096):
         for row, vs, what in (
@@ -976,22 +866,6 @@ def targets(result: dict) -> list[dict]:
     )
     checks.append(
         (
-            "N = 64: vector env >= 20x Gymnasium's SyncVectorEnv",
-            slower("env/SyncVectorEnv@64", "env/make_vec@64"),
-            lambda x: x >= 20.0,
-            None,
-        )
-    )
-    checks.append(
-        (
-            "N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv",
-            slower("env/SyncVectorEnv@64", "env/sb3@64"),
-            lambda x: x >= 20.0,
-            None,
-        )
-    )
-    checks.append(
-        (
             "gradient <= 5x the forward run (default SimConfig)",
             slower("grad/reverse@1", "grad/forward@1"),
             lambda x: x <= 5.0,
@@ -1006,6 +880,23 @@ def targets(result: dict) -> list[dict]:
             None,
         )
     )
+    return target_rows(checks)
+
+
+def slowdown(result: dict):
+    """``slower(a, b)``: the time per unit of work of row ``a`` (``"name@n"``) over that of row
+    ``b`` in ``result`` (None if either is missing)."""
+    by = {f"{r['name']}@{r['n']}": r for r in result["rows"]}
+
+    def slower(a, b):
+        return by[b]["steps_per_s"] / by[a]["steps_per_s"] if a in by and b in by else None
+
+    return slower
+
+
+def target_rows(checks) -> list[dict]:
+    """``[{"target", "measured", "pass", "limit"}]`` of ``(target, measured, passes, limit)``
+    checks, those whose rows are missing (measured None) left out."""
     return [
         {"target": t, "measured": float(x), "pass": bool(ok(x)), "limit": None if lim is None else float(lim)}
         for t, x, ok, lim in checks
@@ -1043,24 +934,26 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m vehjax.bench", description=__doc__.split("\n\n")[0])
+def main(argv=None, prog: str = "python -m vehjax.bench", groups: dict | None = None, checks=None) -> int:
+    """The command line of a benchmark of ``groups`` (default :data:`GROUPS`) whose targets
+    ``checks(result)`` reads off its rows (default :func:`targets`)."""
+    groups = GROUPS if groups is None else groups
+    checks = targets if checks is None else checks
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers"
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a markdown table")
     parser.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
-    parser.add_argument(
-        "--only", metavar="GROUPS", help=f"comma-separated subset of {','.join(GROUP_NAMES)} (default: all)"
-    )
+    parser.add_argument("--only", metavar="GROUPS", help=f"comma-separated subset of {','.join(groups)} (default: all)")
     args = parser.parse_args(argv)
     settings = Settings.make(args.quick)
     only = None if args.only is None else [g.strip() for g in args.only.split(",") if g.strip()]
     try:
-        result = run(settings, progress=lambda msg: print(msg, file=sys.stderr, flush=True), only=only)
+        result = run(settings, progress=lambda msg: print(msg, file=sys.stderr, flush=True), only=only, groups=groups)
     except ValueError as e:
         parser.error(str(e))
-    result["targets"] = targets(result)
+    result["targets"] = checks(result)
     if args.out:  # written whole or not at all
         tmp = f"{args.out}.tmp"
         with open(tmp, "w") as f:

@@ -773,6 +773,3 @@ def simulate(
 
 _chunk_jit = jax.jit(rollout_from, static_argnums=(2, 4))
 _outputs_jit = jax.jit(outputs)
-
-# temporary: removed once envs/core.py and bench.py use discrete_system
-_system_jit = discrete_system

@@ -1,0 +1,139 @@
+"""The environments' benchmark rows (``env/*``, ``compile/env-*``), run by ``python -m train.bench``
+beside the library's (:mod:`vehjax.bench`, whose timing and table it uses).
+
+- ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
+  the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments.
+- ``compile/env-*``: the first environment's construction and the first reset and step.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from vehjax.bench import Row, Settings, measure, slowdown, target_rows
+
+from .sb3 import CabRideVecEnv  # (importing envs.bench imports envs, which registers CabRide-v0)
+
+
+def bench_env(s: Settings) -> list[Row]:
+    import gymnasium as gym
+
+    rows: list[Row] = []
+    rng = np.random.default_rng(0)
+
+    def timed_steps(step, actions, n_steps):
+        def run():
+            for k in range(n_steps):
+                step(actions[k % len(actions)])
+
+        return run
+
+    t0 = time.perf_counter()
+    gym.make("CabRide-v0").close()  # builds the shared spec/params (discretisation, a_ref) once
+    rows.append(
+        Row(
+            "compile/env-construction",
+            1,
+            time.perf_counter() - t0,
+            None,
+            note="first CabRide: model, discretisation, reference r.m.s. (shared by every later env)",
+        )
+    )
+    vec_keys = {}
+    for N in s.env_sizes:
+        actions = rng.uniform(-1, 1, (8, N, 4)).astype(np.float32)
+        env = gym.make_vec("CabRide-v0", num_envs=N)
+        t0 = time.perf_counter()
+        env.reset(seed=0)
+        env.step(actions[0])
+        rows.append(
+            Row(
+                "compile/env-make_vec-first-step",
+                N,
+                time.perf_counter() - t0,
+                None,
+                note="first reset + step (compiles them)",
+            )
+        )
+        sb3 = CabRideVecEnv(num_envs=N)
+        sb3.seed(0)
+        sb3.reset()
+        sb3.step(actions[0])
+        t = measure(
+            {"vec": timed_steps(env.step, actions, s.env_steps), "sb3": timed_steps(sb3.step, actions, s.env_steps)},
+            s.repeats,
+            0.0,
+        )
+        key = f"env/make_vec@{N}"
+        vec_keys[N] = key
+        rows.append(
+            Row(
+                "env/make_vec",
+                N,
+                t["vec"] / s.env_steps,
+                N,
+                note="gym.make_vec: one jitted vmapped step; seconds per vector step",
+            )
+        )
+        rows.append(Row("env/sb3", N, t["sb3"] / s.env_steps, N, vs=key, note="envs.sb3.CabRideVecEnv.step"))
+        env.close()
+        sb3.close()
+    # Gymnasium's SyncVectorEnv of single environments
+    N = s.sync_n
+    actions = rng.uniform(-1, 1, (8, N, 4)).astype(np.float32)
+    sync = gym.vector.SyncVectorEnv([lambda: gym.make("CabRide-v0") for _ in range(N)])
+    t0 = time.perf_counter()
+    sync.reset(seed=0)
+    sync.step(actions[0])
+    rows.append(
+        Row(
+            "compile/env-single-first-step", N, time.perf_counter() - t0, None, note="SyncVectorEnv: first reset + step"
+        )
+    )
+    t = measure({"sync": timed_steps(sync.step, actions, s.sync_steps)}, s.repeats, 0.0)
+    ref = vec_keys.get(N) or vec_keys[min(vec_keys, key=lambda m: abs(m - N))]
+    rows.append(
+        Row(
+            "env/SyncVectorEnv",
+            N,
+            t["sync"] / s.sync_steps,
+            N,
+            vs=ref,
+            note="gym.vector.SyncVectorEnv of gym.make('CabRide-v0'): a Python loop of jitted single steps",
+        )
+    )
+    sync.close()
+    if len(vec_keys) > 1:
+        lo, hi = min(vec_keys), max(vec_keys)
+        for r in rows:
+            if r.key == vec_keys[hi]:
+                r.vs = vec_keys[lo]
+    return rows
+
+
+def targets(result: dict) -> list[dict]:
+    """The environments' targets read off the rows (:func:`vehjax.bench.targets`' form)."""
+    slower = slowdown(result)
+    checks = []
+    checks.append(
+        (
+            "N = 64: vector env >= 20x Gymnasium's SyncVectorEnv",
+            slower("env/SyncVectorEnv@64", "env/make_vec@64"),
+            lambda x: x >= 20.0,
+            None,
+        )
+    )
+    checks.append(
+        (
+            "N = 64: SB3 adapter >= 20x Gymnasium's SyncVectorEnv",
+            slower("env/SyncVectorEnv@64", "env/sb3@64"),
+            lambda x: x >= 20.0,
+            None,
+        )
+    )
+    return target_rows(checks)
+
+
+GROUPS = {"env": bench_env}

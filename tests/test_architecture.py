@@ -1,0 +1,139 @@
+"""The project's layout as tests: no import cycle between its modules, no private name of ``envs``
+used outside it."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("vehjax", "envs", "train")
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of the project's packages by dotted name (a package by its ``__init__``)."""
+    found = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            found[name] = path
+    return found
+
+
+def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The project modules that module ``name`` imports, anywhere in it (functions included: a
+    deferred import is still a dependency)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(anchor + ([base] if base else []))
+            # `from pkg import mod` imports pkg.mod when mod is a module, else pkg itself
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+        else:
+            continue
+        for target in targets:
+            while target and target not in modules:  # `import a.b.c` depends on the deepest project module named
+                target = target.rpartition(".")[0]
+            if target and target != name:
+                out.add(target)
+    return out
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_cycles():
+    modules = _modules()
+    graph = {name: _imports(name, path, modules) for name, path in modules.items()}
+    assert graph["envs.core"] >= {"vehjax.simulate"}, "the walker finds no imports: it is broken"
+    assert _cycles(graph) == []
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+PRIVATE_ENVS_NAME = re.compile(
+    r"\benvs(?:\.\w+)*\.(_[A-Za-z0-9]\w*)"  # envs.core._correct, envs.cabride._Compiled
+    r"|\bfrom\s+envs(?:\.\w+)*\s+import\s+\(?[^)\n]*\b(_\w+)"  # from envs.core import _x
+    r"|\.(_fn|_state|_draw|_rngs|_sampler|_needs_reset)\b"  # the shells' private members
+    r"|\bspec_\b"
+)
+
+
+def test_no_private_envs_names_outside_envs():
+    """Outside ``envs/`` (tests, training, the library, README and docs), nothing reaches into the
+    environment's private members."""
+    files = [p for p in ROOT.rglob("*") if p.suffix in (".py", ".md") and p.is_file()]
+    files = [
+        p for p in files if not {"envs", ".git"} & set(p.relative_to(ROOT).parts[:1]) and p.name != Path(__file__).name
+    ]
+    offenders = []
+    for path in files:
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            m = PRIVATE_ENVS_NAME.search(line)
+            if m and not line.lstrip().startswith("#"):
+                offenders.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()}")
+    assert offenders == []
+
+
+def test_private_name_pattern_catches_the_old_uses():
+    for line in (
+        "env.unwrapped._fn.params",
+        "base.venv.spec_",
+        "v._state.road",
+        "from envs.core import _correct",
+        "envs.cabride._Compiled",
+        "self.venv._rngs = x",
+        "v._draw(ended)",
+    ):
+        assert PRIVATE_ENVS_NAME.search(line), line
+    for line in ("env.unwrapped.params", "venv.core_spec", "from envs.core import step"):
+        assert not PRIVATE_ENVS_NAME.search(line), line
+
+
+def test_layers_import_downwards():
+    """The library imports nothing of the environments or training; the environments nothing of training."""
+    modules = _modules()
+    graph = {name: _imports(name, path, modules) for name, path in modules.items()}
+    for name, deps in graph.items():
+        top = name.split(".")[0]
+        above = {"vehjax": ("envs", "train"), "envs": ("train",), "train": ()}[top]
+        assert not {d for d in deps if d.split(".")[0] in above}, name

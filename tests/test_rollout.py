@@ -1,0 +1,229 @@
+"""The one episode loop (``envs.core.rollout``) and the one objective (``envs.core.episode_cost``):
+against a Python step loop, differentiated, and reproducing the figures that evaluation, the bound,
+baseline tuning and ``fit_gain`` gave before they shared them (tests/data/refactor_reference.json,
+written by the code before the refactor, commit 14b66ab)."""
+
+import json
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import step_loop
+
+from envs import core, policies
+from envs.cabride import make_config
+from train.common import roads_by_seed, roads_spread, run_episodes
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "refactor_reference.json").read_text())
+SHORT = make_config(duration=0.5)
+
+
+@pytest.fixture(scope="module")
+def short():
+    _, spec, params = core.make_cached(SHORT)
+    return spec, params, roads_by_seed(SHORT, [1000, 1001, 1002])
+
+
+def test_rollout_equals_the_python_step_loop(short):
+    spec, params, roads = short
+    gains = policies.gains_array(spec, {"c_sky": 5000.0})
+    got = run_episodes(spec, params, policies.reference(spec, params, "skyhook"), gains, (), *roads[:3])
+    act = jax.jit(lambda obs: policies.policy_action(spec, params, "skyhook", gains, obs))
+    want = step_loop(spec, params, lambda obs: np.asarray(act(jnp.asarray(obs))), roads)
+    np.testing.assert_allclose(np.asarray(got.rewards), want["reward"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(got.info.strokes), want["stroke"], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(got.info.seat_acceleration[..., 2]), want["az"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got.info.action), want["action"], rtol=0, atol=1e-5)  # float32 programs
+    assert got.rewards.shape == (3, SHORT.n_steps) and int(got.state.k[0]) == SHORT.n_steps
+
+
+def test_keep_states_and_a_stochastic_policy(short):
+    spec, params, roads = short
+
+    def noisy(scale, obs, state, key):
+        return scale * jax.random.normal(key, (spec.n_dampers,)), state
+
+    obs, state = core.reset(spec, params, roads.keys[0], roads.gd0[0], roads.speed[0])
+    a = core.rollout(spec, params, noisy, 0.3, (), obs, state, jax.random.PRNGKey(1), keep_states=True)
+    b = core.rollout(spec, params, noisy, 0.3, (), obs, state, jax.random.PRNGKey(2))
+    assert a.states.k.shape == (SHORT.n_steps,) and np.array_equal(
+        np.asarray(a.states.k), np.arange(1, SHORT.n_steps + 1)
+    )
+    np.testing.assert_array_equal(np.asarray(a.states.sim.x[-1]), np.asarray(a.state.sim.x))
+    assert b.states is None and not np.allclose(np.asarray(a.info.action), np.asarray(b.info.action))
+
+
+def test_episode_cost_is_the_road_scaled_mean_reward(short):
+    spec, params, roads = short
+    r = run_episodes(spec, params, policies.zero(spec), (), (), *roads[:3])
+    road = np.asarray(r.state.road, np.float64)
+    severity = np.mean((np.diff(road, axis=1) / SHORT.dt) ** 2, axis=(1, 2))
+    want = -np.asarray(r.rewards, np.float64).mean(axis=1) / np.sqrt(severity)
+    np.testing.assert_allclose(np.asarray(core.episode_cost(r.rewards, r.state.road, SHORT.dt)), want, rtol=1e-5)
+
+
+def test_reward_weights_are_traced_and_their_gradient_is_the_penalty(short):
+    """Configs differing only in the reward's weights share one spec (one compiled step); the mean
+    reward's derivative with respect to the bump-stop penalty is minus the mean penalty term."""
+    spec, params, roads = short
+    _, spec2, params2 = core.make_cached(make_config(duration=0.5, stroke_penalty=3.0, w_roll=0.5))
+    assert spec2 == spec and hash(spec2) == hash(spec) and float(params2.reward.stroke_penalty) == 3.0
+    tight = make_config(duration=0.5, stroke_limit=0.002)  # a 2 mm stop: strokes past it within 0.5 s
+    _, spec, params = core.make_cached(tight)
+    ones = jnp.ones((SHORT.n_steps, spec.n_dampers), jnp.float32) * -1.0  # soft dampers
+
+    def mean_reward(penalty):
+        p = params._replace(reward=params.reward._replace(stroke_penalty=penalty))
+        r = run_episodes(spec, p, policies.open_loop, ones, jnp.zeros((), jnp.int32), *roads[:3])
+        return r.rewards.mean(), r.info.strokes
+
+    (value, strokes), grad = jax.value_and_grad(mean_reward, has_aux=True)(jnp.float32(10.0))
+    over = np.maximum(np.abs(np.asarray(strokes)) / tight.stroke_limit - 1.0, 0.0)
+    assert over.max() > 0, "the test needs strokes past the limit"
+    assert float(grad) == pytest.approx(-np.mean(np.sum(over**2, axis=-1)), rel=1e-4)
+    swept = jax.vmap(lambda p: mean_reward(p)[0])(jnp.asarray([0.0, 10.0, 20.0]))
+    assert float(swept[1]) == pytest.approx(float(value), rel=1e-6)
+    np.testing.assert_allclose(np.diff(np.asarray(swept)), float(grad) * 10.0, rtol=1e-3)
+
+
+# --- the figures before the refactor ------------------------------------------------------------
+
+
+def _close(got, want, what):
+    assert got == pytest.approx(want, rel=2e-5, abs=1e-7), what
+
+
+@pytest.mark.slow
+def test_evaluate_and_the_bound_give_the_figures_before():
+    from train import evaluate
+
+    res, _, _ = evaluate.evaluate(None, [1000, 1001, 1002, 1004], bound_iters=3, log=lambda m: None, duration=2.0)
+    for name, ref in REFERENCE["evaluate"].items():
+        for key, value in ref.items():
+            _close(res["controllers"][name][key], value, f"{name}.{key}")
+    for cls, value in REFERENCE["evaluate_max_damping"].items():
+        _close(res["max_stroke_at_max_damping"][cls], value, cls)
+
+
+def test_tuning_gives_the_figures_before():
+    from train import tune_baselines
+
+    config = make_config(duration=2.0)
+    spec, params = core.make(config)
+    roads = roads_spread(config, 3)
+    for name in ("skyhook", "lqg"):
+        ref = REFERENCE["tune"][name]
+        grid = {k: np.asarray(v) for k, v in ref["grid"].items()}
+        got = tune_baselines.grid_search(spec, params, name, grid, roads)
+        for values, key in zip(got, ("reward", "rms", "scaled")):
+            np.testing.assert_allclose(np.asarray(values), ref[key], rtol=2e-5, err_msg=f"{name}.{key}")
+
+
+def test_fit_gain_cost_and_gradient_are_the_figures_before():
+    from train import fit_gain
+
+    config = make_config(
+        observation="estimated", action="lqg_residual", lqg_weights=(0.5, 0.2), duration=2.0, stroke_penalty=25.0
+    )
+    _, spec, params = core.make_cached(config)
+    roads = roads_by_seed(config, [20000, 20001, 20002])
+    J, dJ = jax.value_and_grad(lambda K: fit_gain.closed_loop_cost(spec, params, K, roads))(params.lqg["K"])
+    _close(float(J), REFERENCE["fit_cost"], "J")
+    assert float(jnp.linalg.norm(dJ)) == pytest.approx(REFERENCE["fit_grad_norm"], rel=1e-4)
+    np.testing.assert_allclose(np.asarray(dJ[:, :5]), REFERENCE["fit_grad_sample"], rtol=1e-3, atol=1e-7)
+
+
+# --- the SB3 policy in JAX ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo_name", ["ppo", "sac"])
+def test_sb3_policy_in_jax_acts_as_sb3_predict(algo_name, tmp_path):
+    """``train.sb3_policy.from_sb3``: the same actions as ``predict(normalize_obs(obs),
+    deterministic=True)`` on random observations (normalisation statistics made non-trivial), and
+    the same episodes as stepping the environment with SB3's own predict in a Python loop."""
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from envs.sb3 import CabRideVecEnv
+    from train.evaluate import Controller, run
+    from train.sb3_policy import from_sb3
+
+    spec, params, roads = (*core.make_cached(SHORT)[1:], roads_by_seed(SHORT, [1000, 1001]))
+    venv = VecNormalize(CabRideVecEnv(num_envs=2, duration=0.5))
+    rng = np.random.default_rng(0)
+    venv.obs_rms.mean = rng.normal(size=spec.obs_size) * 0.1
+    venv.obs_rms.var = rng.uniform(0.2, 3.0, size=spec.obs_size)
+    cls = PPO if algo_name == "ppo" else SAC
+    kwargs = {"policy_kwargs": {"net_arch": [16, 8]}}
+    if cls is PPO:
+        kwargs["policy_kwargs"]["log_std_init"] = -1.0
+    algo = cls("MlpPolicy", venv, seed=0, device="cpu", **kwargs)
+    out = algo.policy.action_net if cls is PPO else algo.policy.actor.mu
+    for p in out.parameters():  # larger weights than the initialisation's, so the clip is exercised
+        p.data.mul_(100.0)
+    policy, pparams = from_sb3(algo, venv)
+    obs = rng.normal(size=(64, spec.obs_size)).astype(np.float32) * 2
+    want = algo.predict(venv.normalize_obs(obs), deterministic=True)[0]
+    got = np.asarray(jax.vmap(lambda o: policy(pparams, o, (), None)[0])(jnp.asarray(obs)))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)  # float32 sums of terms up to ~100
+    assert 0.1 < np.mean(np.abs(want) >= 0.999) < 0.9, "the test should reach the action bound, not always"
+    episodes = run(Controller(spec, params, policy, pparams), roads)
+    loop = step_loop(spec, params, lambda o: algo.predict(venv.normalize_obs(o), deterministic=True)[0], roads)
+    for key in ("reward", "aw", "stroke"):
+        np.testing.assert_allclose(episodes[key], loop[key], rtol=1e-3, atol=1e-5, err_msg=key)
+
+
+def test_from_sb3_refuses_what_it_cannot_run():
+    from stable_baselines3 import PPO
+
+    from envs.sb3 import CabRideVecEnv
+    from train.sb3_policy import from_sb3
+
+    algo = PPO(
+        "MlpPolicy",
+        CabRideVecEnv(num_envs=1, duration=0.5),
+        device="cpu",
+        policy_kwargs={"activation_fn": __import__("torch").nn.ELU},
+    )
+    with pytest.raises(ValueError, match="ELU"):
+        from_sb3(algo)
+
+
+# --- the shells ---------------------------------------------------------------------------------
+
+
+def test_ppo_learns_on_the_adapter_with_warnings_as_errors():
+    """No warning from SB3 or torch on the adapter (it hands SB3 writable arrays)."""
+    from stable_baselines3 import PPO
+
+    from envs.sb3 import CabRideVecEnv
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        venv = CabRideVecEnv(num_envs=16)
+        PPO("MlpPolicy", venv, n_steps=64, batch_size=256, device="cpu").learn(1024)
+        obs = venv.reset()
+        assert obs.flags.writeable
+        obs2, reward, done, infos = venv.step(np.zeros((16, 4), np.float32))
+        assert obs2.flags.writeable and reward.flags.writeable
+
+
+def test_vector_env_reset_mask_resets_only_those():
+    from envs.cabride import CabRideVectorEnv
+
+    vec = CabRideVectorEnv(num_envs=3, duration=0.5)
+    obs, _ = vec.reset(seed=5)
+    for _ in range(5):
+        vec.step(np.zeros((3, 4), np.float32))
+    before = jax.tree_util.tree_map(np.asarray, vec.state)
+    mask = np.array([False, True, False])
+    obs2, info = vec.reset(options={"reset_mask": mask})
+    after = jax.tree_util.tree_map(np.asarray, vec.state)
+    assert list(after.k) == [5, 0, 5] and obs2.flags.writeable
+    np.testing.assert_array_equal(after.sim.x[[0, 2]], before.sim.x[[0, 2]])
+    assert len(info["road_seed"]) == 1
+    with pytest.raises(ValueError, match="reset_mask"):
+        vec.reset(options={"reset_mask": np.zeros(3, bool)})

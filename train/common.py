@@ -1,0 +1,115 @@
+"""What training, tuning, fitting and evaluation share: the saved files, the road sets and the batched episodes.
+
+Road seeds. Every named road set has its own range, all below
+:data:`envs.cabride.RESERVED_ROAD_SEEDS`, which the environment's random episodes never draw:
+
+==============  ===============  =======================================================
+set             seeds            used by
+==============  ===============  =======================================================
+evaluation      1000 – 9999      ``python -m train.evaluate`` (default 1000–1049): held out
+tuning          10 000 – 19 999  ``python -m train.tune_baselines``
+fitting         20 000 – 29 999  ``python -m train.fit_gain``
+(random)        ≥ 100 000        every episode ``python -m train`` draws
+==============  ===============  =======================================================
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import core
+from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler
+
+HERE = Path(__file__).parent
+TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baselines
+LQG_FITTED = HERE / "lqg_fitted.json"  # python -m train.fit_gain
+
+EVALUATION_SEEDS = range(1000, 10_000)
+TUNING_SEEDS = range(10_000, 20_000)
+FITTING_SEEDS = range(20_000, 30_000)
+assert max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop) <= RESERVED_ROAD_SEEDS
+
+EVALUATION_CLASSES, EVALUATION_SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)  # km/h
+
+
+def tuned_controllers(path: Path = TUNED_BASELINES) -> dict:
+    """The ``controllers`` of a ``python -m train.tune_baselines`` file (a clear error if absent)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())["controllers"]
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no tuned baselines (run python -m train.tune_baselines)") from None
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"{path}: not a train.tune_baselines file ({type(err).__name__}: {err})") from None
+
+
+def teacher_lqg_weights(path: Path = TUNED_BASELINES) -> list[float]:
+    """The LQG's (stroke, force) weights tuned for the road-scaled training reward (``teacher_gains``)."""
+    gains = tuned_controllers(path)["lqg"]["teacher_gains"]
+    return [float(gains["stroke_weight"]), float(gains["force_weight"])]
+
+
+class Roads(NamedTuple):
+    """A set of episodes' roads: PRNG keys (R, 2), Gd(n0) (R,) m³, speeds (R,) m/s, and each one's
+    draw info (class, speed in km/h, seed)."""
+
+    keys: jnp.ndarray
+    gd0: jnp.ndarray
+    speed: jnp.ndarray
+    infos: list
+
+
+def _roads(config: core.CabRideConfig, options: list[dict]) -> Roads:
+    sampler = EpisodeSampler(config)
+    draws = [sampler.draw(np.random.default_rng(0), o) for o in options]
+    return Roads(
+        jnp.asarray(np.stack([d[0] for d in draws])),
+        jnp.asarray([d[1] for d in draws], jnp.float32),
+        jnp.asarray([d[2] for d in draws], jnp.float32),
+        [d[3] for d in draws],
+    )
+
+
+def roads_by_seed(config: core.CabRideConfig, seeds) -> Roads:
+    """Seed s: road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3) mod 3 (the
+    evaluation's roads, and the fitting's)."""
+    return _roads(
+        config,
+        [
+            {"road_class": EVALUATION_CLASSES[s % 3], "speed": EVALUATION_SPEEDS[(s // 3) % 3], "road_seed": int(s)}
+            for s in seeds
+        ],
+    )
+
+
+def roads_spread(config: core.CabRideConfig, n_roads: int, first_seed: int = TUNING_SEEDS.start) -> Roads:
+    """``n_roads`` roads cycling through the config's classes, speeds spread evenly over its range
+    (the tuning's roads), seeds from ``first_seed``."""
+    classes = itertools.cycle(config.road_classes)
+    speeds = np.linspace(*config.speed_range, n_roads)
+    return _roads(
+        config,
+        [{"road_class": next(classes), "speed": float(s), "road_seed": first_seed + i} for i, s in enumerate(speeds)],
+    )
+
+
+def episodes(spec, params, policy, policy_params, policy_state, keys, gd0, speed, *, per_road=False, keep_states=False):
+    """Pure: one :func:`envs.core.rollout` per road from its reset (a batched :class:`envs.core.Rollout`).
+    ``per_road``: ``policy_params`` has a leading road axis (else every road shares them)."""
+
+    def one(pp, key, g, s):
+        obs, state = core.reset(spec, params, key, g, s)
+        return core.rollout(spec, params, policy, pp, policy_state, obs, state, keep_states=keep_states)
+
+    return jax.vmap(one, in_axes=(0 if per_road else None, 0, 0, 0))(policy_params, keys, gd0, speed)
+
+
+# spec and policy static, everything else traced: params passed, not compiled in as constants
+run_episodes = jax.jit(episodes, static_argnums=(0, 2), static_argnames=("per_road", "keep_states"))
