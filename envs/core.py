@@ -36,22 +36,24 @@ block  signal (along the damper axis; sampled before the action, t_k⁻)       s
 ====  =====================================================================  ======
 
 then one element: speed / 25 m/s. Every element is clipped to ±100 (the observation space's
-bounds). Blocks 4–5 are what a real controller estimates; skyhook and groundhook (:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the
-simulator's state, q / 0.05 and q̇ / 0.5, the previous action and the speed, for research.
+bounds). Blocks 4–5 are what a real controller estimates; skyhook and groundhook
+(:mod:`envs.policies`) use exactly these. ``observation="full"`` gives instead the simulator's
+state, q / 0.05 and q̇ / 0.5, the previous action and the speed, for research.
 ``observation="privileged"`` (a diagnostic: what a feedback policy could do if it knew
 everything but the road ahead) gives the sensor blocks 0–5, then q / 0.05, q̇ / 0.5, the road
 under each tyre / 0.05 m and its slope over the last step / 0.5 m/s, and the state of the
-reward's Wk filter (its sections' states, unscaled), then the previous action and the speed (the reference policies read
-its first blocks as they read the sensor observation).
+reward's Wk filter (its sections' states, unscaled), then the previous action and the speed (the
+reference policies read its first blocks as they read the sensor observation).
 ``observation="estimated"`` has the privileged layout, but with the estimates of a steady-state
 Kalman filter running on the sensor signals (blocks 0–3) in place of the true state, road, last
 slope and filter state: what a real controller with a model of the truck can know. It is the
 filter of the clipped-optimal LQG controller (:func:`vehjax.control.lqg_design` through
 :func:`design_lqg`, arrays in ``EnvParams.lqg``), carried in ``EnvState.estimate`` and predicted
 through each step with the damping the action commands.
-``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two
-for ``"privileged"`` and ``"estimated"``) of the K previous steps, newest first (zeros before the episode's first step), so a feed-forward policy can see the
-signals' recent course (the rates a filter or observer would use) without a recurrent network.
+``history = K`` appends the signal blocks (0–5; q and q̇ for ``"full"``; all but the last two for
+``"privileged"`` and ``"estimated"``) of the K previous steps, newest first (zeros before the
+episode's first step), so a feed-forward policy can see the signals' recent course (the rates a
+filter or observer would use) without a recurrent network.
 
 Reward. :math:`r = -\big(a_{wz}^2 + w_y a_{wy}^2 + (w_\phi \ddot\phi_{we})^2 + (w_\theta
 \ddot\theta_{we})^2\big)/a_{ref}^2 - p\sum_j \max(0, |s_j|/s_{lim} - 1)^2` with the seat's

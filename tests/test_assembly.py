@@ -295,7 +295,7 @@ def test_vmap_equals_loop(presets, x64):
     batch = perturbed_params(model.params, np.random.default_rng(0), 6)
     Mb, Cb, Kb = batched_matrices(model.topology, as_jax(batch))
     for i in range(6):
-        one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), batch)
+        one = jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i]), batch)
         for A, B in zip(matrices_jit(model.topology, one), (Mb[i], Cb[i], Kb[i])):
             np.testing.assert_allclose(np.asarray(B), np.asarray(A), rtol=1e-13, atol=1e-6)
 
@@ -330,7 +330,7 @@ def test_grad_equals_finite_differences(presets, x64):
 
             def at(delta):
                 new = list(flat)
-                new[leaf_i] = leaf.at[idx].add(delta)
+                new[leaf_i] = leaf.at[idx].add(delta)  # noqa: B023 (called only in this iteration)
                 return loss(jax.tree_util.tree_unflatten(tree, new))
 
             fd = (at(step) - at(-step)) / (2 * step)

@@ -146,14 +146,18 @@ def test_targets_read_the_ratios_off_the_rows():
         "N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product)"
     ] == (4.5, False)
     assert got[
-        "N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product storing its trajectory)"
+        "N = 1024: simulation within 3x of the bare product (whole trajectory returned, vs the bare product "
+        "storing its trajectory)"
     ] == (2.0, True)
     assert got[
         "N = 1024: simulation within 3x of the bare product (stepping (final state returned), vs the bare product)"
     ] == (2.25, True)
     assert got["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"][1] is False
     assert got["N = 1024: >= 100x the NumPy per-environment loop (stepping)"] == (pytest.approx(4.0 / 0.03), True)
-    like = "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)"
+    like = (
+        "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's "
+        "precomputation)"
+    )
     assert got[like] == (pytest.approx(4.0 / 0.05), False)
     # the most each NumPy target can show: the bare product (storing, for a trajectory) against the loop
     assert limit["N = 1024: >= 100x the NumPy per-environment loop (whole trajectory)"] == pytest.approx(4.0 / 0.03)

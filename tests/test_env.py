@@ -272,7 +272,7 @@ def test_vector_env_equals_single_envs():
     np.testing.assert_array_equal(obs_v, obs_s)
     rng = np.random.default_rng(1)
     ended = np.zeros(n, bool)
-    for t in range(120):  # crosses two autoresets
+    for _ in range(120):  # crosses two autoresets
         a = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
         ov, rv, tv, trv, _ = vec.step(a)
         for i, e in enumerate(singles):
@@ -416,7 +416,7 @@ at = [0.0, 0.0, 1.0]
     path.write_text(text)
     e = gym.make("CabRide-v0", model=str(path), duration=10.0)
     e.reset(seed=0)
-    for k in range(1000):
+    for k in range(1000):  # noqa: B007 (k is read after the loop)
         obs, r, term, trunc, info = e.step(np.zeros(4, np.float32))
         assert np.all(np.isfinite(obs)) and np.isfinite(r)
         if trunc:

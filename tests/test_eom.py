@@ -108,7 +108,8 @@ EQ2_CORRECTED = [
     " + (c*{k}_1z - d*{k}_2z + c*{k}_3z - d*{k}_4z)*phi{q}",
     "(c*{k}_1z + c*{k}_3z - d*{k}_2z - d*{k}_4z)*z{q} + (-a*c*{k}_1z + a*d*{k}_2z + b*c*{k}_3z - b*d*{k}_4z)*theta{q}"
     " + (c**2*{k}_1z + d**2*{k}_2z + c**2*{k}_3z + d**2*{k}_4z)*phi{q}",
-    "(-a*{k}_1z - a*{k}_2z + b*{k}_3z + b*{k}_4z)*z{q} + (a**2*{k}_1z + a**2*{k}_2z + b**2*{k}_3z + b**2*{k}_4z)*theta{q}"
+    "(-a*{k}_1z - a*{k}_2z + b*{k}_3z + b*{k}_4z)*z{q}"
+    " + (a**2*{k}_1z + a**2*{k}_2z + b**2*{k}_3z + b**2*{k}_4z)*theta{q}"
     " + (-a*c*{k}_1z + a*d*{k}_2z + b*c*{k}_3z - b*d*{k}_4z)*phi{q}",
     "(a*{k}_1y + a*{k}_2y - b*{k}_3y - b*{k}_4y)*y{q} + (-c*{k}_1x + d*{k}_2x - c*{k}_3x + d*{k}_4x)*x{q}"
     " + (a**2*({k}_1y + {k}_2y) + b**2*({k}_3y + {k}_4y) + c**2*({k}_1x + {k}_3x) + d**2*({k}_2x + {k}_4x))*psi{q}",
@@ -122,10 +123,13 @@ EQ2_PRINTED = [
     " + c*(-c_1x - c_3x + c_2x + c_4x)*psid",
     "m*ydd - y*(k_1y + k_2y + k_3y + k_4y) - psi*c*(k_1y + k_2y - k_3y - k_4y) + yd*(c_1y + c_2y + c_3y + c_4y)"
     " + psid*c*(c_1y + c_2y - c_3y - c_4y)",
-    "m*zdd + (k_1z + k_2z + k_3z + k_4z)*z + (-a*k_1z - a*k_2z + b*k_3z + b*k_4z)*theta + c*(k_1z + k_2z - k_3z - k_4z)*phi"
-    " + (c_1z + c_2z + c_3z + c_4z)*zd + (-a*c_1z - a*c_2z + b*c_3z + b*c_4z)*thetad + c*(c_1z + c_3z - c_2z - c_4z)*phid",
+    "m*zdd + (k_1z + k_2z + k_3z + k_4z)*z + (-a*k_1z - a*k_2z + b*k_3z + b*k_4z)*theta"
+    " + c*(k_1z + k_2z - k_3z - k_4z)*phi"
+    " + (c_1z + c_2z + c_3z + c_4z)*zd + (-a*c_1z - a*c_2z + b*c_3z + b*c_4z)*thetad"
+    " + c*(c_1z + c_3z - c_2z - c_4z)*phid",
     "I_xx*phidd + (c*k_1z + c*k_3z - d*k_2z - d*k_4z)*z + c*(-a*k_1z + a*k_2z + b*k_3z - b*k_4z)*theta"
-    " + c**2*(k_1z + k_2z + k_3z + k_4z)*phi + c*(c_1z + c*c_3z - c_2z - c_4z)*zd + c*(-a*c_1z + a*c_2z + b*c_3z - b*c_4z)*thetad"
+    " + c**2*(k_1z + k_2z + k_3z + k_4z)*phi + c*(c_1z + c*c_3z - c_2z - c_4z)*zd"
+    " + c*(-a*c_1z + a*c_2z + b*c_3z - b*c_4z)*thetad"
     " + c**2*(c_1z + c_2z + c_3z + c_4z)*phid",
     "I_yy*thetadd + (-a*k_1z - a*k_2z + b*k_3z + b*k_4z)*z + (a**2*k_1z + a**2*k_2z + b**2*k_3z + b**2*k_4z)*theta"
     " + c*(-a*k_1z + a*k_2z + b*k_3z - b*k_4z)*phi + (-a*c_1z - a*c_2z + b*c_3z + b*c_4z)*zd"

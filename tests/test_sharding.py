@@ -94,13 +94,18 @@ TWO_DEVICES = (
         rng = np.random.default_rng(1)
         A, b = rng.normal(size=(7, 5, 5)), rng.normal(size=5)
         f = lambda A, b: jnp.tanh(A @ b).sum() + jnp.linalg.norm(A)  # noqa: E731
-        out["sharded_vmap"] = rel(sharding.sharded_vmap(f, in_axes=(0, None))(A, b), jax.vmap(f, in_axes=(0, None))(A, b))
+        out["sharded_vmap"] = rel(
+            sharding.sharded_vmap(f, in_axes=(0, None))(A, b), jax.vmap(f, in_axes=(0, None))(A, b)
+        )
         tree = {"A": A, "z": rng.normal(size=(7, 5))}
         step = jax.jit(jax.vmap(lambda t: {"A": t["A"] * 2, "z": t["A"] @ t["z"]}))
         placed, n = sharding.shard_batch(tree)
         res = step(placed)
         out["fit_pattern_devices"] = len(res["z"].sharding.device_set)
-        out["fit_pattern"] = max(rel(a, b) for a, b in zip(jax.tree_util.tree_leaves(sharding.gather(res, n)), jax.tree_util.tree_leaves(step(tree))))
+        out["fit_pattern"] = max(
+            rel(a, b)
+            for a, b in zip(jax.tree_util.tree_leaves(sharding.gather(res, n)), jax.tree_util.tree_leaves(step(tree)))
+        )
         # fit_batch: a fleet of 3 records (padded to 4) split over the devices, against one device
         sys.path.insert(0, TESTS_DIR)
         from conftest import model_from
@@ -121,7 +126,8 @@ TWO_DEVICES = (
 PROCESS = COMMON.replace(
     "import json, sys\n",
     "import json, sys\nimport jax\njax.config.update('jax_cpu_collectives_implementation', 'gloo')\n"
-    "jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[1]), local_device_ids=[0])\n",
+    "jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[1]), "
+    "local_device_ids=[0])\n",
     1,
 ) + textwrap.dedent(
     """

@@ -61,11 +61,11 @@ def reference_seat_az(model, u, commands, lag):
         ck, cc = c_act, commands[k]
 
         def coeff(t):
-            return cc + (ck - cc) * np.exp(-t / lag) if lag > 0 else cc
+            return cc + (ck - cc) * np.exp(-t / lag) if lag > 0 else cc  # noqa: B023 (called only in this iteration)
 
         def rhs(t, x):
             q, qd = x[:n], x[n:]
-            f = -K @ q - C @ qd + Kr @ (u[k] + ud * t) + Cr @ ud - b.T @ (coeff(t) * (b @ qd))
+            f = -K @ q - C @ qd + Kr @ (u[k] + ud * t) + Cr @ ud - b.T @ (coeff(t) * (b @ qd))  # noqa: B023 (as coeff)
             return np.concatenate([qd, Minv @ f])
 
         out.append(P @ rhs(0.0, x)[n:])

@@ -211,7 +211,7 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     R = torch.as_tensor(returns.reshape(-1), dtype=torch.float32)
     pol = algo.policy
     optim = torch.optim.Adam([p for n, p in pol.named_parameters() if n != "log_std"], lr=1e-3)
-    for epoch in range(30):
+    for _ in range(30):
         perm = torch.randperm(len(X))
         for i in range(0, len(X), 2048):
             idx = perm[i : i + 2048]
@@ -244,7 +244,8 @@ def main(argv=None) -> int:
         "--history",
         type=int,
         default=None,
-        help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with --resume)",
+        help="previous steps' sensor signals in the observation (CabRide history=; default 0, or the run's with "
+        "--resume)",
     )
     parser.add_argument(
         "--observation",
@@ -278,7 +279,8 @@ def main(argv=None) -> int:
         "--reward-scale",
         choices=("none", "road"),
         default=None,
-        help="training reward per episode: as the environment's, or divided by the root of its road's severity (default: the profile's)",
+        help="training reward per episode: as the environment's, or divided by the root of its road's severity "
+        "(default: the profile's)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -344,7 +346,8 @@ def main(argv=None) -> int:
         saved_gamma = saved.get("settings", {}).get("gamma")
         if args.gamma is not None and saved_gamma is not None and args.gamma != saved_gamma:
             print(
-                f"train: error: --resume: --gamma {args.gamma} (the run has {saved_gamma}): the checkpoint was trained with the run's",
+                f"train: error: --resume: --gamma {args.gamma} (the run has {saved_gamma}): the checkpoint was trained "
+                "with the run's",
                 file=sys.stderr,
             )
             return 2

@@ -6,17 +6,18 @@ Held-out roads: seed s (of the evaluation's range, :mod:`train.common`, never us
 tuning or fitting) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
 mod 3. On every road each controller drives the same episode, all of them pure JAX policies in
 :func:`envs.core.rollout` (one compiled scan per controller): ``policy`` (the SB3 policy with
-its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment with the observation and action options (``history``,
-``observation``, ``action``, ``lqg_weights``, ``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the tuned
-``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned`` (the
-clipped-optimal LQG on the same sensors, its own Kalman filter; all ``train/tuned_baselines.json``),
-``lqg_teacher`` (that LQG with the weights tuned for the training reward: what ``python -m train``
-imitates, or adds its residual to), ``lqg_fitted`` (that LQG with its gain fitted to the clipped
-closed loop through the differentiable simulator, ``python -m train.fit_gain``, when
-``train/lqg_fitted.json`` exists) and ``bound``: the per-step damping commands optimised for that
-road, known in advance, by gradient descent through the differentiable simulator (warm-started
-from the best controller on the road, so it is at least as good as each), the best any
-semi-active controller could do (to the optimiser's accuracy).
+its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment
+with the observation and action options (``history``, ``observation``, ``action``, ``lqg_weights``,
+``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the
+tuned ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned``
+(the clipped-optimal LQG on the same sensors, its own Kalman filter; all
+``train/tuned_baselines.json``), ``lqg_teacher`` (that LQG with the weights tuned for the training
+reward: what ``python -m train`` imitates, or adds its residual to), ``lqg_fitted`` (that LQG with
+its gain fitted to the clipped closed loop through the differentiable simulator,
+``python -m train.fit_gain``, when ``train/lqg_fitted.json`` exists) and ``bound``: the per-step
+damping commands optimised for that road, known in advance, by gradient descent through the
+differentiable simulator (warm-started from the best controller on the road, so it is at least as
+good as each), the best any semi-active controller could do (to the optimiser's accuracy).
 
 Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. (m/s²), its
 change against nominal passive (%), VDV (m/s^1.75), ISO 2631-1 comfort reaction, r.m.s. and max
@@ -196,7 +197,8 @@ class LearnedPolicy:
         observation = env.get("observation", "sensors")
         if observation == "full":  # the reference policies read the sensor blocks
             raise ValueError(
-                f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or 'privileged'"
+                f"{path}: trained on observation={observation!r}; evaluation runs 'sensors', 'estimated' or "
+                "'privileged'"
             )
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
         # what its action means: a damping command, or a residual on the LQG of these weights
@@ -314,7 +316,8 @@ def _by_class(roads, values):
 
 def table(result) -> str:
     rows = [
-        "| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] | worst road [mm] | over limit [s] | reward/step |",
+        "| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] "
+        "| worst road [mm] | over limit [s] | reward/step |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, c in result["controllers"].items():
@@ -455,7 +458,10 @@ def main(argv=None) -> int:
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
     args = parser.parse_args(argv)
-    log = lambda msg: print(msg, file=sys.stderr)
+
+    def log(msg):
+        print(msg, file=sys.stderr)
+
     try:
         seeds = parse_seeds(args.seeds)
         result, runs, ctx = evaluate(

@@ -13,10 +13,10 @@ closed loop is not what it optimises. Here K itself is fitted to that closed loo
 its own filter, with bump-stop penalty ``--stroke-penalty``; :math:`S_{road}` the road's severity,
 :func:`envs.core.episode_cost`: the training objective of ``python -m train``), over ``--roads``
 roads of the fitting set (:mod:`train.common`: seeds from 20 000, class and speed by seed as the
-evaluation maps its own; never the evaluation's seeds), the gradient taken through the simulator, the filter and the clip (zero
-where a damper is clipped). The filter and the starting K are the design at the LQG's
-``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the training roads is kept.
-``train.evaluate`` reports the result as ``lqg_fitted``.
+evaluation maps its own; never the evaluation's seeds), the gradient taken through the simulator,
+the filter and the clip (zero where a damper is clipped). The filter and the starting K are the
+design at the LQG's ``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the
+training roads is kept. ``train.evaluate`` reports the result as ``lqg_fitted``.
 """
 
 from __future__ import annotations

@@ -119,7 +119,8 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
             t = int(np.argmax(scaled))
             result["controllers"][name]["teacher_gains"] = {k: float(v[t]) for k, v in grid.items()}
             log(
-                f"{'':<11} teacher (road-scaled reward) {result['controllers'][name]['teacher_gains']}, seat Wk rms {rms[t]:.4f} m/s²"
+                f"{'':<11} teacher (road-scaled reward) {result['controllers'][name]['teacher_gains']}, "
+                f"seat Wk rms {rms[t]:.4f} m/s²"
             )
     return result
 

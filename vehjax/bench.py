@@ -555,23 +555,23 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
                     continue
                 tc[k], compiled[k] = compile_seconds(fns[k], *args)
             calls = {
-                "traj": lambda: compiled["traj"](sysj, discj, cp, roads),
-                "bare": lambda: compiled["bare"](X0, Phi),
+                "traj": lambda compiled=compiled, roads=roads: compiled["traj"](sysj, discj, cp, roads),
+                "bare": lambda compiled=compiled, X0=X0: compiled["bare"](X0, Phi),
             }
             if "final" in compiled:
-                calls["final"] = lambda: compiled["final"](sysj, discj, cp, roads)
-                calls["bare_store"] = lambda: compiled["bare_store"](X0, Phi)
+                calls["final"] = lambda compiled=compiled, roads=roads: compiled["final"](sysj, discj, cp, roads)
+                calls["bare_store"] = lambda compiled=compiled, X0=X0: compiled["bare_store"](X0, Phi)
             # the NumPy baselines are timed interleaved with the JAX rows they are compared to
             # (a change of the machine's load between them would move their ratios)
             k_env = min(N, s.numpy_loop_max_envs)
             sub = roads_np[:k_env]
             if baselines:
-                calls["loop"] = lambda: nps.run_loop(sub, command)
+                calls["loop"] = lambda sub=sub: nps.run_loop(sub, command)
                 if N == 1024:  # the schedule is once per batch: left out of the per-environment time that is scaled
                     sched = nps.schedule(command, steps)
-                    calls["loop_open"] = lambda: nps.run_loop_open(sub, sched)
+                    calls["loop_open"] = lambda sub=sub, sched=sched: nps.run_loop_open(sub, sched)
                 if N in s.numpy_vector_sizes:
-                    calls["vec"] = lambda: nps.run_vectorised(roads_np, command)
+                    calls["vec"] = lambda roads_np=roads_np: nps.run_vectorised(roads_np, command)
             t = measure(calls, s.repeats, s.min_sample_s)
             bare_key = f"limit/bare-product{tag}@{N}"
             jax_key = f"sim/jax{tag}@{N}"
@@ -650,7 +650,9 @@ def bench_sim(s: Settings, dtype=np.float32, sizes=None, baselines=True) -> list
             if N == 1:
                 sys64, _ = _system(np.float64)
                 road64 = roads_np[0].astype(np.float64)
-                t_ivp = measure({"ivp": lambda: _solve_ivp_run(sys64, road64, steps)}, 1, 0.0)["ivp"]
+                t_ivp = measure(
+                    {"ivp": lambda sys64=sys64, road64=road64: _solve_ivp_run(sys64, road64, steps)}, 1, 0.0
+                )["ivp"]
                 rows.append(
                     Row(
                         "sim/solve_ivp",
@@ -858,7 +860,8 @@ def targets(result: dict) -> list[dict]:
         )
     checks.append(
         (
-            "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's precomputation)",
+            "N = 1024: >= 100x the NumPy per-environment loop (stepping; like for like: the loop given the rollout's "
+            "precomputation)",
             slower("sim/numpy-loop-open@1024", "sim/jax-state-only@1024"),
             lambda x: x >= 100.0,
             slower("sim/numpy-loop-open@1024", "limit/bare-product@1024"),

@@ -74,7 +74,8 @@ def uniform_time_step(path, t: np.ndarray, min_samples: int = 2) -> float:
     if off.size:
         k = int(off[0])
         raise DataError(
-            f"{path}: column 't', {_row(path, k + 1)}: non-uniform time step {steps[k]:.9g} s (first step {steps[0]:.9g} s)"
+            f"{path}: column 't', {_row(path, k + 1)}: non-uniform time step {steps[k]:.9g} s (first step "
+            f"{steps[0]:.9g} s)"
         )
     return float((t[-1] - t[0]) / (len(t) - 1))
 
@@ -98,7 +99,8 @@ def read_road_input(path, road_channels: tuple[str, ...]) -> tuple[np.ndarray, n
     for j, name in enumerate(wanted):
         if u[0, j] != 0.0:
             raise DataError(
-                f"{path}: column '{name}', row 2: must start at 0 (the model starts at rest on level road), got {u[0, j]}"
+                f"{path}: column '{name}', row 2: must start at 0 (the model starts at rest on level road), got "
+                f"{u[0, j]}"
             )
     return t, u
 
@@ -119,7 +121,10 @@ def write_csv(path: str | Path, columns: list[str], values: np.ndarray) -> None:
 
 MIN_TIME_SAMPLES = 10  # a time record shorter than this cannot identify anything
 MIN_FREQUENCIES = 2
-_OUTPUT_FORMS = "<point>.a|v|d<x|y|z>, <body>.<x|y|z|roll|pitch|yaw>, <mount>.stroke<x|y|z>, <mount>.force<axis> of a semi-active damper"
+_OUTPUT_FORMS = (
+    "<point>.a|v|d<x|y|z>, <body>.<x|y|z|roll|pitch|yaw>, <mount>.stroke<x|y|z>, "
+    "<mount>.force<axis> of a semi-active damper"
+)
 
 
 class Measurements(NamedTuple):
@@ -204,13 +209,15 @@ def time_measurements(
             continue
         if name.startswith("road."):
             raise DataError(
-                f"{path}: header: column '{name}': the model has no road channel '{name[5:]}' (its road channels: {roads})"
+                f"{path}: header: column '{name}': the model has no road channel '{name[5:]}' (its road "
+                f"channels: {roads})"
             )
         if name in outputs:
             measured.append(name)
         elif "." in name:
             raise DataError(
-                f"{path}: header: column '{name}': the model cannot produce this channel (outputs are {_OUTPUT_FORMS}; e.g. {', '.join(outputs[:3])})"
+                f"{path}: header: column '{name}': the model cannot produce this channel (outputs are {_OUTPUT_FORMS}; "
+                f"e.g. {', '.join(outputs[:3])})"
             )
         else:
             raise DataError(
@@ -221,7 +228,8 @@ def time_measurements(
             raise DataError(f"{path}: header: missing column '{name}' (the model's road channels: {roads})")
     if not measured:
         raise DataError(
-            f"{path}: header: no measured channel (add columns named as the model's outputs, e.g. {', '.join(outputs[:2])})"
+            f"{path}: header: no measured channel (add columns named as the model's outputs, e.g. "
+            f"{', '.join(outputs[:2])})"
         )
     bad = np.argwhere(~np.isfinite(values))
     if bad.size:
@@ -233,7 +241,8 @@ def time_measurements(
     for j, name in enumerate(wanted):
         if road[0, j] != 0.0:
             raise DataError(
-                f"{path}: column '{name}', {_row(path, 0)}: must start at 0 (the model starts at rest on level road), got {road[0, j]}"
+                f"{path}: column '{name}', {_row(path, 0)}: must start at 0 (the model starts at "
+                f"rest on level road), got {road[0, j]}"
             )
     y = values[:, [columns.index(n) for n in measured]]
     for j, name in enumerate(measured):
@@ -263,22 +272,26 @@ def frf_measurements(
             )
         if out not in outputs:
             raise DataError(
-                f"{path}: header: column '{name}': the model cannot produce output '{out}' (outputs are {_OUTPUT_FORMS})"
+                f"{path}: header: column '{name}': the model cannot produce output '{out}' "
+                f"(outputs are {_OUTPUT_FORMS})"
             )
         if inp not in inputs:
             raise DataError(
-                f"{path}: header: column '{name}': the model has no FRF input '{inp}' (inputs: {', '.join(inputs[:8])}{', …' if len(inputs) > 8 else ''})"
+                f"{path}: header: column '{name}': the model has no FRF input '{inp}' (inputs: "
+                f"{', '.join(inputs[:8])}{', …' if len(inputs) > 8 else ''})"
             )
         other = f"{stem}.{'im' if part == 're' else 're'}"
         if other not in columns:
             raise DataError(
-                f"{path}: header: missing column '{other}' (the {'imaginary' if part == 're' else 'real'} part of '{name}')"
+                f"{path}: header: missing column '{other}' (the "
+                f"{'imaginary' if part == 're' else 'real'} part of '{name}')"
             )
         if (out, inp) not in pairs:
             pairs.append((out, inp))
     if not pairs:
         raise DataError(
-            f"{path}: header: no measured FRF (add '<output>/<input>.re' and '.im' columns, e.g. {outputs[0]}/{inputs[0]}.re)"
+            f"{path}: header: no measured FRF (add '<output>/<input>.re' and '.im' columns, e.g. "
+            f"{outputs[0]}/{inputs[0]}.re)"
         )
     bad = np.argwhere(~np.isfinite(values))
     if bad.size:
@@ -300,7 +313,8 @@ def frf_measurements(
     for j, (o, i) in enumerate(pairs):
         if not np.any(H[:, j] != 0):
             raise DataError(
-                f"{path}: column '{o}/{i}.re': this FRF is zero at every frequency (it is scaled by its r.m.s.; drop it)"
+                f"{path}: column '{o}/{i}.re': this FRF is zero at every frequency (it is scaled "
+                "by its r.m.s.; drop it)"
             )
     return FrfMeasurements(f_hz=f, pairs=tuple(pairs), H=H, source=str(path))
 

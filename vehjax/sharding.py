@@ -226,7 +226,8 @@ def _is_batched_params(topology, params) -> bool:
     if len(mass) == 2 and mass[1] == topology.n_bodies:
         return True
     raise ValueError(
-        f"params['body']['mass'] has shape {mass}: expected ({topology.n_bodies},) for one parameter set or (N, {topology.n_bodies}) for a batch"
+        f"params['body']['mass'] has shape {mass}: expected ({topology.n_bodies},) for one parameter set "
+        f"or (N, {topology.n_bodies}) for a batch"
     )
 
 
