@@ -372,9 +372,8 @@ def main(argv=None) -> int:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.logger import configure
 
-    torch.set_num_threads(
-        1
-    )  # more threads spin against the JAX environment on a small CPU (14 ms vs 0.3 ms per forward)
+    # more threads spin against the JAX environment on a small CPU (docs/performance.md)
+    torch.set_num_threads(1)
     ckpt, ckpt_norm = out / "checkpoint.zip", out / "checkpoint_vecnormalize.pkl"
     try:
         env = make_env(profile, args.seed, ckpt_norm if args.resume else None)
