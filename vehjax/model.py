@@ -19,6 +19,8 @@ A :class:`Model` splits into a hashable :class:`Topology` (names and connectivit
         "mount": {"at": (nm, 3), "axes": (nm, 3, 3), "stiffness": (nm, 3), "damping": (nm, 3)},
         "point": {"at": (npt, 3)},
         "semi_active": {"min": (ns,), "max": (ns,)},
+        "bump_stop": {"compression": (nst,), "rebound": (nst,), "damping": (nst,),
+                      "curve_p": (nst, m), "curve_f": (nst, m)},
     }
 
 ``inertia`` is the 3×3 block that appears in the mass matrix: moments on the diagonal and products
@@ -58,6 +60,16 @@ class SemiActive:
 
 
 @dataclasses.dataclass(frozen=True)
+class BumpStop:
+    """An elastic end stop on mount ``mount`` along its local axis ``axis`` (0, 1, 2); its
+    clearances, force–deflection curve and contact damping are in ``params["bump_stop"]``
+    (:mod:`vehjax.bumpstop`)."""
+
+    mount: int
+    axis: int
+
+
+@dataclasses.dataclass(frozen=True)
 class Topology:
     """The static structure of a model: names and connectivity. Hashable, so usable as a static
     argument of ``jax.jit``. Indices refer to file order; ``mount_to[i] == -1`` means ground and
@@ -73,6 +85,7 @@ class Topology:
     point_body: tuple[int, ...]
     semi_active: tuple[SemiActive, ...]
     gravity: bool = False
+    bump_stops: tuple[BumpStop, ...] = ()
 
     @property
     def n_bodies(self) -> int:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .assembly import check_weight_carried
-from .model import AXES, GROUND, SCHEMA_VERSION, Model, ModelError, SemiActive, Topology
+from .model import AXES, GROUND, SCHEMA_VERSION, BumpStop, Model, ModelError, SemiActive, Topology
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*\Z")
 _RESERVED = (GROUND, "road")
@@ -180,10 +180,16 @@ class _Parser:
         mounts = self.entries(doc, "mount")
         m_names, m_body, m_to, m_road, roads = [], [], [], [], []
         at, axes, stiff, damp, semi, smin, smax = [], [], [], [], [], [], []
+        stops, stop_rows = [], []
         attached = set()
         for i, m in enumerate(mounts):
             where = f"mount[{i}]"
-            self.keys(where, m, {"name", "body", "to", "at", "stiffness"}, {"damping", "axes", "semi_active", "road"})
+            self.keys(
+                where,
+                m,
+                {"name", "body", "to", "at", "stiffness"},
+                {"damping", "axes", "semi_active", "road", "bump_stop"},
+            )
             where = f"mount[{i}] '{m['name']}'" if isinstance(m["name"], str) else where
             m_names.append(claim(where, m["name"]))
             body = self.name(where, m["body"], "body")
@@ -236,6 +242,10 @@ class _Parser:
                 semi.append(SemiActive(mount=i, axis=axis))
                 smin.append(lo)
                 smax.append(hi)
+            if "bump_stop" in m:
+                axis, row = self.bump_stop(where, m["bump_stop"])
+                stops.append(BumpStop(mount=i, axis=axis))
+                stop_rows.append(row)
 
         for i, name in enumerate(body_names):
             if name not in attached:
@@ -265,6 +275,7 @@ class _Parser:
             point_body=tuple(p_body),
             semi_active=tuple(semi),
             gravity=gravity,
+            bump_stops=tuple(stops),
         )
         params = {
             "body": {"mass": np.array(mass), "cg": _stack(cg, (3,)), "inertia": _stack(inertia, (3, 3))},
@@ -276,8 +287,62 @@ class _Parser:
             },
             "point": {"at": _stack(p_at, (3,))},
             "semi_active": {"min": np.array(smin, dtype=float), "max": np.array(smax, dtype=float)},
+            "bump_stop": _stop_params(stop_rows),
         }
         return Model(topology=topology, params=params, source=self.source, document=doc)
+
+    def bump_stop(self, where: str, bs: Any) -> tuple[int, dict]:
+        """A mount's ``bump_stop`` table: its axis index and its values (clearances, curve, damping)."""
+        field = "bump_stop"
+        if not isinstance(bs, dict):
+            self.fail(where, f"field '{field}': must be a table {{ axis = ..., clearance = ..., stiffness = ... }}")
+        self.keys(f"{where}: field '{field}'", bs, {"axis", "clearance"}, {"stiffness", "curve", "damping"})
+        if bs["axis"] not in AXES:
+            self.fail(where, f"field '{field}.axis': must be one of x, y, z, got {_show(bs['axis'])}")
+        clearance = bs["clearance"]
+        if isinstance(clearance, list):
+            if len(clearance) != 2:
+                self.fail(
+                    where,
+                    f"field '{field}.clearance': must be one number or [compression, rebound], got {_show(clearance)}",
+                )
+            compression, rebound = (self.number(where, f"{field}.clearance[{j}]", v) for j, v in enumerate(clearance))
+        else:
+            compression = rebound = self.number(where, f"{field}.clearance", clearance)
+        if not (compression > 0 and rebound > 0):
+            self.fail(where, f"field '{field}.clearance': must be > 0 m, got {_show(clearance)}")
+        if ("stiffness" in bs) == ("curve" in bs):
+            self.fail(where, f"field '{field}': needs exactly one of 'stiffness' (N/m) and 'curve' ([[p, F], ...])")
+        if "stiffness" in bs:
+            k = self.number(where, f"{field}.stiffness", bs["stiffness"])
+            if k <= 0:
+                self.fail(where, f"field '{field}.stiffness': must be > 0 N/m, got {k}")
+            points = np.array([[0.0, 0.0], [1.0, k]])
+        else:
+            points = self.curve(where, f"{field}.curve", bs["curve"])
+        damping = self.number(where, f"{field}.damping", bs.get("damping", 0.0))
+        if damping < 0:
+            self.fail(where, f"field '{field}.damping': must be >= 0 N s/m, got {damping}")
+        row = {"compression": compression, "rebound": rebound, "damping": damping, "points": points}
+        return AXES.index(bs["axis"]), row
+
+    def curve(self, where: str, field: str, value: Any) -> np.ndarray:
+        """A force–deflection curve ``[[p0, F0], [p1, F1], ...]``: from [0, 0], p increasing, F
+        non-decreasing, at least two points, the last slope > 0 (it extends the curve)."""
+        if not isinstance(value, list) or len(value) < 2:
+            self.fail(where, f"field '{field}': must be a list of at least two [p, F] pairs, got {_show(value)}")
+        points = np.stack([self.vector(where, f"{field}[{j}]", pair, 2) for j, pair in enumerate(value)])
+        p, f = points[:, 0], points[:, 1]
+        if p[0] != 0 or f[0] != 0:
+            self.fail(where, f"field '{field}[0]': must be [0, 0] (no force at first contact), got {_show(value[0])}")
+        for j in range(1, len(p)):
+            if not p[j] > p[j - 1]:
+                self.fail(where, f"field '{field}[{j}]': penetrations must increase, got {p[j]} after {p[j - 1]}")
+            if not f[j] >= f[j - 1]:
+                self.fail(where, f"field '{field}[{j}]': forces must not decrease, got {f[j]} after {f[j - 1]}")
+        if not f[-1] > f[-2]:
+            self.fail(where, f"field '{field}': the last segment's slope must be > 0 (it extends the curve)")
+        return points
 
     def inertia(self, where: str, value: Any) -> np.ndarray:
         if isinstance(value, list) and len(value) == 3 and all(not isinstance(v, list) for v in value):
@@ -310,6 +375,27 @@ class _Parser:
         if np.linalg.det(R) < 0:
             self.fail(where, "field 'axes': rows must form a right-handed set (det = +1), got det = -1")
         return R
+
+
+def _stop_params(rows: list[dict]) -> dict:
+    """The ``bump_stop`` parameter group: curves padded to one length by extending each with its
+    last slope (the same function: :func:`vehjax.bumpstop.curve_force` extends it so too)."""
+    m = max([len(r["points"]) for r in rows], default=2)
+    curves = []
+    for r in rows:
+        pts = r["points"]
+        slope = (pts[-1, 1] - pts[-2, 1]) / (pts[-1, 0] - pts[-2, 0])
+        extra = np.arange(1, m - len(pts) + 1, dtype=float)
+        pad = np.stack([pts[-1, 0] + extra, pts[-1, 1] + slope * extra], axis=1)
+        curves.append(np.concatenate([pts, pad]))
+    curves = np.stack(curves) if curves else np.zeros((0, m, 2))
+    return {
+        "compression": np.array([r["compression"] for r in rows], dtype=float),
+        "rebound": np.array([r["rebound"] for r in rows], dtype=float),
+        "damping": np.array([r["damping"] for r in rows], dtype=float),
+        "curve_p": curves[..., 0],
+        "curve_f": curves[..., 1],
+    }
 
 
 def _stack(rows: list, shape: tuple) -> np.ndarray:
