@@ -84,7 +84,7 @@ def test_gain_minimises_the_discounted_cost(truck):
     kw = dict(output_scale=0.6, stroke_scale=0.05, stroke_weight=0.8, force_weight=0.2, discount=0.99)
     with jax.enable_x64(True):
         wk = jax.tree_util.tree_map(np.asarray, comfort.design_discrete("Wk", DT))
-    p = control.lqg_design(sys, disc, DT, seat, wk, **kw)
+    p = control.lqg_design(sys, disc, DT, seat, wk, control.LqgSettings(**kw))
     m = control.lqg_model(sys, disc, DT, seat, wk)
     ns = sys.b.shape[0]
     scale = np.concatenate([[1 / kw["output_scale"]], np.full(ns, np.sqrt(kw["stroke_weight"]) / kw["stroke_scale"])])[

@@ -134,6 +134,23 @@ def test_iso8608_channels_delay_and_fade_in():
     assert rms(u[1000:, :2]) > 1e-3
 
 
+def test_iso8608_options():
+    """Iso8608Options: the defaults are the plain call's road, each field changes the road, a fade
+    length <= 0 is refused, and a traced track width (vmap) works."""
+    key, args = jax.random.key(4), ("C", 15.0, 0.01, 300, X_TYRE, Y_TYRE)
+    plain = np.asarray(road.iso8608_channels(key, *args))
+    np.testing.assert_array_equal(road.iso8608_channels(key, *args, options=road.Iso8608Options()), plain)
+    for change in (dict(ds=0.04), dict(track_width=1.2), dict(band=(0.05, 3.0)), dict(fade_length=2.0)):
+        other = np.asarray(road.iso8608_channels(key, *args, options=road.Iso8608Options(**change)))
+        assert other.shape == plain.shape and np.abs(other - plain).max() > 0, change
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="fade_length must be > 0 m"):
+            road.Iso8608Options(fade_length=bad)
+    widths = jnp.asarray([1.2, road.DEFAULT_TRACK_WIDTH])
+    tracked = jax.vmap(lambda w: road.iso8608_channels(key, *args, options=road.Iso8608Options(track_width=w)))(widths)
+    np.testing.assert_allclose(tracked[1], plain, rtol=0, atol=1e-7 * np.abs(plain).max())
+
+
 def test_batch_equals_single_calls_and_jit():
     """Different classes and speeds in one (jitted) batched call == one call per key (same max_speed)."""
     classes, speeds = ["A", "D", "F"], [10.0, 20.0, 30.0]

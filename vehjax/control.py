@@ -33,6 +33,7 @@ side with :math:`-c\,v`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import jax.numpy as jnp
 import numpy as np
@@ -257,74 +258,83 @@ def lqg_model(sys: LinearSystem, disc: Discrete, dt: float, output_row, weightin
     return dict(A=A, B=B, W=W, Cy=Cy, Dy=Dy, H=H, G=G, J=J)
 
 
-def lqg_design(
-    sys: LinearSystem,
-    disc: Discrete,
-    dt: float,
-    output_row,
-    weighting,
-    *,
-    output_scale: float,
-    stroke_scale: float,
-    stroke_weight: float = 0.3,
-    force_weight: float = 0.3,
-    force_scale: float = 1000.0,
-    damper_lag: float = DEFAULT_DAMPER_LAG,
-    road_slope_rms: float = 0.1,
-    sensor_noise=(0.01, 1e-4, 1e-3),
-    discount: float = 0.999,
-    estimator_scale: float = 0.999,
-    road_tau: float = 5.0,
-) -> dict:
-    r"""Parameters of the clipped-optimal :func:`lqg` controller (float64 NumPy; cast them for a
-    float32 rollout), on the model of :func:`lqg_model`.
+@dataclass(frozen=True, kw_only=True)
+class LqgSettings:
+    r"""The design settings of :func:`lqg_design` (keyword-only; ``output_scale`` and
+    ``stroke_scale`` have no default).
 
-    Regulator: the force deviations :math:`g_k = -K\hat X_k` minimising
+    Regulator cost: the force deviations :math:`g_k` minimise
 
     .. math:: E\sum_k \gamma^k\Big[\big(e_{0}/s_a\big)^2 + \rho\sum_j \big(s_j/s_s\big)^2
               + r\sum_j \big(g_j/s_g\big)^2\Big]_{k}
 
     (e_0 the weighted output, s_j the strokes at :math:`t_{k+1}^-`; :math:`s_a` = ``output_scale``
     m/s², :math:`s_s` = ``stroke_scale`` m, :math:`s_g` = ``force_scale`` N, ρ = ``stroke_weight``,
-    r = ``force_weight``, γ = ``discount``) for an active actuator, from the discrete Riccati
-    equation. The damper makes the force :math:`\bar c_j v_j + g_j` where it can (the sign of v),
-    with the coefficient clipped to its range: "clipped optimal".
-    Estimator: the steady-state Kalman filter (filter form: the estimate of :math:`X_k` given
-    :math:`y_k`) for road slopes of r.m.s. ``road_slope_rms`` (m/s, per sample and tyre, independent)
-    and sensor noise r.m.s. ``sensor_noise`` = (accelerations m/s², strokes m, stroke rates m/s).
-    Between samples it predicts with the force the damper made over the step, through the
-    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``; the
-    coefficient's mean over the step). The regulator's Riccati equation is solved on the model
+    r = ``force_weight``, γ = ``discount``). The regulator's Riccati equation is solved on the model
     scaled by √γ, the filter's on the model scaled by √``estimator_scale`` (the truck's rigid-body
     modes, unreachable and unobservable at |z| = 1, need a factor below 1; the filter predicts with
-    the unscaled model). With road_slope_rms = 0.1 m/s and these sensors the filter estimates the
-    cab's motion and the weighting filter's state well (within 10 % r.m.s. on class C,
-    tests/test_lqg.py), the wheels, axles and the road itself roughly.
+    the unscaled model).
+
+    Estimator noise: road slopes of r.m.s. ``road_slope_rms`` (m/s, per sample and tyre,
+    independent) and sensor noise r.m.s. ``sensor_noise`` = (accelerations m/s², strokes m, stroke
+    rates m/s). With road_slope_rms = 0.1 m/s and these sensors the filter estimates the cab's
+    motion and the weighting filter's state well (within 10 % r.m.s. on class C, tests/test_lqg.py),
+    the wheels, axles and the road itself roughly. Between samples the filter predicts through the
+    damper's first-order lag ``damper_lag`` (s; the simulator's ``SimConfig.damper_lag``); the road
+    height of :func:`lqg_model` leaks with time constant ``road_tau`` (s)."""
+
+    output_scale: float  # m/s²: s_a, the weighted output's scale
+    stroke_scale: float  # m: s_s, the strokes' scale
+    stroke_weight: float = 0.3  # ρ (dimensionless): the strokes' weight
+    force_weight: float = 0.3  # r (dimensionless): the force deviations' weight
+    force_scale: float = 1000.0  # N: s_g, the force deviations' scale
+    damper_lag: float = DEFAULT_DAMPER_LAG  # s: the dampers' first-order lag (0: none)
+    road_slope_rms: float = 0.1  # m/s: r.m.s. road slope per sample and tyre (the filter's process noise)
+    sensor_noise: tuple[float, float, float] = (0.01, 1e-4, 1e-3)  # r.m.s.: accelerations m/s², strokes m, rates m/s
+    discount: float = 0.999  # γ (dimensionless, per step): the regulator's discount
+    estimator_scale: float = 0.999  # dimensionless: the filter's Riccati equation is solved on √(this)·A
+    road_tau: float = 5.0  # s: the leak time constant of the model's road height
+
+
+def lqg_design(sys: LinearSystem, disc: Discrete, dt: float, output_row, weighting, settings: LqgSettings) -> dict:
+    r"""Parameters of the clipped-optimal :func:`lqg` controller (float64 NumPy; cast them for a
+    float32 rollout), on the model of :func:`lqg_model`, for the cost and noise of ``settings``
+    (:class:`LqgSettings`).
+
+    Regulator: the force deviations :math:`g_k = -K\hat X_k` minimising the discounted cost of
+    :class:`LqgSettings` for an active actuator, from the discrete Riccati equation. The damper
+    makes the force :math:`\bar c_j v_j + g_j` where it can (the sign of v), with the coefficient
+    clipped to its range: "clipped optimal".
+    Estimator: the steady-state Kalman filter (filter form: the estimate of :math:`X_k` given
+    :math:`y_k`) for the road-slope and sensor noise of :class:`LqgSettings`. Between samples it
+    predicts with the force the damper made over the step, through the damper's first-order lag
+    (the coefficient's mean over the step).
 
     The design ignores that the rear tyres meet the front tyres' road later (a preview a
     controller could use), and the regulator ignores the damper lag: it takes the force it asks
     for as acting from the start of the step."""
     from scipy.linalg import solve_discrete_are
 
-    m = lqg_model(sys, disc, dt, output_row, weighting, road_tau)
+    m = lqg_model(sys, disc, dt, output_row, weighting, settings.road_tau)
     A, B, W, Cy, H, G = m["A"], m["B"], m["W"], m["Cy"], m["H"], m["G"]
     ns = B.shape[1]
-    scale = np.concatenate([[1.0 / output_scale], np.full(ns, math.sqrt(stroke_weight) / stroke_scale)])[:, None]
+    stroke = math.sqrt(settings.stroke_weight) / settings.stroke_scale
+    scale = np.concatenate([[1.0 / settings.output_scale], np.full(ns, stroke)])[:, None]
     Hs, Gs = scale * H, scale * G
-    Q, S, R = Hs.T @ Hs, Hs.T @ Gs, Gs.T @ Gs + force_weight / force_scale**2 * np.eye(ns)
-    root = math.sqrt(
-        discount
-    )  # discounted problem = undiscounted on sqrt(gamma) (A, B): the rigid-body modes at |z| = 1
+    Q, S, R = Hs.T @ Hs, Hs.T @ Gs, Gs.T @ Gs + settings.force_weight / settings.force_scale**2 * np.eye(ns)
+    # discounted problem = undiscounted on sqrt(gamma) (A, B): the rigid-body modes at |z| = 1
+    root = math.sqrt(settings.discount)
     Ad, Bd = root * A, root * B
     P = solve_discrete_are(Ad, Bd, Q, R, s=S)
     K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad + S.T)
-    na, nd, nv = sensor_noise
+    na, nd, nv = settings.sensor_noise
     Rn = np.diag(np.concatenate([np.full(2 * ns, na), np.full(ns, nd), np.full(ns, nv)]) ** 2)
-    Ae = math.sqrt(estimator_scale) * A
-    Pe = solve_discrete_are(Ae.T, Cy.T, road_slope_rms**2 * W @ W.T, Rn)
+    Ae = math.sqrt(settings.estimator_scale) * A
+    Pe = solve_discrete_are(Ae.T, Cy.T, settings.road_slope_rms**2 * W @ W.T, Rn)
     L = Pe @ Cy.T @ np.linalg.inv(Cy @ Pe @ Cy.T + Rn)
-    decay = math.exp(-dt / damper_lag) if damper_lag > 0 else 0.0
-    mean = damper_lag / dt * (1 - decay) if damper_lag > 0 else 0.0
+    lag = settings.damper_lag
+    decay = math.exp(-dt / lag) if lag > 0 else 0.0
+    mean = lag / dt * (1 - decay) if lag > 0 else 0.0
     return dict(
         A=A,
         B=B,
@@ -349,8 +359,9 @@ def lqg_default_params(
 ) -> dict:
     """:func:`lqg_design` for a model file at step ``dt`` (s): minimising the Wk-weighted vertical
     acceleration of point ``seat`` (per ``output_scale`` m/s²) and the semi-active strokes (per
-    ``stroke_limit``, m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2;
-    ``weights`` overrides them). Float64 arrays."""
+    ``stroke_limit``, m), with the cost weights tuned on CabRide's roads (stroke 0.8, force 0.2).
+    ``weights``: other :class:`LqgSettings` fields by keyword (``stroke_weight=``, ``force_weight=``,
+    ``discount=``, ...), overriding those. Float64 arrays."""
     from . import comfort
 
     topo = model.topology
@@ -361,19 +372,15 @@ def lqg_default_params(
         )
     if not topo.semi_active or not topo.road_channels:
         raise ValueError(f"{model.source}: the LQG controller needs semi-active dampers and road channels")
+    settings = LqgSettings(
+        output_scale=output_scale,
+        stroke_scale=stroke_limit,
+        damper_lag=damper_lag,
+        **{"stroke_weight": 0.8, "force_weight": 0.2, **weights},
+    )
     import jax
 
     with jax.enable_x64(True):
         sys, disc = system(model, dt)
         row = np.asarray(sys.P[topo.point_names.index(seat), 2])
-        return lqg_design(
-            sys,
-            disc,
-            dt,
-            row,
-            comfort.design_discrete("Wk", dt),
-            output_scale=output_scale,
-            stroke_scale=stroke_limit,
-            damper_lag=damper_lag,
-            **{"stroke_weight": 0.8, "force_weight": 0.2, **weights},
-        )
+        return lqg_design(sys, disc, dt, row, comfort.design_discrete("Wk", dt), settings)

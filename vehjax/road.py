@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -211,20 +212,38 @@ def channels(profile_left, profile_right, ds, speed, x_tyre, y_tyre, t, s0=0.0):
     return channels_from_tracks(_sampled(profile_left, ds), _sampled(profile_right, ds), speed, x_tyre, y_tyre, t, s0)
 
 
+@dataclass(frozen=True)
+class Iso8608Options:
+    """How :func:`iso8608_channels` generates its road (the defaults are the project's roads).
+
+    ``ds``, ``band`` and ``fade_length`` are static (Python numbers); ``track_width`` may be traced.
+    """
+
+    ds: float = 0.05  # m: the profile's sample spacing (as in iso8608_profiles)
+    track_width: float = DEFAULT_TRACK_WIDTH  # m: between the wheel tracks, for isotropic_coherence
+    band: tuple[float, float] = DEFAULT_BAND  # cycles/m: (n_lo, n_hi), the synthesised band
+    fade_length: float = 5.0  # m: the travel over which the road fades in (> 0)
+
+    def __post_init__(self):
+        if not self.fade_length > 0:
+            raise ValueError(f"fade_length must be > 0 m, got {self.fade_length}")
+
+
+@dataclass(frozen=True)
+class _ChannelPlan:
+    """The static part of one :func:`iso8608_channels` call (hashable: one jit static argument)."""
+
+    dt: float  # s: the sample step
+    n_steps: int  # samples at t = k·dt, k = 0…n_steps
+    span: float  # m: max − min of x_tyre, the front tyre's start s0
+    fade_length: float  # m
+    n_samples: int  # the generated profile's length (even), samples at s = j·ds
+    ds: float  # m
+    band: tuple[float, float]  # cycles/m
+
+
 def iso8608_channels(
-    key,
-    road_class,
-    speed,
-    dt,
-    n_steps,
-    x_tyre,
-    y_tyre,
-    *,
-    ds=0.05,
-    track_width=DEFAULT_TRACK_WIDTH,
-    band=DEFAULT_BAND,
-    fade_length=5.0,
-    max_speed=None,
+    key, road_class, speed, dt, n_steps, x_tyre, y_tyre, *, max_speed=None, options: Iso8608Options = Iso8608Options()
 ):
     """ISO 8608 road channels at t = k·dt, k = 0…n_steps: shape (n_steps + 1, n_tyres).
 
@@ -234,11 +253,12 @@ def iso8608_channels(
         speed: m/s (may be traced if ``max_speed`` is given).
         dt, n_steps: time step (s) and number of steps (static).
         x_tyre, y_tyre: (n_tyres,) tyre positions (m, vehicle axes; static).
-        ds, track_width, band: as in :func:`iso8608_profiles`.
-        fade_length: travel (m) over which the road fades in.
         max_speed: the largest speed the call must cover (static; default ``speed``). It sets the
             generated length, so calls agree for a key only if they use the same ``max_speed``; a
             faster tyre runs off the end of the road, where the last sample is held.
+        options: :class:`Iso8608Options`: the sample spacing ``ds``, ``track_width`` and ``band``
+            (as in :func:`iso8608_profiles`) and ``fade_length``, the travel (m) over which the
+            road fades in.
 
     The road is generated from s = 0 over ``span + max_speed·n_steps·dt`` (span = max − min of
     ``x_tyre``) and the front tyre starts at ``s0 = span``, so the rear-most starts at s = 0. The
@@ -252,47 +272,50 @@ def iso8608_channels(
     are left out (the band's upper limit is ``min(band[1], 1/(2·speed·dt))``). At 100 Hz sampling
     that is 3 cycles/m at 60 km/h, wavelengths a tyre's contact patch filters out anyway.
     """
-    if fade_length <= 0:
-        raise ValueError(f"fade_length must be > 0 m, got {fade_length}")
     if np.size(x_tyre) == 0:
         raise ValueError("no road channels: the model has no mount with `road = ...` (nothing for a road to drive)")
+    ds = options.ds
     span = float(np.ptp(np.asarray(x_tyre, dtype=float)))
     v_max = float(np.max(np.asarray(speed))) if max_speed is None else float(max_speed)
-    n_samples = _n_samples(span + v_max * n_steps * dt + 2 * ds, ds)
-    static = dict(n_samples=n_samples, ds=float(ds), band=tuple(map(float, band)))
+    plan = _ChannelPlan(
+        dt=float(dt),
+        n_steps=n_steps,
+        span=span,
+        fade_length=float(options.fade_length),
+        n_samples=_n_samples(span + v_max * n_steps * dt + 2 * ds, ds),
+        ds=float(ds),
+        band=tuple(map(float, options.band)),
+    )
     return _iso8608_channels(
         key,
         iso8608_gd0(road_class),
         speed,
-        track_width,
+        options.track_width,
         jnp.asarray(x_tyre),
         jnp.asarray(y_tyre),
-        dt=float(dt),
-        n_steps=n_steps,
-        span=span,
-        fade_length=float(fade_length),
-        **static,
+        plan=plan,
     )
 
 
-@partial(jax.jit, static_argnames=("dt", "n_steps", "span", "fade_length", "n_samples", "ds", "band"))
-def _iso8608_channels(
-    key, gd0, speed, track_width, x_tyre, y_tyre, *, dt, n_steps, span, fade_length, n_samples, ds, band
-):
-    profiles = _profiles(key, gd0, track_width, 0.5 / (speed * dt), n_samples=n_samples, ds=ds, band=band)
-    s = ds * jnp.arange(n_samples)
+@partial(jax.jit, static_argnames=("plan",))
+def _iso8608_channels(key, gd0, speed, track_width, x_tyre, y_tyre, *, plan: _ChannelPlan):
+    ds, dt, span = plan.ds, plan.dt, plan.span
+    profiles = _profiles(key, gd0, track_width, 0.5 / (speed * dt), n_samples=plan.n_samples, ds=ds, band=plan.band)
+    s = ds * jnp.arange(plan.n_samples)
     s_fade = ds * (math.floor(span / ds) + 1)
-    profiles = profiles * step(s, 1.0, s_fade, fade_length)
-    t = dt * jnp.arange(n_steps + 1)
+    profiles = profiles * step(s, 1.0, s_fade, plan.fade_length)
+    t = dt * jnp.arange(plan.n_steps + 1)
     return channels(profiles[0], profiles[1], ds, speed, x_tyre, y_tyre, t, s0=span)
 
 
-def iso8608_channels_batch(keys, road_class, speed, dt, n_steps, x_tyre, y_tyre, *, max_speed=None, **kwargs):
+def iso8608_channels_batch(
+    keys, road_class, speed, dt, n_steps, x_tyre, y_tyre, *, max_speed=None, options: Iso8608Options = Iso8608Options()
+):
     """:func:`iso8608_channels` for a batch: (B, n_steps + 1, n_tyres), one road per key.
 
     ``road_class`` and ``speed`` are scalars or (B,) (letters as a list), so sub-environments can
     differ in class and speed in one jitted call; ``max_speed`` (static) defaults to max(speed) and
-    must be given when ``speed`` is traced. Other keywords as for :func:`iso8608_channels`.
+    must be given when ``speed`` is traced. ``options`` as for :func:`iso8608_channels`.
     """
     batch = keys.shape[0]
     gd0 = jnp.broadcast_to(jnp.asarray(iso8608_gd0(road_class)), (batch,))
@@ -300,7 +323,7 @@ def iso8608_channels_batch(keys, road_class, speed, dt, n_steps, x_tyre, y_tyre,
     v_max = float(np.max(np.asarray(speed))) if max_speed is None else float(max_speed)
 
     def one(key, g, s):
-        return iso8608_channels(key, g, s, dt, n_steps, x_tyre, y_tyre, max_speed=v_max, **kwargs)
+        return iso8608_channels(key, g, s, dt, n_steps, x_tyre, y_tyre, max_speed=v_max, options=options)
 
     return jax.vmap(one)(keys, gd0, v)
 
