@@ -14,11 +14,11 @@ import numpy as np
 
 from vehjax.bench import Row, Settings, measure, slowdown, target_rows
 
-from .sb3 import CabRideVecEnv  # (importing envs.bench imports envs, which registers CabRide-v0)
-
 
 def bench_env(s: Settings) -> list[Row]:
-    import gymnasium as gym
+    import gymnasium as gym  # (importing envs.bench imported envs, which registers CabRide-v0)
+
+    from .sb3 import CabRideVecEnv  # here: without Stable-Baselines3 the runner skips this group
 
     rows: list[Row] = []
     rng = np.random.default_rng(0)

@@ -116,6 +116,7 @@ _step = jax.jit(core.step, static_argnums=0, donate_argnums=2)
 _vreset = jax.jit(jax.vmap(core.reset, in_axes=(None, None, 0, 0, 0)), static_argnums=0)
 _vstep = jax.jit(jax.vmap(core.step, in_axes=(None, None, 0, 0)), static_argnums=0, donate_argnums=2)
 _vselect = jax.jit(_select, donate_argnums=2)
+_vobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, None, 0)), static_argnums=0)
 
 
 def _info_dict(info: core.StepInfo) -> dict:
@@ -240,19 +241,28 @@ class CabRideVectorEnv(VectorEnv):
             infos.append(info)
         return jnp.asarray(keys), jnp.asarray(gd0), jnp.asarray(speed), infos
 
-    def _reset_where(self, mask: np.ndarray, options=None):
-        """Reset the sub-envs of ``mask`` (the others keep their state): the whole batch's
-        observations (new where reset) and the reset ones' draw infos. The one autoreset of both
-        modes, of ``reset_mask`` and of the SB3 adapter."""
+    def _reset_where(self, mask: np.ndarray, obs: np.ndarray | None, options=None):
+        """Reset the sub-envs of ``mask`` (the others keep their state) and write their first
+        observations into the rows of ``obs`` (the batch's current observations; None: every
+        sub-env resets); returns the observations and the reset sub-envs' draws (Gymnasium vector
+        infos: an array per key over every sub-env, with its ``_key`` mask). The one autoreset of
+        both modes, of ``reset_mask`` and of the SB3 adapter."""
         which = np.flatnonzero(mask)
-        keys, gd0, speed, infos = self._draw(which, options)
-        obs, state = _vreset(self.core_spec, self.params, keys, gd0, speed)
+        keys, gd0, speed, draws = self._draw(which, options)
+        new_obs, state = _vreset(self.core_spec, self.params, keys, gd0, speed)
         if self._state is None or mask.all():
-            self._state = state
+            self._state, obs = state, np.array(new_obs)
         else:
             self._state = _vselect(jnp.asarray(mask), state, self._state)
+            obs[mask] = np.asarray(new_obs)[mask]
         self._needs_reset[mask] = False
-        return np.asarray(obs), infos
+        infos = {}
+        for k in draws[0]:
+            values = [d[k] for d in draws]
+            column = np.zeros(self.num_envs, np.asarray(values).dtype)
+            column[which] = values
+            infos[k], infos[f"_{k}"] = column, mask.copy()
+        return obs, infos
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         options = dict(options or {})
@@ -265,14 +275,14 @@ class CabRideVectorEnv(VectorEnv):
         if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
             raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},) with a True")
         if seed is not None:
-            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+            seeds = [int(seed) + i for i in range(self.num_envs)] if np.ndim(seed) == 0 else list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: expected {self.num_envs} seeds, got {len(seeds)}")
             for i in np.flatnonzero(mask):
                 if seeds[i] is not None:
                     self._rngs[i] = seeding.np_random(seeds[i])[0]
-        obs, infos = self._reset_where(mask, options)
-        return np.array(obs), {k: np.array([i[k] for i in infos]) for k in infos[0]}
+        current = None if mask.all() else np.array(_vobservation(self.core_spec, self.params, self._state))
+        return self._reset_where(mask, current, options)
 
     def step(self, actions):
         if self._state is None:
@@ -280,25 +290,34 @@ class CabRideVectorEnv(VectorEnv):
         a = check_action(actions, self.core_spec.n_dampers)
         if a.shape != (self.num_envs, self.core_spec.n_dampers):
             raise ValueError(f"actions must have shape {(self.num_envs, self.core_spec.n_dampers)}, got {a.shape}")
-        obs, self._state, reward, truncated, info = _vstep(self.core_spec, self.params, self._state, jnp.asarray(a))
-        obs, reward, truncated = np.array(obs), np.array(reward), np.array(truncated)
+        obs, reward, truncated, info, final = self._step_and_autoreset(a)
         infos = {
             "weighted_acceleration": np.array(info.weighted_acceleration),
             "running_weighted_rms": np.array(info.running_weighted_rms),
             "diverged": np.array(info.diverged),
         }
+        if final is not None:
+            infos["final_obs"], infos["_final_obs"] = final, truncated.copy()
+        return obs, reward, np.zeros(self.num_envs, bool), truncated, infos
+
+    def _step_and_autoreset(self, actions: np.ndarray):
+        """Step every sub-env with checked actions, then autoreset by the mode: ``(obs, reward,
+        truncated, info, final_obs)`` (NumPy but ``info``, the step's :class:`~envs.core.StepInfo`;
+        ``final_obs`` the ended episodes' last observations under SAME_STEP, else None)."""
+        obs, self._state, reward, truncated, info = _vstep(
+            self.core_spec, self.params, self._state, jnp.asarray(actions)
+        )
+        obs, reward, truncated = np.array(obs), np.array(reward), np.array(truncated)
+        final = None
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
             if truncated.any():
-                infos["final_obs"], infos["_final_obs"] = obs.copy(), truncated.copy()
-                obs_r, _ = self._reset_where(truncated)
-                obs[truncated] = obs_r[truncated]
-        elif self._needs_reset.any():
-            ended = self._needs_reset.copy()
-            obs_r, _ = self._reset_where(ended)
-            obs[ended] = obs_r[ended]
-            reward[ended] = 0.0
-            truncated[ended] = False
-            self._needs_reset = truncated.copy()
+                final = obs.copy()
+                obs, _ = self._reset_where(truncated, obs)
         else:
+            ended = self._needs_reset.copy()
+            if ended.any():
+                obs, _ = self._reset_where(ended, obs)
+                reward[ended] = 0.0
+                truncated[ended] = False
             self._needs_reset = truncated.copy()
-        return obs, reward, np.zeros(self.num_envs, bool), truncated, infos
+        return obs, reward, truncated, info, final

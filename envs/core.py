@@ -1,7 +1,8 @@
 r"""CabRide: the pure-JAX core of the semi-active cab-damping environment (gymnax style).
 
-Everything here is a pure function of ``(params, state, …)`` with a static :class:`CabRideConfig`,
-so one episode step or reset of N environments is one ``jit(vmap(...))`` call. The Gymnasium
+Everything here is a pure function of ``(spec, params, state, …)``: a static :class:`EnvSpec` (the
+:class:`CabRideConfig` less its reward weights, and the model's sizes) and array ``params``, so
+one episode step or reset of N environments is one ``jit(vmap(...))`` call. The Gymnasium
 classes in :mod:`envs.cabride` and the SB3 adapter in :mod:`envs.sb3` are thin shells over it.
 
 Episode. A new ISO 8608 road (class drawn from ``road_classes``) at a speed drawn from
@@ -173,8 +174,9 @@ class RewardWeights(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
-    """The static part of one CabRide instance: its config (:meth:`CabRideConfig.static`) and the
-    model's geometry and sizes."""
+    """The static part of one CabRide instance: its config (:meth:`CabRideConfig.static`: the reward
+    weights are None here, read them from ``EnvParams.reward``; the full config is the shells'
+    ``config``) and the model's geometry and sizes."""
 
     config: CabRideConfig
     x_tyre: tuple[float, ...]  # road channel positions (m), for the road's wheelbase delays
@@ -196,7 +198,11 @@ class EnvSpec:
     @property
     def estimates(self) -> bool:
         """Whether the step runs the Kalman estimator (the observation or the action reads it)."""
-        return OBSERVATIONS[self.config.observation].estimated or ACTIONS[self.config.action].estimated
+        return _estimates(self.config)
+
+
+def _estimates(config: CabRideConfig) -> bool:
+    return OBSERVATIONS[config.observation].estimated or ACTIONS[config.action].estimated
 
 
 class EnvParams(NamedTuple):
@@ -302,8 +308,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         )
         seat_rows = np.asarray(sys64.P[seat])
         mats64 = step_matrices(sys64, disc64, config.dt)
-        estimates = OBSERVATIONS[config.observation].estimated or ACTIONS[config.action].estimated
-        lqg = design_lqg(config, model, a_ref) if estimates else {}
+        lqg = design_lqg(config, model, a_ref) if _estimates(config) else {}
         if config.lqg_gain:
             lqg["K"] = load_lqg_gain(config.lqg_gain, lqg["K"].shape)
     n = topo.n_dof

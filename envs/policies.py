@@ -1,13 +1,13 @@
 """Reference policies for CabRide: the classic semi-active laws of :mod:`vehjax.control` acting on
-the same (estimated) sensor signals as a learned policy, with the SB3 ``predict`` shape, so one
-evaluation loop runs them all.
+the same (estimated) sensor signals as a learned policy.
 
 Each law is a pure policy of :func:`envs.core.rollout`'s protocol, ``policy(policy_params, obs,
 policy_state, key) -> (action, policy_state)``: :func:`reference` (the gains as its parameters),
 :func:`lqg` (the design's arrays as its parameters, its Kalman filter's state as its state,
-:func:`lqg_init`), :func:`open_loop` (a fixed action sequence) and :func:`zero`.
-:class:`ReferencePolicy` and :class:`LqgPolicy` are stateful shells over them with the SB3
-``predict`` shape and a batched ``act(obs)``.
+:func:`lqg_init`), :func:`open_loop` (a fixed action sequence) and :func:`zero`; evaluation,
+tuning and fitting run them all in one rollout. For stepping a Gymnasium env by hand,
+:class:`ReferencePolicy` (SB3's ``predict(obs)``) and :class:`LqgPolicy` (``policy(obs)`` on a
+batch, its filter's state inside) wrap the same laws (:func:`policy_action`, :func:`lqg_action`).
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ class CabRideVecEnv(VecEnv):
         seeds = self._seeds if any(s is not None for s in self._seeds) else None
         options = self._options[0] if self._options and self._options[0] else None
         obs, info = self.venv.reset(seed=seeds, options=options)
-        self.reset_infos = [{k: v[i] for k, v in info.items()} for i in range(self.num_envs)]
+        self.reset_infos = [{k: v[i] for k, v in info.items() if not k.startswith("_")} for i in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -42,15 +42,17 @@ class CabRideVecEnv(VecEnv):
         self._actions = check_action(actions, self.venv.core_spec.n_dampers).reshape(self.num_envs, -1)
 
     def step_wait(self):
-        obs, reward, _, done, info = self.venv.step(self._actions)
+        obs, reward, done, info, final = self.venv._step_and_autoreset(self._actions)
         infos = [{} for _ in range(self.num_envs)]
-        for i in np.flatnonzero(done):
-            infos[i] = {
-                "terminal_observation": info["final_obs"][i],
-                "TimeLimit.truncated": True,
-                "diverged": bool(info["diverged"][i]),
-                "episode_weighted_rms": float(info["running_weighted_rms"][i]),
-            }
+        if final is not None:
+            diverged, rms = np.asarray(info.diverged), np.asarray(info.running_weighted_rms)
+            for i in np.flatnonzero(done):
+                infos[i] = {
+                    "terminal_observation": final[i],
+                    "TimeLimit.truncated": True,
+                    "diverged": bool(diverged[i]),
+                    "episode_weighted_rms": float(rms[i]),
+                }
         return obs, reward, done, infos
 
     def close(self) -> None:

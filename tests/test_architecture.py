@@ -92,25 +92,39 @@ def test_cycle_finder_finds_a_cycle():
 
 PRIVATE_ENVS_NAME = re.compile(
     r"\benvs(?:\.\w+)*\.(_[A-Za-z0-9]\w*)"  # envs.core._correct, envs.cabride._Compiled
-    r"|\bfrom\s+envs(?:\.\w+)*\s+import\s+\(?[^)\n]*\b(_\w+)"  # from envs.core import _x
-    r"|\.(_fn|_state|_draw|_rngs|_sampler|_needs_reset)\b"  # the shells' private members
+    r"|\bfrom\s+envs(?:\.\w+)*\s+import\s+\([^)]*?\b(_[A-Za-z0-9]\w*)"  # from envs.core import (..., _x)
+    r"|\bfrom\s+envs(?:\.\w+)*\s+import\s+[^\n(]*?\b(_[A-Za-z0-9]\w*)"  # from envs.core import a, _x
+    r"|\b(?:core|cabride|policies|sb3|render)\.(_[A-Za-z0-9]\w*)"  # after `from envs import core`
+    r"|\.(_fn|_state|_draw|_rngs|_sampler|_needs_reset|_reset_where|_renderer)\b"  # the shells' private members
     r"|\bspec_\b"
 )
+
+
+def _project_files():
+    """The repository's tracked files (README, docs, tests, code), else every file but caches."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        return [ROOT / line for line in out.splitlines()]
+    except (OSError, subprocess.CalledProcessError):
+        skip = {".git", "runs", ".venv", "build"}
+        return [p for p in ROOT.rglob("*") if not skip & set(p.relative_to(ROOT).parts)]
 
 
 def test_no_private_envs_names_outside_envs():
     """Outside ``envs/`` (tests, training, the library, README and docs), nothing reaches into the
     environment's private members."""
-    files = [p for p in ROOT.rglob("*") if p.suffix in (".py", ".md") and p.is_file()]
-    files = [
-        p for p in files if not {"envs", ".git"} & set(p.relative_to(ROOT).parts[:1]) and p.name != Path(__file__).name
-    ]
+    files = [p for p in _project_files() if p.suffix in (".py", ".md") and p.is_file()]
+    files = [p for p in files if p.relative_to(ROOT).parts[0] != "envs" and p.name != Path(__file__).name]
+    assert any(p.name == "README.md" for p in files) and any(p.parts[-2] == "train" for p in files)
     offenders = []
     for path in files:
-        for i, line in enumerate(path.read_text().splitlines(), 1):
-            m = PRIVATE_ENVS_NAME.search(line)
-            if m and not line.lstrip().startswith("#"):
-                offenders.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()}")
+        text = path.read_text()
+        for m in PRIVATE_ENVS_NAME.finditer(text):
+            line = text[text.rfind("\n", 0, m.start()) + 1 : text.find("\n", m.start())]
+            if not line.lstrip().startswith("#"):
+                offenders.append(f"{path.relative_to(ROOT)}: {line.strip()}")
     assert offenders == []
 
 
@@ -125,14 +139,23 @@ def test_private_name_pattern_catches_the_old_uses():
         "v._draw(ended)",
     ):
         assert PRIVATE_ENVS_NAME.search(line), line
-    for line in ("env.unwrapped.params", "venv.core_spec", "from envs.core import step"):
+    for line in (
+        "env.unwrapped.params",
+        "venv.core_spec",
+        "from envs.core import step",
+        "envs.__file__",
+        "from envs.core import (\n    step,\n)\nx = _local",
+    ):
         assert not PRIVATE_ENVS_NAME.search(line), line
 
 
 def test_layers_import_downwards():
-    """The library imports nothing of the environments or training; the environments nothing of training."""
+    """The library imports nothing of the environments or training; the environments nothing of
+    training; nothing imports the training script ``train.__main__``."""
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
+    assert "envs.core" in graph["train.evaluate"] and "vehjax.simulate" in graph["vehjax.control"]
+    assert [name for name, deps in graph.items() if "train.__main__" in deps] == []
     for name, deps in graph.items():
         top = name.split(".")[0]
         above = {"vehjax": ("envs", "train"), "envs": ("train",), "train": ()}[top]

@@ -114,7 +114,7 @@ def test_tuning_gives_the_figures_before():
     config = make_config(duration=2.0)
     spec, params = core.make(config)
     roads = roads_spread(config, 3)
-    for name in ("skyhook", "lqg"):
+    for name in ("passive", "skyhook", "hybrid", "lqg"):
         ref = REFERENCE["tune"][name]
         grid = {k: np.asarray(v) for k, v in ref["grid"].items()}
         got = tune_baselines.grid_search(spec, params, name, grid, roads)
@@ -218,12 +218,46 @@ def test_vector_env_reset_mask_resets_only_those():
     obs, _ = vec.reset(seed=5)
     for _ in range(5):
         vec.step(np.zeros((3, 4), np.float32))
+    obs, *_ = vec.step(np.zeros((3, 4), np.float32))
     before = jax.tree_util.tree_map(np.asarray, vec.state)
     mask = np.array([False, True, False])
     obs2, info = vec.reset(options={"reset_mask": mask})
     after = jax.tree_util.tree_map(np.asarray, vec.state)
-    assert list(after.k) == [5, 0, 5] and obs2.flags.writeable
+    assert list(after.k) == [6, 0, 6] and obs2.flags.writeable
     np.testing.assert_array_equal(after.sim.x[[0, 2]], before.sim.x[[0, 2]])
-    assert len(info["road_seed"]) == 1
+    np.testing.assert_array_equal(obs2[[0, 2]], obs[[0, 2]])  # the others' observations as they were
+    assert not np.array_equal(obs2[1], obs[1])
+    # Gymnasium vector infos: one entry per sub-env, with its mask
+    assert info["road_seed"].shape == (3,) and list(info["_road_seed"]) == [False, True, False]
+    assert info["road_seed"][1] >= 100_000  # a random draw: above the named road sets' seeds
     with pytest.raises(ValueError, match="reset_mask"):
         vec.reset(options={"reset_mask": np.zeros(3, bool)})
+
+
+def test_same_step_autoreset_returns_the_new_episode_and_the_final_observation():
+    """SAME_STEP (the SB3 adapter's mode): the step that ends an episode returns the next one's first
+    observation, the last one in info["final_obs"]; NEXT_STEP returns the last one and resets on
+    the next step, with reward 0."""
+    from gymnasium.vector import AutoresetMode
+
+    from envs.cabride import CabRideVectorEnv
+
+    same = CabRideVectorEnv(num_envs=2, duration=0.05, autoreset_mode=AutoresetMode.SAME_STEP)
+    nxt = CabRideVectorEnv(num_envs=2, duration=0.05)
+    a = np.zeros((2, 4), np.float32)
+    o_same, _ = same.reset(seed=1)
+    o_next, _ = nxt.reset(seed=1)
+    np.testing.assert_array_equal(o_same, o_next)
+    for _ in range(4):
+        o_same, r_same, _, t_same, _ = same.step(a)
+        o_next, r_next, _, t_next, _ = nxt.step(a)
+        assert not t_same.any() and not t_next.any()
+        np.testing.assert_array_equal(o_same, o_next)
+    o_same, r_same, _, t_same, info = same.step(a)
+    o_next, r_next, _, t_next, _ = nxt.step(a)
+    assert t_same.all() and t_next.all() and np.array_equal(r_same, r_next)
+    np.testing.assert_array_equal(info["final_obs"], o_next)  # the episodes' last observations
+    assert info["_final_obs"].all() and list(np.asarray(same.state.k)) == [0, 0]
+    o_after, r_after, _, t_after, _ = nxt.step(a)  # NEXT_STEP: now the reset
+    assert np.all(r_after == 0) and not t_after.any()
+    np.testing.assert_array_equal(o_after, o_same)  # the same new episodes (same generators)

@@ -16,7 +16,9 @@ def targets(result: dict) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    return bench.main(argv, prog="python -m train.bench", groups=GROUPS, checks=targets)
+    return bench.main(
+        argv, prog="python -m train.bench", groups=GROUPS, checks=targets, description=__doc__.split("\n\n")[0]
+    )
 
 
 if __name__ == "__main__":

@@ -34,9 +34,23 @@ LQG_FITTED = HERE / "lqg_fitted.json"  # python -m train.fit_gain
 EVALUATION_SEEDS = range(1000, 10_000)
 TUNING_SEEDS = range(10_000, 20_000)
 FITTING_SEEDS = range(20_000, 30_000)
-assert max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop) <= RESERVED_ROAD_SEEDS
+if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop) > RESERVED_ROAD_SEEDS:
+    raise RuntimeError("train.common: a named road set reaches the seeds the environment draws at random")
 
 EVALUATION_CLASSES, EVALUATION_SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)  # km/h
+
+
+def seeds_in(seeds, named: range, what: str) -> list[int]:
+    """``seeds`` as a list, a clear ``ValueError`` if any lies outside the named set ``named``
+    (``what``: its name), so the sets stay disjoint."""
+    seeds = [int(s) for s in seeds]
+    outside = [s for s in seeds if s not in named]
+    if outside:
+        raise ValueError(
+            f"{what} road seeds must lie in {named.start}-{named.stop - 1} (the {what} set; the other ranges belong "
+            f"to the other sets, train.common), got {outside[:5]}"
+        )
+    return seeds
 
 
 def tuned_controllers(path: Path = TUNED_BASELINES) -> dict:
@@ -79,7 +93,7 @@ def _roads(config: core.CabRideConfig, options: list[dict]) -> Roads:
 
 def roads_by_seed(config: core.CabRideConfig, seeds) -> Roads:
     """Seed s: road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3) mod 3 (the
-    evaluation's roads, and the fitting's)."""
+    evaluation's roads, and the fitting's; callers check their seeds with :func:`seeds_in`)."""
     return _roads(
         config,
         [
@@ -100,15 +114,30 @@ def roads_spread(config: core.CabRideConfig, n_roads: int, first_seed: int = TUN
     )
 
 
-def episodes(spec, params, policy, policy_params, policy_state, keys, gd0, speed, *, per_road=False, keep_states=False):
+def episodes(
+    spec,
+    params,
+    policy,
+    policy_params,
+    policy_state,
+    keys,
+    gd0,
+    speed,
+    *,
+    per_road=False,
+    keep_states=False,
+    policy_key=None,
+):
     """Pure: one :func:`envs.core.rollout` per road from its reset (a batched :class:`envs.core.Rollout`).
-    ``per_road``: ``policy_params`` has a leading road axis (else every road shares them)."""
+    ``per_road``: ``policy_params`` has a leading road axis (else every road shares them);
+    ``policy_key``: split into one key per road for a stochastic policy (default ``PRNGKey(0)``)."""
+    policy_keys = jax.random.split(jax.random.PRNGKey(0) if policy_key is None else policy_key, keys.shape[0])
 
-    def one(pp, key, g, s):
+    def one(pp, key, g, s, pkey):
         obs, state = core.reset(spec, params, key, g, s)
-        return core.rollout(spec, params, policy, pp, policy_state, obs, state, keep_states=keep_states)
+        return core.rollout(spec, params, policy, pp, policy_state, obs, state, pkey, keep_states=keep_states)
 
-    return jax.vmap(one, in_axes=(0 if per_road else None, 0, 0, 0))(policy_params, keys, gd0, speed)
+    return jax.vmap(one, in_axes=(0 if per_road else None, 0, 0, 0, 0))(policy_params, keys, gd0, speed, policy_keys)
 
 
 # spec and policy static, everything else traced: params passed, not compiled in as constants

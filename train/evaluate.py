@@ -49,7 +49,16 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import comfort
 
-from .common import LQG_FITTED, TUNED_BASELINES, Roads, roads_by_seed, run_episodes, tuned_controllers
+from .common import (
+    EVALUATION_SEEDS,
+    LQG_FITTED,
+    TUNED_BASELINES,
+    Roads,
+    roads_by_seed,
+    run_episodes,
+    seeds_in,
+    tuned_controllers,
+)
 from .optim import adam_keep_best
 from .sb3_policy import from_sb3
 
@@ -261,7 +270,7 @@ def evaluate(
     _, spec, params = core.make_cached(config)
     if learned is not None:
         learned.check(spec)  # (the action options do not change the observation)
-    roads = roads_by_seed(config, seeds)
+    roads = roads_by_seed(config, seeds_in(seeds, EVALUATION_SEEDS, "evaluation"))
     acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path)
     if learned is not None:
         # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)

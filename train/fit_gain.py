@@ -52,6 +52,8 @@ def fit(config, roads=64, iters=60, lr=0.01, log=print):
     of ``lr`` times the mean |K| of the start. Returns ``(K, K0, costs)``: the best and the starting
     gain (float32) and J per iteration."""
     _, spec, params = core.make_cached(config)
+    if not 1 <= roads <= len(FITTING_SEEDS):
+        raise ValueError(f"--roads must be 1 to {len(FITTING_SEEDS)} (the fitting set's seeds), got {roads}")
     train_roads = roads_by_seed(config, FITTING_SEEDS[:roads])
     value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, train_roads)))
     K0 = params.lqg["K"]
@@ -97,7 +99,13 @@ def main(argv=None) -> int:
         stroke_penalty=args.stroke_penalty,
     )
     t0 = time.perf_counter()
-    K, K0, costs = fit(config, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr))
+    try:
+        K, K0, costs = fit(
+            config, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr)
+        )
+    except ValueError as err:
+        print(f"fit_gain: error: {err}", file=sys.stderr)
+        return 2
     result = {
         "K": K.tolist(),
         "lqg_weights": weights,

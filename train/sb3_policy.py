@@ -31,10 +31,17 @@ def _mlp(sequential) -> tuple[list, str]:
         elif kind in ACTIVATIONS:
             acts.add(kind)
         else:
-            raise ValueError(f"cannot run a policy layer of type {kind} in JAX (Linear, Tanh, ReLU only)")
+            raise ValueError(
+                f"cannot run a policy layer of type {kind} in JAX (an MlpPolicy of Linear layers and Tanh or ReLU only)"
+            )
     if len(acts) > 1:
         raise ValueError(f"cannot run a policy mixing activations {sorted(acts)} in JAX")
     return layers, acts.pop() if acts else "Tanh"
+
+
+def _check_flatten(extractor, name: str) -> None:
+    if type(extractor).__name__ != "FlattenExtractor":
+        raise ValueError(f"cannot run a {name} policy with a features extractor other than FlattenExtractor in JAX")
 
 
 def from_sb3(algo, vecnormalize=None):
@@ -45,13 +52,17 @@ def from_sb3(algo, vecnormalize=None):
     low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     if isinstance(algo, PPO):
         pol = algo.policy
-        if type(pol.features_extractor).__name__ != "FlattenExtractor":
-            raise ValueError("cannot run a PPO policy with a features extractor other than FlattenExtractor in JAX")
+        _check_flatten(pol.features_extractor, "PPO")
+        if pol.squash_output or getattr(pol, "use_sde", False):
+            raise ValueError("cannot run a PPO policy with gSDE or squashed output in JAX")
         hidden, act = _mlp(pol.mlp_extractor.policy_net)
         out = _mlp([pol.action_net])[0][0]
         squash = False
     elif isinstance(algo, SAC):
         actor = algo.policy.actor
+        _check_flatten(actor.features_extractor, "SAC")
+        if getattr(actor, "use_sde", False):
+            raise ValueError("cannot run a SAC policy with gSDE in JAX")
         hidden, act = _mlp(actor.latent_pi)
         out = _mlp([actor.mu])[0][0]
         squash = True

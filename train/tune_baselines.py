@@ -29,7 +29,7 @@ import numpy as np
 from envs import core, policies
 from envs.cabride import make_config
 
-from .common import TUNED_BASELINES, Roads, episodes, roads_spread
+from .common import TUNED_BASELINES, TUNING_SEEDS, Roads, episodes, roads_spread
 
 
 def episode_scores(spec, params, policy, policy_params, policy_state, roads: Roads):
@@ -86,6 +86,8 @@ def grids(params, n: int) -> dict:
 
 def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=print) -> dict:
     spec, params = core.make(config)
+    if not 1 <= n_roads <= len(TUNING_SEEDS):
+        raise ValueError(f"--roads must be 1 to {len(TUNING_SEEDS)} (the tuning set's seeds), got {n_roads}")
     roads = roads_spread(config, n_roads)
     result = {
         "config": {

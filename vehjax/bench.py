@@ -105,7 +105,7 @@ class Settings:
     steps: int  # simulated steps per run
     numpy_loop_max_envs: int  # the NumPy loop is timed on at most this many environments, then scaled
     numpy_vector_sizes: tuple[int, ...]
-    env_sizes: tuple[int, ...]
+    env_sizes: tuple[int, ...]  # these four: the environments' rows (envs.bench), which share the settings
     sync_n: int
     env_steps: int  # vector steps per timed sample
     sync_steps: int
@@ -801,7 +801,7 @@ def run(settings: Settings, progress=None, only: Sequence[str] | None = None, gr
         t0 = time.perf_counter()
         try:
             rows += fn(settings)
-        except ImportError as e:  # gymnasium / SB3 / scipy are optional dependencies of vehjax
+        except ImportError as e:  # a group's optional dependencies (scipy; gymnasium and SB3 for envs.bench)
             say(f"  skipped: {e}")
             continue
         say(f"  {time.perf_counter() - t0:.0f} s")
@@ -937,12 +937,14 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None, prog: str = "python -m vehjax.bench", groups: dict | None = None, checks=None) -> int:
+def main(
+    argv=None, prog: str = "python -m vehjax.bench", groups: dict | None = None, checks=None, description=None
+) -> int:
     """The command line of a benchmark of ``groups`` (default :data:`GROUPS`) whose targets
     ``checks(result)`` reads off its rows (default :func:`targets`)."""
     groups = GROUPS if groups is None else groups
     checks = targets if checks is None else checks
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog, description=description or __doc__.split("\n\n")[0])
     parser.add_argument(
         "--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers"
     )

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import bumpstop
 from .assembly import (
     _quadratic,
     as_jax,
@@ -81,6 +82,24 @@ class LinearSystem(NamedTuple):
     P: jnp.ndarray  # (n_points, 3, n) point displacement in vehicle axes
     B: jnp.ndarray  # (n_mounts, 3, n) mount elongation along local axes
     lift: jnp.ndarray  # (n_mounts, 3, n_road) elongation per m of road displacement (negative)
+    bs: jnp.ndarray  # (nst, n) bump-stop stroke rows: s = bs @ q - ls @ u
+    ls: jnp.ndarray  # (nst, n_road)
+    stop: dict  # the stops' params["bump_stop"] (vehjax.bumpstop), each leaf with a leading nst axis
+
+
+def _stop_params(topology: Topology, params: dict, dtype) -> dict:
+    """``params["bump_stop"]``, or empty arrays for a model without stops (hand-made pytrees may
+    leave the group out)."""
+    if topology.bump_stops:
+        return dict(params["bump_stop"])
+    empty = jnp.zeros((0,), dtype)
+    return {
+        "compression": empty,
+        "rebound": empty,
+        "damping": empty,
+        "curve_p": jnp.zeros((0, 2), dtype),
+        "curve_f": jnp.zeros((0, 2), dtype),
+    }
 
 
 def linear_system(topology: Topology, params: dict) -> LinearSystem:
@@ -96,6 +115,7 @@ def linear_system(topology: Topology, params: dict) -> LinearSystem:
     if topology.gravity:
         K = K + gravity_stiffness(topology, params, B, K)
     M = mass_matrix(topology, params)
+    stops = np.array([[st.mount, st.axis] for st in topology.bump_stops], dtype=int).reshape(-1, 2)
     return LinearSystem(
         M=M,
         Minv=jnp.linalg.inv(M),
@@ -112,6 +132,9 @@ def linear_system(topology: Topology, params: dict) -> LinearSystem:
         P=point_jacobians(topology, params),
         B=B,
         lift=lift,
+        bs=B[stops[:, 0], stops[:, 1]],
+        ls=-lift[stops[:, 0], stops[:, 1]],
+        stop=_stop_params(topology, params, M.dtype),
     )
 
 
@@ -126,6 +149,8 @@ class Discrete(NamedTuple):
     E1: jnp.ndarray  # (2n, ns) coefficient of g_{k+1}^-
     V: jnp.ndarray  # (ns, 2n) damper relative velocity from the state
     S: jnp.ndarray  # (ns, ns) V @ E1
+    Es0: jnp.ndarray  # (2n, nst) coefficient of the bump stops' forces h_k^+
+    Es1: jnp.ndarray  # (2n, nst) coefficient of h_{k+1}^-
 
 
 _TAYLOR_THETA = 1.0  # scale A dt down to this 1-norm, then square back
@@ -210,7 +235,19 @@ def discretize(sys: LinearSystem, dt: float) -> Discrete:
     E = jnp.concatenate([jnp.zeros((n, sys.b.shape[0]), dtype), -Minv @ sys.b.T])
     V = jnp.concatenate([jnp.zeros_like(sys.b), sys.b], axis=1)
     E1 = G1 @ E
-    return Discrete(Phi=Phi, Gu0=(G0 - G1) @ Bu, Gu1=G1 @ Bu, Gv=G0 @ Bv, E0=(G0 - G1) @ E, E1=E1, V=V, S=V @ E1)
+    Es = jnp.concatenate([jnp.zeros((n, sys.bs.shape[0]), dtype), -Minv @ sys.bs.T])
+    return Discrete(
+        Phi=Phi,
+        Gu0=(G0 - G1) @ Bu,
+        Gu1=G1 @ Bu,
+        Gv=G0 @ Bv,
+        E0=(G0 - G1) @ E,
+        E1=E1,
+        V=V,
+        S=V @ E1,
+        Es0=(G0 - G1) @ Es,
+        Es1=G1 @ Es,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("topology", "dt"))
@@ -304,7 +341,16 @@ def accelerations(sys: LinearSystem, x, u, udot, c):
     q, qd = x[:n], x[n:]
     g = (c - sys.c_nom) * (sys.b @ qd - sys.l @ udot)
     force = -sys.K @ q - sys.C @ qd + sys.Kr @ u + sys.Cr @ udot - sys.b.T @ g
+    if sys.bs.shape[0]:
+        force = force - sys.bs.T @ stop_forces(sys, x, u, udot)
     return sys.Minv @ force
+
+
+def stop_forces(sys: LinearSystem, x, u, udot):
+    """The bump stops' forces resisting extension h (nst,) (N; :func:`vehjax.bumpstop.force`) at
+    state x, road u and road slope udot."""
+    n = sys.M.shape[0]
+    return bumpstop.force(sys.stop, sys.bs @ x[:n] - sys.ls @ u, sys.bs @ x[n:] - sys.ls @ udot)
 
 
 def observe(sys: LinearSystem, config: SimConfig, state: SimState, u) -> Observation:
@@ -457,6 +503,8 @@ def _input_row(lT, x, vx, u0, udot, dc0, dc1):
 
 def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     """:func:`step` with the coefficients (c0, c1) of the step given."""
+    if sys.bs.shape[0]:
+        return _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1)
     dt = config.dt
     m = disc.Phi.shape[0]
     ns = sys.b.shape[0]
@@ -482,6 +530,72 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
             v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
     else:  # not tracked
         a_end = v_est = jnp.full_like(state.a_end, jnp.nan)
+    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
+
+
+STOP_NEWTON_ITERATIONS = 6  # per step: a piecewise-linear stop law settles in a few (tests/test_bumpstop_sim.py)
+
+
+def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
+    r""":func:`_advance` for a model with bump stops. Their forces h enter as the dampers'
+    deviations do, linear over the step between their values at both ends, the end one implicit:
+
+    .. math:: x_1 = y + E_1 w + E_{s1} h_1, \qquad h_1 = H(s_1, \dot s_1),
+
+    y holding everything known at the step's start (:math:`E_{s0} h_0` included), w = dc1 ⊙ V x1
+    the dampers' part (linear in x1) and H the stop law of :mod:`vehjax.bumpstop`, piecewise linear
+    in the end strokes and stroke rates, which are linear in h1. Newton's method on
+    :math:`h_1 - H(s_1(h_1), \dot s_1(h_1)) = 0` from :math:`h_0`, with H's slopes where it is,
+    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count: jit- and differentiable)."""
+    dt = config.dt
+    ns, nst = sys.b.shape[0], sys.bs.shape[0]
+    dtype = state.x.dtype
+    udot = (u1 - u0) / dt
+    dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
+    road_v = sys.l @ udot
+    h0 = stop_forces(sys, state.x, u0, udot)
+    g0 = dc0 * (disc.V @ state.x - road_v)
+    y = (
+        disc.Phi @ state.x
+        + disc.Gu0 @ u0
+        + disc.Gu1 @ u1
+        + disc.Gv @ udot
+        + disc.E0 @ g0
+        - disc.E1 @ (dc1 * road_v)
+        + disc.Es0 @ h0
+    )
+    # the dampers' part solved for any h1: V x1 = A^-1 (V y + V Es1 h1), A = I - S diag(dc1)
+    A = jnp.eye(ns, dtype=dtype) - disc.S * dc1[None, :]
+    Ainv = _small_solve(A, jnp.eye(ns, dtype=dtype))
+    x_0 = y + disc.E1 @ (dc1 * (Ainv @ (disc.V @ y)))  # x1 at h1 = 0
+    X_h = disc.Es1 + disc.E1 @ (dc1[:, None] * (Ainv @ (disc.V @ disc.Es1)))  # d x1 / d h1
+    rows = jnp.concatenate(
+        [jnp.concatenate([sys.bs, jnp.zeros_like(sys.bs)], 1), jnp.concatenate([jnp.zeros_like(sys.bs), sys.bs], 1)]
+    )  # [s1, ṡ1] + road terms
+    sig_0 = rows @ x_0 - jnp.concatenate([sys.ls @ u1, sys.ls @ udot])
+    sig_h = rows @ X_h
+    eye = jnp.eye(nst, dtype=dtype)
+
+    ones = jnp.ones(nst, dtype)
+
+    def newton(h, _):
+        sig = sig_0 + sig_h @ h
+        s, sd = sig[:nst], sig[nst:]
+        # H is elementwise per stop: its slopes in the stroke and the stroke rate, where it is
+        H, ds = jax.jvp(lambda a: bumpstop.force(sys.stop, a, sd), (s,), (ones,))
+        dsd = jax.jvp(lambda b: bumpstop.force(sys.stop, s, b), (sd,), (ones,))[1]
+        J = eye - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
+        return h - _small_solve(J, h - H), None
+
+    h1, _ = jax.lax.scan(newton, h0, None, length=STOP_NEWTON_ITERATIONS)
+    x1 = x_0 + X_h @ h1
+    z = disc.V @ x1
+    qdd = accelerations(sys, x1, u1, udot, c1)
+    a_end = damper_end_accelerations(sys, qdd)
+    v_est = state.v_est
+    if config.velocity_tau > 0:
+        alpha = jnp.exp(-dt / config.velocity_tau)
+        v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
@@ -516,7 +630,7 @@ def rollout_from(sys, disc, config, road, controller, ctrl_params, state: SimSta
     A controller that does not observe (``controller.observes`` False: passive, open-loop
     schedules) runs open loop (:func:`_rollout_open_loop`): the same trajectory, faster; the
     sensor signals are not tracked (``a_end``, ``v_est`` NaN in the final state)."""
-    if not controller.observes and road.shape[0] > 1:
+    if not controller.observes and road.shape[0] > 1 and not sys.bs.shape[0]:
         return _rollout_open_loop(sys, disc, config, road, controller, ctrl_params, state, cstate)
     mats = step_matrices(sys, disc, config.dt)
 
