@@ -151,6 +151,7 @@ class Discrete(NamedTuple):
     S: jnp.ndarray  # (ns, ns) V @ E1
     Es0: jnp.ndarray  # (2n, nst) coefficient of the bump stops' forces h_k^+
     Es1: jnp.ndarray  # (2n, nst) coefficient of h_{k+1}^-
+    sub: Discrete | None = None  # a model with bump stops: the discretisation of a sub-step (STOP_SUBSTEPS)
 
 
 _TAYLOR_THETA = 1.0  # scale A dt down to this 1-norm, then square back
@@ -217,6 +218,15 @@ def phi_functions(X):
 
 
 def discretize(sys: LinearSystem, dt: float) -> Discrete:
+    """:func:`discretize_step` at ``dt``, and for a model with bump stops also at the sub-step
+    ``dt / STOP_SUBSTEPS`` its step integrates them on (``Discrete.sub``)."""
+    disc = discretize_step(sys, dt)
+    if sys.bs.shape[0]:
+        disc = disc._replace(sub=discretize_step(sys, dt / STOP_SUBSTEPS))
+    return disc
+
+
+def discretize_step(sys: LinearSystem, dt: float) -> Discrete:
     """Pure: Φ = e^{A dt}, Γ0 = dt φ1(A dt), Γ1 = dt φ2(A dt) (the Van Loan blocks of the module
     docstring) from φ-functions of the 2n × 2n state matrix: agrees with ``scipy.linalg.expm`` of the
     6n × 6n Van Loan matrix on truck48 to 2e-14 (Φ) and 5e-13 (Γ0, Γ1) relative, and its
@@ -533,50 +543,38 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
-STOP_NEWTON_ITERATIONS = 6  # per step: a piecewise-linear stop law settles in a few (tests/test_bumpstop_sim.py)
+STOP_NEWTON_ITERATIONS = 6  # per sub-step: a piecewise-linear stop law settles in a few (tests/test_bumpstop_sim.py)
+STOP_SUBSTEPS = 2  # sub-steps per step for a model with bump stops (Discrete.sub): a quarter of the error
 
 
-def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
-    r""":func:`_advance` for a model with bump stops. Their forces h enter as the dampers'
-    deviations do, linear over the step between their values at both ends, the end one implicit:
+def _stop_substep(sys, d, dt, x, u0, u1, udot, c0, c1):
+    r"""One sub-step of length ``dt`` (its discretisation ``d``) of a model with bump stops. Their
+    forces h enter as the dampers' deviations do, linear over the sub-step between their values at
+    both ends, the end one implicit:
 
     .. math:: x_1 = y + E_1 w + E_{s1} h_1, \qquad h_1 = H(s_1, \dot s_1),
 
-    y holding everything known at the step's start (:math:`E_{s0} h_0` included), w = dc1 ⊙ V x1
-    the dampers' part (linear in x1) and H the stop law of :mod:`vehjax.bumpstop`, piecewise linear
-    in the end strokes and stroke rates, which are linear in h1. Newton's method on
+    y holding everything known at the start (:math:`E_{s0} h_0` included), w = dc1 ⊙ V x1 the
+    dampers' part (linear in x1) and H the stop law of :mod:`vehjax.bumpstop`, piecewise linear in
+    the end strokes and stroke rates, which are linear in h1. Newton's method on
     :math:`h_1 - H(s_1(h_1), \dot s_1(h_1)) = 0` from :math:`h_0`, with H's slopes where it is,
-    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count: jit- and differentiable)."""
-    dt = config.dt
+    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count: jit- and differentiable). Returns x1."""
     ns, nst = sys.b.shape[0], sys.bs.shape[0]
-    dtype = state.x.dtype
-    udot = (u1 - u0) / dt
+    dtype = x.dtype
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
     road_v = sys.l @ udot
-    h0 = stop_forces(sys, state.x, u0, udot)
-    g0 = dc0 * (disc.V @ state.x - road_v)
-    y = (
-        disc.Phi @ state.x
-        + disc.Gu0 @ u0
-        + disc.Gu1 @ u1
-        + disc.Gv @ udot
-        + disc.E0 @ g0
-        - disc.E1 @ (dc1 * road_v)
-        + disc.Es0 @ h0
-    )
+    h0 = stop_forces(sys, x, u0, udot)
+    g0 = dc0 * (d.V @ x - road_v)
+    y = d.Phi @ x + d.Gu0 @ u0 + d.Gu1 @ u1 + d.Gv @ udot + d.E0 @ g0 - d.E1 @ (dc1 * road_v) + d.Es0 @ h0
     # the dampers' part solved for any h1: V x1 = A^-1 (V y + V Es1 h1), A = I - S diag(dc1)
-    A = jnp.eye(ns, dtype=dtype) - disc.S * dc1[None, :]
-    Ainv = _small_solve(A, jnp.eye(ns, dtype=dtype))
-    x_0 = y + disc.E1 @ (dc1 * (Ainv @ (disc.V @ y)))  # x1 at h1 = 0
-    X_h = disc.Es1 + disc.E1 @ (dc1[:, None] * (Ainv @ (disc.V @ disc.Es1)))  # d x1 / d h1
-    rows = jnp.concatenate(
-        [jnp.concatenate([sys.bs, jnp.zeros_like(sys.bs)], 1), jnp.concatenate([jnp.zeros_like(sys.bs), sys.bs], 1)]
-    )  # [s1, ṡ1] + road terms
+    Ainv = _small_solve(jnp.eye(ns, dtype=dtype) - d.S * dc1[None, :], jnp.eye(ns, dtype=dtype))
+    x_0 = y + d.E1 @ (dc1 * (Ainv @ (d.V @ y)))  # x1 at h1 = 0
+    X_h = d.Es1 + d.E1 @ (dc1[:, None] * (Ainv @ (d.V @ d.Es1)))  # d x1 / d h1
+    zero = jnp.zeros_like(sys.bs)
+    rows = jnp.concatenate([jnp.concatenate([sys.bs, zero], 1), jnp.concatenate([zero, sys.bs], 1)])  # [s1, ṡ1]
     sig_0 = rows @ x_0 - jnp.concatenate([sys.ls @ u1, sys.ls @ udot])
     sig_h = rows @ X_h
-    eye = jnp.eye(nst, dtype=dtype)
-
-    ones = jnp.ones(nst, dtype)
+    eye, ones = jnp.eye(nst, dtype=dtype), jnp.ones(nst, dtype)
 
     def newton(h, _):
         sig = sig_0 + sig_h @ h
@@ -588,15 +586,37 @@ def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
         return h - _small_solve(J, h - H), None
 
     h1, _ = jax.lax.scan(newton, h0, None, length=STOP_NEWTON_ITERATIONS)
-    x1 = x_0 + X_h @ h1
-    z = disc.V @ x1
-    qdd = accelerations(sys, x1, u1, udot, c1)
+    return x_0 + X_h @ h1
+
+
+def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
+    """:func:`_advance` for a model with bump stops: :data:`STOP_SUBSTEPS` sub-steps
+    (:func:`_stop_substep`, on ``disc.sub``), the road's first-order hold and the damper coefficient
+    (linear from c0 to c1) sampled at their ends."""
+    dt = config.dt
+    m = STOP_SUBSTEPS
+    udot = (u1 - u0) / dt
+    x = state.x
+    for j in range(m):
+        a, b = j / m, (j + 1) / m
+        x = _stop_substep(
+            sys,
+            disc.sub,
+            dt / m,
+            x,
+            u0 + a * (u1 - u0),
+            u0 + b * (u1 - u0),
+            udot,
+            c0 + a * (c1 - c0),
+            c0 + b * (c1 - c0),
+        )
+    qdd = accelerations(sys, x, u1, udot, c1)
     a_end = damper_end_accelerations(sys, qdd)
     v_est = state.v_est
     if config.velocity_tau > 0:
         alpha = jnp.exp(-dt / config.velocity_tau)
         v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
-    return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
+    return SimState(x=x, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=disc.V @ x, a_end=a_end)
 
 
 class Trajectory(NamedTuple):
