@@ -271,3 +271,43 @@ def test_a_model_without_stops_simulates_as_before(x64):
         np.testing.assert_allclose(x, ref[name]["x"], rtol=0, atol=1e-12 * np.abs(x).max())
         out = np.asarray(simulate.outputs(sys, traj))[-1]
         np.testing.assert_allclose(out, ref[name]["outputs_last"], rtol=1e-12, atol=1e-12 * np.abs(out).max())
+
+
+def test_cli_reports_stop_contacts_from_its_own_outputs(tmp_path, capsys):
+    """``vehjax simulate --json``: per stop, the contact time, largest penetration and peak force,
+    as computed here from the run's own CSV (strokes and ``<mount>.stop_force``), the stop force
+    being k × penetration for a linear stop; modes name the stops they leave out."""
+    import tomli_w
+    from test_bumpstop import _definition
+
+    from vehjax.cli import main
+
+    doc = cab_on_frame(
+        {
+            0: {"axis": "z", "clearance": 0.006, "stiffness": 4e5},
+            1: {"axis": "z", "clearance": [0.004, 0.008], "curve": CURVE},
+        }
+    )
+    path = tmp_path / "stops.toml"
+    path.write_text(tomli_w.dumps(doc))
+    out = tmp_path / "run.csv"
+    argv = ["simulate", str(path), "--road", "D", "--speed", "80", "--duration", "2", "--json", "--out", str(out)]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    header = out.read_text().splitlines()[0].split(",")
+    values = np.loadtxt(out, delimiter=",", skiprows=1)
+    table = {name: values[:, i] for i, name in enumerate(header)}
+    for st, (clearance, curve) in zip(
+        report["bump_stops"], (((0.006, 0.006), [[0, 0], [1, 4e5]]), ((0.004, 0.008), CURVE))
+    ):
+        s, force = table[f"{st['mount']}.strokez"], table[f"{st['mount']}.stop_force"]
+        pen = np.maximum(np.maximum(s - clearance[1], -clearance[0] - s), 0.0)
+        assert st["contact_s"] == pytest.approx(np.count_nonzero(pen > 0) * 0.01) and st["contact_s"] > 0.2
+        assert st["max_penetration"] == pytest.approx(pen.max(), rel=1e-6)
+        assert st["peak_force"] == pytest.approx(np.abs(force).max(), rel=1e-6)
+        np.testing.assert_allclose(np.abs(force), _definition(curve, pen), rtol=1e-6, atol=1e-6)
+    assert main(["simulate", str(path), "--road", "D", "--speed", "80", "--duration", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "bump stop" in text and "cab_F" in text and "peak force [kN]" in text
+    assert main(["modes", str(path)]) == 0
+    assert "free-stroke" in capsys.readouterr().err

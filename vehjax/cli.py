@@ -48,8 +48,20 @@ def modes_table(result) -> str:
     return "\n".join(lines)
 
 
+def _linear_note(model, what: str) -> None:
+    """On stderr: a model's bump stops are not in the linear analyses (the free-stroke system)."""
+    if model.topology.bump_stops:
+        print(
+            f"note: {what} are those of the linear, free-stroke system: the model's "
+            f"{len(model.topology.bump_stops)} bump stop(s) act only in time-domain simulation",
+            file=sys.stderr,
+        )
+
+
 def _modes(args) -> int:
-    result = modes(load_model(args.model))
+    model = load_model(args.model)
+    _linear_note(model, "modes")
+    result = modes(model)
     print(json.dumps(result.to_dict()) if args.json else modes_table(result))
     return 0
 
@@ -80,6 +92,7 @@ def _frf(args) -> int:
     from . import frf
 
     model = load_model(args.model)
+    _linear_note(model, "FRFs")
     f = parse_freqs(args.freqs)
     H = frf.frf(model, [args.source], [args.target], f)[:, 0, 0]
     if not np.all(np.isfinite(H)):
@@ -112,6 +125,32 @@ def _progress(done: int, total: int) -> None:
         file=sys.stderr,
         flush=True,
     )
+
+
+def stop_contacts(model, names: list[str], y: np.ndarray, dt: float) -> list[dict]:
+    """Per bump stop, from a run's outputs (``<mount>.stroke<axis>`` and ``<mount>.stop_force``):
+    the time in contact (s, and its fraction of the run), the largest penetration (m) and the
+    largest stop force (N, magnitude), with its clearances."""
+    topo, p = model.topology, model.params["bump_stop"]
+    out = []
+    for j, st in enumerate(topo.bump_stops):
+        mount = topo.mount_names[st.mount]
+        s = y[:, names.index(f"{mount}.stroke{'xyz'[st.axis]}")]
+        force = y[:, names.index(f"{mount}.stop_force")]
+        comp, reb = float(p["compression"][j]), float(p["rebound"][j])
+        pen = np.maximum(np.maximum(s - reb, -comp - s), 0.0)
+        out.append(
+            {
+                "mount": mount,
+                "axis": "xyz"[st.axis],
+                "clearance": [comp, reb],
+                "contact_s": float(np.count_nonzero(pen > 0) * dt),
+                "contact_fraction": float(np.mean(pen > 0)),
+                "max_penetration": float(pen.max()),
+                "peak_force": float(np.abs(force).max()),
+            }
+        )
+    return out
 
 
 def _simulate(args) -> int:
@@ -157,6 +196,7 @@ def _simulate(args) -> int:
         model, u, ctrl, gains, config, progress=_progress if len(t) > 20000 and sys.stderr.isatty() else None
     )
     names = list(names)
+    stops = stop_contacts(model, names, y, dt)
     if args.outputs:
         wanted = [o.strip() for o in args.outputs.split(",") if o.strip()]
         for w in wanted:
@@ -179,10 +219,30 @@ def _simulate(args) -> int:
                 aw = np.asarray(comfort.filter_signal(filt, y[:, names.index(name)]))
             rms = float(np.sqrt(np.mean(aw**2)))
             summary.append((name, rms, float(np.asarray(comfort.vdv(aw, dt))), comfort.comfort_reaction(rms), aw))
-    print(f"# {model.source}: {source}, {t[-1] - t[0]:g} s at dt = {dt:g} s, controller {args.controller}")
-    print(f"{'channel':<24} {'Wk rms [m/s2]':>14} {'VDV [m/s1.75]':>14}  ISO 2631-1 comfort")
-    for name, rms, v, label, _ in summary:
-        print(f"{name:<24} {rms:14.4f} {v:14.4f}  {label}")
+    if args.json:
+        report = {
+            "model": model.source,
+            "road": source,
+            "duration_s": float(t[-1] - t[0]),
+            "dt": dt,
+            "controller": args.controller,
+            "comfort": [{"channel": n, "weighted_rms": r, "vdv": v, "comfort": lab} for n, r, v, lab, _ in summary],
+            "bump_stops": stops,
+        }
+        print(json.dumps(report, indent=1))
+    else:
+        print(f"# {model.source}: {source}, {t[-1] - t[0]:g} s at dt = {dt:g} s, controller {args.controller}")
+        print(f"{'channel':<24} {'Wk rms [m/s2]':>14} {'VDV [m/s1.75]':>14}  ISO 2631-1 comfort")
+        for name, rms, v, label, _ in summary:
+            print(f"{name:<24} {rms:14.4f} {v:14.4f}  {label}")
+        if stops:
+            head = f"{'bump stop':<24} {'contact [s]':>12} {'contact [%]':>12} {'max penetration [mm]':>21}"
+            print(f"\n{head} {'peak force [kN]':>16}")
+            for st in stops:
+                print(
+                    f"{st['mount']:<24} {st['contact_s']:12.2f} {100 * st['contact_fraction']:12.1f} "
+                    f"{1e3 * st['max_penetration']:21.1f} {1e-3 * st['peak_force']:16.2f}"
+                )
     if args.plot:
         from .plot import time_figure
 
@@ -305,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", metavar="FILE.csv", help="write t, the inputs and the outputs")
     p.add_argument("--plot", metavar="FILE.png", help="write time traces and PSD with the ISO weighting")
+    p.add_argument("--json", action="store_true", help="print the comfort and bump-stop summary as JSON")
     p.set_defaults(run=_simulate)
 
     p = sub.add_parser("fit", help="fit mount/body parameters to measured responses (system identification)")

@@ -1,7 +1,7 @@
 r"""Frequency domain: FRFs, transmissibility, response PSDs to random roads, weighted RMS.
 
 Steady-state response to :math:`e^{i\omega t}` excitation (semi-active dampers at their passive
-setting):
+setting; the linear, free-stroke system: bump stops act only in time-domain simulation):
 
 .. math::  H_q(\omega) = (K - \omega^2 M + i\omega C)^{-1} F(\omega),
 

@@ -1,5 +1,8 @@
 r"""Modal analysis: undamped normal modes, damped poles, kinetic-energy distribution.
 
+Of the linear, free-stroke system: a model's bump stops (:mod:`vehjax.bumpstop`) are non-linear
+and act only in time-domain simulation.
+
 Undamped modes solve the generalised symmetric eigenproblem :math:`K\phi = \omega^2 M\phi` through
 the Cholesky factor :math:`M = LL^T` (:math:`L^{-1}KL^{-T}` is symmetric), so mode shapes are
 mass-normalised, :math:`\Phi^T M \Phi = I`, :math:`\Phi^T K \Phi = \mathrm{diag}(\omega^2)`.

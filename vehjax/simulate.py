@@ -811,11 +811,13 @@ def trajectory_accelerations(sys: LinearSystem, traj: Trajectory):
 def output_names(topology: Topology) -> tuple[str, ...]:
     """Every output channel, in the order :func:`outputs` returns them: for each point
     ``<point>.a<x|y|z>``, ``.v…``, ``.d…`` (vehicle axes), every DOF ``<body>.<dof>``, for each
-    mount ``<mount>.stroke<x|y|z>`` (local axes), for each semi-active damper ``<mount>.force<axis>``."""
+    mount ``<mount>.stroke<x|y|z>`` (local axes), for each semi-active damper ``<mount>.force<axis>``,
+    for each bump stop ``<mount>.stop_force``."""
     names = [f"{p}.{kind}{ax}" for p in topology.point_names for kind in ("a", "v", "d") for ax in AXES]
     names += list(topology.dofs)
     names += [f"{m}.stroke{ax}" for m in topology.mount_names for ax in AXES]
     names += [f"{topology.mount_names[s.mount]}.force{AXES[s.axis]}" for s in topology.semi_active]
+    names += [f"{topology.mount_names[s.mount]}.stop_force" for s in topology.bump_stops]
     return tuple(names)
 
 
@@ -854,14 +856,17 @@ def output_map(sys: LinearSystem) -> OutputMap:
 def outputs(sys: LinearSystem, traj: Trajectory):
     """All output channels (N+1, n_outputs) in :func:`output_names` order: point accelerations,
     velocities, displacements (vehicle axes; m/s², m/s, m), DOFs (m, rad), mount strokes (elongation
-    along local axes from the static length, m) and semi-active damper forces (N, resisting
-    extension positive), at t_k⁺."""
+    along local axes from the static length, m), semi-active damper forces and bump-stop forces (N,
+    resisting extension positive), at t_k⁺."""
     n = sys.M.shape[0]
     q, qd = traj.x[:, :n], traj.x[:, n:]
     qdd = trajectory_accelerations(sys, traj)
     m = output_map(sys)
     linear = q @ m.Cd.T + qd @ m.Cv.T + qdd @ m.Ca.T + traj.u @ m.Du.T
     force = traj.c * (qd @ sys.b.T - traj.udot @ sys.l.T)
+    if sys.bs.shape[0]:
+        stops = jax.vmap(lambda x, u, ud: stop_forces(sys, x, u, ud))(traj.x, traj.u, traj.udot)
+        return jnp.concatenate([linear, force, stops], axis=1)
     return jnp.concatenate([linear, force], axis=1)
 
 
