@@ -72,6 +72,8 @@ def test_quick_ratios_are_consistent(quick):
         "sim/jax-state-only",
         "sim/numpy-loop",
         "sim/solve_ivp",
+        "sim/jax-stops",
+        "sim/jax-no-stops",
         "limit/bare-product",
         "env/make_vec",
         "env/sb3",
@@ -114,7 +116,7 @@ def test_unknown_group_is_an_error():
     proc = subprocess.run(
         [sys.executable, "-m", "vehjax.bench", "--only", "env"], capture_output=True, text=True, timeout=300
     )
-    assert proc.returncode == 2 and "valid: assembly, sim, grad, f64" in proc.stderr
+    assert proc.returncode == 2 and "valid: assembly, sim, stops, grad, f64" in proc.stderr
 
 
 def test_targets_read_the_ratios_off_the_rows():

@@ -772,12 +772,64 @@ def _fill_ratios(rows: list[Row]) -> None:
             r.ratio = other.steps_per_s / r.steps_per_s
 
 
+# a polyurethane cab-mount stop: progressive, about 1.5 kN at 10 mm and 10 kN at 20 mm (N at m)
+STOP_CURVE = [[0.0, 0.0], [0.005, 500.0], [0.01, 1500.0], [0.015, 4000.0], [0.02, 10000.0], [0.025, 25000.0]]
+
+
+def truck_with_stops(clearance: float = 0.05):
+    """truck48 with a bump stop (:data:`STOP_CURVE`, ``clearance`` m both ways) on each semi-active
+    cab mount's damper axis: the benchmark's model with stops."""
+    import copy
+
+    import vehjax
+
+    model = _truck()
+    doc = copy.deepcopy(model.document)
+    for st in model.topology.semi_active:
+        doc["mount"][st.mount]["bump_stop"] = {"axis": "xyz"[st.axis], "clearance": clearance, "curve": STOP_CURVE}
+    return vehjax.parse_model(vehjax.dumps_model(doc), source="truck48 + cab-mount bump stops")
+
+
+def bench_stops(s: Settings) -> list[Row]:
+    """``sim/jax-stops``: the passive truck48 rollout (whole trajectory, float32) with bump stops on
+    the four cab mounts (1 cm clearance: in contact a good part of the time on these class-C roads)
+    against the same truck without them, in the same run: the cost of the stops' sub-stepped,
+    Newton-solved step (and of leaving the open loop, which a model with stops cannot use)."""
+    from vehjax import control
+    from vehjax.assembly import as_jax
+    from vehjax.simulate import SimConfig, discrete_system, rollout
+
+    cfg, ctrl = SimConfig(dt=DT), control.passive()
+    rows: list[Row] = []
+    systems = {}
+    for label, model in (("plain", _truck()), ("stops", truck_with_stops(0.01))):
+        with jax.enable_x64(True):
+            sys64, disc64 = discrete_system(model.topology, as_jax(model.params), DT)
+        systems[label] = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a), jnp.float32), (sys64, disc64))
+    run = jax.jit(lambda sys, disc, cp, roads: jax.vmap(lambda r: rollout(sys, disc, cfg, r, ctrl, cp).x)(roads))
+    for N in [n for n in s.sizes if n <= 1024]:
+        roads = jnp.asarray(_roads(N, s.steps), jnp.float32)
+        calls = {}
+        for label, (system, disc) in systems.items():
+            cp = {"c": system.c_nom}
+            _block(run(system, disc, cp, roads))  # compile
+            calls[label] = lambda a=system, d=disc, cp=cp, r=roads: _block(run(a, d, cp, r))
+        t = measure(calls, s.repeats, s.min_sample_s)
+        work = N * s.steps
+        key = f"sim/jax-no-stops@{N}"
+        rows.append(Row("sim/jax-no-stops", N, t["plain"], work, note="float32; passive truck48, whole trajectory"))
+        rows.append(
+            Row("sim/jax-stops", N, t["stops"], work, vs=key, note="the same with bump stops on the four cab mounts")
+        )
+    return rows
+
+
 def bench_f64(s: Settings) -> list[Row]:
     """The float64 simulation at ``f64_size`` (none in quick mode)."""
     return [] if s.f64_size is None else bench_sim(s, np.float64, sizes=(s.f64_size,), baselines=False)
 
 
-GROUPS = {"assembly": bench_assembly, "sim": bench_sim, "grad": bench_grad, "f64": bench_f64}
+GROUPS = {"assembly": bench_assembly, "sim": bench_sim, "stops": bench_stops, "grad": bench_grad, "f64": bench_f64}
 
 
 def run(settings: Settings, progress=None, only: Sequence[str] | None = None, groups: dict | None = None) -> dict:
