@@ -119,13 +119,16 @@ _vselect = jax.jit(_select, donate_argnums=2)
 _vobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, None, 0)), static_argnums=0)
 
 
-def _info_dict(info: core.StepInfo) -> dict:
+def _info_dict(info: core.StepInfo, state: core.EnvState, dt: float) -> dict:
     return {
         "weighted_acceleration": float(info.weighted_acceleration),
         "strokes": np.array(info.strokes),
         "damper_forces": np.array(info.damper_forces),
         "running_weighted_rms": float(info.running_weighted_rms),
         "diverged": bool(info.diverged),
+        "stop_forces": np.array(info.stop_forces),  # N, each bump stop of the model, now
+        "stop_contact_s": np.asarray(state.contact_steps) * dt,  # s in contact so far this episode
+        "peak_stop_force": np.array(state.peak_stop_force),  # N, the largest so far this episode
     }
 
 
@@ -168,7 +171,7 @@ class CabRideEnv(gym.Env):
         obs, self._state, reward, truncated, info = _step(self.core_spec, self.params, self._state, a)
         if self.render_mode == "human":
             self.render()
-        return np.array(obs), float(reward), False, bool(truncated), _info_dict(info)
+        return np.array(obs), float(reward), False, bool(truncated), _info_dict(info, self._state, self.config.dt)
 
     def render(self):
         if self.render_mode is None:
@@ -296,6 +299,11 @@ class CabRideVectorEnv(VectorEnv):
             "running_weighted_rms": np.array(info.running_weighted_rms),
             "diverged": np.array(info.diverged),
         }
+        if info.stop_forces.shape[-1]:
+            infos["stop_contact_s"], infos["peak_stop_force"] = (
+                self._stop_stats[0] * self.config.dt,
+                self._stop_stats[1],
+            )
         if final is not None:
             infos["final_obs"], infos["_final_obs"] = final, truncated.copy()
         return obs, reward, np.zeros(self.num_envs, bool), truncated, infos
@@ -308,6 +316,8 @@ class CabRideVectorEnv(VectorEnv):
             self.core_spec, self.params, self._state, jnp.asarray(actions)
         )
         obs, reward, truncated = np.array(obs), np.array(reward), np.array(truncated)
+        if info.stop_forces.shape[-1]:  # a model with bump stops: the episodes' statistics, before an autoreset
+            self._stop_stats = (np.array(self._state.contact_steps), np.array(self._state.peak_stop_force))
         final = None
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
             if truncated.any():

@@ -62,9 +62,15 @@ Wk-weighted vertical, Wd-weighted lateral and the cab's We-weighted roll and pit
 (ISO 2631-1 filters running inside the step, sampled at the end of each step), weights
 ``w_lateral``, ``w_roll``, ``w_pitch`` (m/rad; 0 by default: the objective is the ISO vertical
 comfort figure; ISO 2631-1's seat total value uses 1, 0.63 and 0.4), stroke s_j of each
-semi-active damper against its bump stop ``stroke_limit`` with penalty weight p. :math:`a_{ref}`
+semi-active damper against its limit with penalty weight p (written above for a symmetric limit
+:math:`s_{lim}`; with limits [compression, rebound] the term is
+:math:`\max(0, s_j/s_{reb} - 1, -s_j/s_{comp} - 1)^2`). The limits are the clearances of the
+model's bump stop on the damper's mount and axis (:func:`stroke_limits`, ``EnvParams.stroke_limits``:
+the stop then also pushes back physically), else ``stroke_limit`` both ways. :math:`a_{ref}`
 is the driver seat's Wk-weighted r.m.s. of the passive setting on a class-C road at 60 km/h
-(from its PSD), so passive scores about −1 per step there.
+(from its PSD), so passive scores about −1 per step there. ``EnvState.contact_steps`` and
+``peak_stop_force`` count, per bump stop of the model, the steps ending in contact and the largest
+stop force of the episode so far (the shells' ``info``).
 
 The reward's weights (``stroke_penalty``, ``w_lateral``, ``w_roll``, ``w_pitch``) are traced
 arrays, ``EnvParams.reward`` (:class:`RewardWeights`), not compiled constants: a sweep over them is a
@@ -97,7 +103,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vehjax
-from vehjax import comfort, control, frf
+from vehjax import bumpstop, comfort, control, frf
 from vehjax import road as road_mod
 from vehjax.assembly import as_jax
 from vehjax.simulate import (
@@ -111,6 +117,7 @@ from vehjax.simulate import (
     initial_state,
     observe,
     step_matrices,
+    stop_forces,
 )
 from vehjax.simulate import step as sim_step
 
@@ -217,6 +224,7 @@ class EnvParams(NamedTuple):
     filters: tuple  # Wk, Wd, We discrete filters
     lqg: dict  # when the step estimates: vehjax.control.lqg_design's arrays (its Kalman filter), else {}
     reward: RewardWeights
+    stroke_limits: jnp.ndarray  # (2, n_dampers) m: [compression, rebound] of each damper's stroke (stroke_limits())
 
 
 class EnvState(NamedTuple):
@@ -230,6 +238,8 @@ class EnvState(NamedTuple):
     diverged: jnp.ndarray  # () bool
     history: jnp.ndarray  # (config.history, frame_size) previous steps' signal blocks, newest first
     estimate: tuple  # when the step estimates: the Kalman filter's (X_k given y_k, expected coefficients), else ()
+    contact_steps: jnp.ndarray  # (n_stops,) steps so far that ended with each bump stop in contact
+    peak_stop_force: jnp.ndarray  # (n_stops,) N, the largest |stop force| so far
 
 
 def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
@@ -338,8 +348,23 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         filters=filters,
         lqg=to32(lqg),
         reward=RewardWeights.of(config),
+        stroke_limits=jnp.asarray(stroke_limits(model, config.stroke_limit), jnp.float32),
     )
     return spec, params
+
+
+def stroke_limits(model: vehjax.Model, default: float) -> np.ndarray:
+    """(2, n_dampers) m: each semi-active damper's stroke limits [compression, rebound]: the
+    clearances of the model's bump stop on the same mount and axis, else ``default`` both ways."""
+    topo = model.topology
+    stops = {(st.mount, st.axis): j for j, st in enumerate(topo.bump_stops)}
+    p = model.params["bump_stop"]
+    out = np.full((2, len(topo.semi_active)), float(default))
+    for i, sa in enumerate(topo.semi_active):
+        j = stops.get((sa.mount, sa.axis))
+        if j is not None:
+            out[:, i] = p["compression"][j], p["rebound"][j]
+    return out
 
 
 def design_lqg(config: CabRideConfig, model: vehjax.Model, a_ref, weights: dict | None = None) -> dict:
@@ -557,6 +582,8 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
         diverged=jnp.zeros((), bool),
         history=jnp.zeros((spec.config.history, spec.frame_size), jnp.float32),
         estimate=(),
+        contact_steps=jnp.zeros(sys.bs.shape[0], jnp.int32),
+        peak_stop_force=jnp.zeros(sys.bs.shape[0], jnp.float32),
     )
     if spec.estimates:
         state = state._replace(estimate=_estimate_init(spec, params, state))
@@ -566,8 +593,9 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed):
 class StepInfo(NamedTuple):
     """Per-step diagnostics (arrays): seat Wk-weighted vertical acceleration (m/s²), semi-active
     strokes (m) and damper forces (N), the running weighted r.m.s. (m/s²), divergence flag, the
-    seat's acceleration (vehicle axes, unweighted, m/s²) and the action as applied (clipped, the
-    LQG's command added for ``lqg_residual``), all at the end of the step."""
+    seat's acceleration (vehicle axes, unweighted, m/s²), the action as applied (clipped, the
+    LQG's command added for ``lqg_residual``) and the model's bump-stop forces, all at the end of
+    the step."""
 
     weighted_acceleration: jnp.ndarray
     strokes: jnp.ndarray
@@ -576,16 +604,17 @@ class StepInfo(NamedTuple):
     diverged: jnp.ndarray
     seat_acceleration: jnp.ndarray
     action: jnp.ndarray
+    stop_forces: jnp.ndarray  # (n_stops,) N, each bump stop's force (resisting extension; 0 out of contact)
 
 
-def reward(weights: RewardWeights, a_ref, weighted, strokes, stroke_limit: float):
+def reward(weights: RewardWeights, a_ref, weighted, strokes, limits):
     """The module docstring's reward from the weighted accelerations ``(a_wz, a_wy, roll, pitch)``
-    and the semi-active strokes (m)."""
+    and the semi-active strokes (m) against their ``limits`` (2, n_dampers) [compression, rebound]."""
     az, ay, ar, ap = weighted
     comfort_cost = (az**2 + weights.w_lateral * ay**2 + (weights.w_roll * ar) ** 2 + (weights.w_pitch * ap) ** 2) / (
         a_ref**2
     )
-    over = jnp.maximum(jnp.abs(strokes) / stroke_limit - 1.0, 0.0)
+    over = jnp.maximum(jnp.maximum(strokes / limits[1], -strokes / limits[0]) - 1.0, 0.0)
     return -(comfort_cost + weights.stroke_penalty * jnp.sum(over**2))
 
 
@@ -608,7 +637,8 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     n = spec.n_dof
     stroke = sys.b @ sim.x[:n] - sys.l @ u1
     force = sim.c * (sys.b @ sim.x[n:] - sys.l @ sim.udot)
-    r = reward(params.reward, params.a_ref, (az, ay, ar, ap), stroke, config.stroke_limit)
+    r = reward(params.reward, params.a_ref, (az, ay, ar, ap), stroke, params.stroke_limits)
+    stop_force = stop_forces(sys, sim.x, u1, sim.udot)  # at the step's end (t_{k+1}^-)
     diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
     r = jnp.where(diverged, 0.0, r)
     sum_aw2 = state.sum_aw2 + az**2
@@ -626,11 +656,13 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
         diverged=diverged,
         history=history,
         estimate=state.estimate,
+        contact_steps=state.contact_steps + bumpstop.in_contact(sys.stop, sys.bs @ sim.x[:n] - sys.ls @ u1),
+        peak_stop_force=jnp.maximum(state.peak_stop_force, jnp.abs(stop_force)),
     )
     if spec.estimates:
         new = new._replace(estimate=_estimate_update(spec, params, state, new, command))
     truncated = (k + 1 >= config.n_steps) | diverged
-    info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged, seat_acc, new.last_action)
+    info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged, seat_acc, new.last_action, stop_force)
     return observation(spec, params, new), new, r.astype(jnp.float32), truncated, info
 
 

@@ -53,6 +53,9 @@ class CabRideVecEnv(VecEnv):
                     "diverged": bool(diverged[i]),
                     "episode_weighted_rms": float(rms[i]),
                 }
+                if info.stop_forces.shape[-1]:  # a model with bump stops: the ended episode's
+                    infos[i]["stop_contact_s"] = self.venv._stop_stats[0][i] * self.config.dt
+                    infos[i]["peak_stop_force"] = self.venv._stop_stats[1][i]
         return obs, reward, done, infos
 
     def close(self) -> None:

@@ -311,3 +311,50 @@ def test_cli_reports_stop_contacts_from_its_own_outputs(tmp_path, capsys):
     assert "bump stop" in text and "cab_F" in text and "peak force [kN]" in text
     assert main(["modes", str(path)]) == 0
     assert "free-stroke" in capsys.readouterr().err
+
+
+def test_cabride_on_a_truck_with_stops(tmp_path):
+    """CabRide on truck48 with asymmetric stops on its cab mounts: the stroke limits are the stops'
+    clearances, the stops push back (strokes stay near them on a rough road where the stopless
+    truck goes far past), the reward's penalty uses both limits, and info reports each stop's
+    contact time and peak force as computed here from the episode's states."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+    from vehjax.bench import STOP_CURVE
+
+    base = vehjax.load_model("truck48")
+    doc = json.loads(json.dumps(base.document))
+    for st in base.topology.semi_active:
+        doc["mount"][st.mount]["bump_stop"] = {"axis": "z", "clearance": [0.03, 0.02], "curve": STOP_CURVE}
+    path = tmp_path / "truck_stops.toml"
+    path.write_text(vehjax.dumps_model(doc))
+    kwargs = {"duration": 3.0, "stroke_limit": 0.05}
+    env, plain = gym.make("CabRide-v0", model=str(path), **kwargs), gym.make("CabRide-v0", **kwargs)
+    limits = np.asarray(env.unwrapped.params.stroke_limits)
+    np.testing.assert_allclose(limits, [[0.03] * 4, [0.02] * 4], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(plain.unwrapped.params.stroke_limits), 0.05, rtol=1e-6)
+    options = {"road_class": "D", "speed": 80.0, "road_seed": 3}
+    soft = -np.ones(4, np.float32)  # the softest damping: the largest strokes
+    strokes, plain_strokes, rewards, forces = [], [], [], []
+    env.reset(seed=0, options=options)
+    plain.reset(seed=0, options=options)
+    for _ in range(env.unwrapped.config.n_steps):
+        _, r, _, _, info = env.step(soft)
+        _, _, _, _, plain_info = plain.step(soft)
+        strokes.append(info["strokes"])
+        plain_strokes.append(plain_info["strokes"])
+        rewards.append(r)
+        forces.append(info["stop_forces"])
+    s, forces = np.array(strokes), np.array(forces)
+    assert np.abs(np.array(plain_strokes)).max() > 0.06  # without stops: far past the clearances
+    # the stops push back: under half the stopless truck's largest strokes (115-200 mm here)
+    assert np.all(np.abs(s).max(axis=0) < 0.5 * np.abs(np.array(plain_strokes)).max(axis=0))
+    in_contact = (s > 0.02) | (s < -0.03)
+    np.testing.assert_allclose(info["stop_contact_s"], in_contact.sum(axis=0) * 0.01, atol=0.011)
+    np.testing.assert_allclose(info["peak_stop_force"], np.abs(forces).max(axis=0), rtol=1e-6)
+    assert in_contact.any(axis=0).all() and np.all(info["peak_stop_force"] > 0)
+    # the penalty term: max(0, s/rebound - 1, -s/compression - 1)^2, from the info's strokes
+    over = np.maximum(np.maximum(s / 0.02, -s / 0.03) - 1.0, 0.0)
+    penalty = 10.0 * (over**2).sum(axis=1)
+    assert np.all(-np.array(rewards) >= penalty - 1e-4) and penalty.max() > 0

@@ -158,7 +158,7 @@ def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agree
         "lqg": run(Controller(spec, params, policies.lqg(spec, params), lqg, policies.lqg_init(spec, lqg)), roads),
         "skyhook": run(Controller(spec, params, policies.reference(spec, params, "skyhook"), skyhook), roads),
     }
-    rms = {k: summarise(v, config, config.dt)["weighted_rms"] for k, v in runs.items()}
+    rms = {k: summarise(v, np.asarray(params.stroke_limits), config.dt)["weighted_rms"] for k, v in runs.items()}
     assert np.all(rms["lqg"] < 0.97 * rms["skyhook"]), rms
     # the library's rollout, in float64, on the first road
     _, state = core.reset(spec, params, keys[0], gd0[0], speed[0])

@@ -158,8 +158,9 @@ def _tanh_schedule(z, obs, k, key):
     return jnp.tanh(z[k]), k + 1
 
 
-def summarise(run, config, dt):
-    """Per-road metrics of one controller's episodes."""
+def summarise(run, limits, dt):
+    """Per-road metrics of one controller's episodes; ``limits`` (2, n_dampers) the strokes'
+    [compression, rebound] limits (m, ``EnvParams.stroke_limits``)."""
     aw, stroke, reward = run["aw"], run["stroke"], run["reward"]
     rms = np.sqrt(np.mean(aw**2, axis=1))
     s = np.abs(stroke)
@@ -168,7 +169,7 @@ def summarise(run, config, dt):
         "vdv": np.asarray(comfort.vdv(jnp.asarray(aw), dt)),
         "rms_stroke": np.sqrt(np.mean(stroke**2, axis=(1, 2))),
         "max_stroke": s.max(axis=(1, 2)),
-        "time_over_limit": (s > config.stroke_limit).any(axis=2).sum(axis=1) * dt,
+        "time_over_limit": ((stroke > limits[1]) | (stroke < -limits[0])).any(axis=2).sum(axis=1) * dt,
         "mean_reward": reward.mean(axis=1),
     }
 
@@ -293,7 +294,8 @@ def evaluate(
             plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
         )
         runs["bound"] = run(schedule, roads, per_road=True)
-    per = {name: summarise(r, config, config.dt) for name, r in runs.items()}
+    limits = np.asarray(params.stroke_limits)
+    per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
     nominal = per["passive_nominal"]["weighted_rms"]
     result = {"roads": roads.infos, "controllers": {}}
     for name, m in per.items():
@@ -308,7 +310,7 @@ def evaluate(
     # the least stroke any damper setting gives, for scale: every damper held at its maximum
     ones = jnp.ones((config.n_steps, spec.n_dampers), jnp.float32)
     stiff = run(Controller(spec, params, policies.open_loop, ones, jnp.zeros((), jnp.int32)), roads)
-    result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, config, config.dt)["max_stroke"])
+    result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, limits, config.dt)["max_stroke"])
     c = result["controllers"]
     if "policy" in c and "bound" in c:
         gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
