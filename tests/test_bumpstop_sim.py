@@ -358,3 +358,15 @@ def test_cabride_on_a_truck_with_stops(tmp_path):
     over = np.maximum(np.maximum(s / 0.02, -s / 0.03) - 1.0, 0.0)
     penalty = 10.0 * (over**2).sum(axis=1)
     assert np.all(-np.array(rewards) >= penalty - 1e-4) and penalty.max() > 0
+
+
+def test_frequency_domain_refuses_stop_forces():
+    """The linear, free-stroke FRF has no bump-stop force channel: asking for one is an error, not
+    another channel's response."""
+    from vehjax import frf
+
+    model = _model("curve-asymmetric")
+    with pytest.raises(ValueError, match="not in the linear, free-stroke system"):
+        frf.frf(model, ["road.L"], ["cab_F.stop_force"], np.array([1.0, 2.0]))
+    H = frf.frf(model, ["road.L"], ["cab_F.strokez", "fr_R.strokez"], np.array([1.0, 2.0]))
+    assert not np.allclose(H[:, 0], H[:, 1])

@@ -59,7 +59,11 @@ def frf_matrix(topology: Topology, params: dict, f_hz, inputs: tuple[str, ...], 
     """Pure: complex H of shape (n_f, n_outputs, n_inputs) for the named channels. ``inputs`` and
     ``outputs`` are static (tuples of names); jit/vmap over ``params`` and ``f_hz``."""
     in_idx = [_index(i, input_names(topology), "FRF input") for i in inputs]
-    out_idx = [_index(o, output_names(topology), "output") for o in outputs]
+    linear = output_names(topology)[: len(output_names(topology)) - len(topology.bump_stops)]
+    for o in outputs:
+        if o not in linear and o.endswith(".stop_force"):
+            raise ValueError(f"output '{o}': a bump stop's force is not in the linear, free-stroke system (FRFs, PSDs)")
+    out_idx = [_index(o, linear, "output") for o in outputs]
     sys = linear_system(topology, params)
     om = output_map(sys)
     n, n_road, n_pt = sys.M.shape[0], sys.Kr.shape[1], sys.P.shape[0]

@@ -543,12 +543,12 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
-STOP_NEWTON_ITERATIONS = 6  # per sub-step: a piecewise-linear stop law settles in a few (tests/test_bumpstop_sim.py)
+STOP_NEWTON_ITERATIONS = 6  # per sub-step (on the bench's model 4 already gave the same float32 trajectory)
 STOP_SUBSTEPS = 2  # sub-steps per step for a model with bump stops (Discrete.sub): a quarter of the error
 
 
-def _stop_substep(sys, d, dt, x, u0, u1, udot, c0, c1):
-    r"""One sub-step of length ``dt`` (its discretisation ``d``) of a model with bump stops. Their
+def _stop_substep(sys, d, x, u0, u1, udot, c0, c1):
+    r"""One sub-step (its discretisation ``d``) of a model with bump stops. Their
     forces h enter as the dampers' deviations do, linear over the sub-step between their values at
     both ends, the end one implicit:
 
@@ -576,40 +576,49 @@ def _stop_substep(sys, d, dt, x, u0, u1, udot, c0, c1):
     sig_h = rows @ X_h
     eye, ones = jnp.eye(nst, dtype=dtype), jnp.ones(nst, dtype)
 
-    def newton(h, _):
+    def residual(h):
         sig = sig_0 + sig_h @ h
         s, sd = sig[:nst], sig[nst:]
         # H is elementwise per stop: its slopes in the stroke and the stroke rate, where it is
         H, ds = jax.jvp(lambda a: bumpstop.force(sys.stop, a, sd), (s,), (ones,))
         dsd = jax.jvp(lambda b: bumpstop.force(sys.stop, s, b), (sd,), (ones,))[1]
-        J = eye - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
-        return h - _small_solve(J, h - H), None
+        return h - H, ds, dsd
 
-    h1, _ = jax.lax.scan(newton, h0, None, length=STOP_NEWTON_ITERATIONS)
+    def newton(carry, _):
+        h, best, best_r = carry
+        r, ds, dsd = residual(h)
+        size = jnp.sum(r * r)
+        better = size < best_r
+        best, best_r = jnp.where(better, h, best), jnp.where(better, size, best_r)
+        J = eye - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
+        return (h - _small_solve(J, r), best, best_r), None
+
+    # a contact damping's jump at first contact can leave no exact solution, and Newton then
+    # alternates between in and out of contact: keep the iterate of the smallest residual
+    start = (h0, h0, jnp.asarray(jnp.inf, dtype))
+    (h, best, best_r), _ = jax.lax.scan(newton, start, None, length=STOP_NEWTON_ITERATIONS)
+    h1 = jnp.where(jnp.sum(residual(h)[0] ** 2) <= best_r, h, best)
     return x_0 + X_h @ h1
 
 
 def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
     """:func:`_advance` for a model with bump stops: :data:`STOP_SUBSTEPS` sub-steps
     (:func:`_stop_substep`, on ``disc.sub``), the road's first-order hold and the damper coefficient
-    (linear from c0 to c1) sampled at their ends."""
+    (its exact lag) sampled at their ends."""
     dt = config.dt
     m = STOP_SUBSTEPS
     udot = (u1 - u0) / dt
     x = state.x
+    if config.damper_lag > 0:  # the exact lag at the sub-steps' ends: c = cmd + (c0 - cmd) exp(-t / lag)
+        decay = math.exp(-dt / config.damper_lag)
+        command = (c1 - c0 * decay) / (1 - decay)
+        coefficient = [command + (c0 - command) * decay ** (j / m) for j in range(m + 1)]
+    else:
+        coefficient = [c0 + (j / m) * (c1 - c0) for j in range(m + 1)]
     for j in range(m):
         a, b = j / m, (j + 1) / m
-        x = _stop_substep(
-            sys,
-            disc.sub,
-            dt / m,
-            x,
-            u0 + a * (u1 - u0),
-            u0 + b * (u1 - u0),
-            udot,
-            c0 + a * (c1 - c0),
-            c0 + b * (c1 - c0),
-        )
+        u_a, u_b = u0 + a * (u1 - u0), u0 + b * (u1 - u0)
+        x = _stop_substep(sys, disc.sub, x, u_a, u_b, udot, coefficient[j], coefficient[j + 1])
     qdd = accelerations(sys, x, u1, udot, c1)
     a_end = damper_end_accelerations(sys, qdd)
     v_est = state.v_est
