@@ -24,7 +24,9 @@ def _modules() -> dict[str, Path]:
 
 def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
     """The project modules that module ``name`` imports, anywhere in it (functions included: a
-    deferred import is still a dependency)."""
+    deferred import is still a dependency). The implicit import of a parent package (``import a.b``
+    runs ``a/__init__``) is not an edge: it would join every package to the submodules that import
+    their siblings, which Python allows while the package initialises."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
