@@ -97,7 +97,9 @@ def _road_scaled_reward_class():
 
         def _scales(self):
             v = self.base.venv
-            return road_scale(np.asarray(v.state.road), v.config.dt)
+            # on the device, one number per episode back: a host view of the road would also block
+            # the next step's donation of the state
+            return np.asarray(road_scale(v.state.road, v.config.dt))
 
         def reset(self):
             obs = self.venv.reset()
