@@ -32,34 +32,38 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def _segment(curve_p, curve_f, p):
-    """Per stop, the index i of the curve segment [p_i, p_{i+1}] holding p (the last one beyond),
-    its start and its slope."""
-    m = curve_p.shape[-1]
-    i = jnp.clip(jnp.sum(p[..., None] >= curve_p[..., 1:], axis=-1), 0, m - 2)
-    take = lambda a, j: jnp.take_along_axis(a, j[..., None], axis=-1)[..., 0]  # noqa: E731
-    p0, f0 = take(curve_p, i), take(curve_f, i)
-    slope = (take(curve_f, i + 1) - f0) / (take(curve_p, i + 1) - p0)
-    return p0, f0, slope
+def hinges(curve_p, curve_f):
+    r"""``(knots, dslope)`` (nst, m - 1): the curve as a sum of hinges,
+    :math:`F(p) = \sum_i \Delta k_i \max(p - p_i, 0)` over its points :math:`p_i` but the last,
+    :math:`\Delta k_i` the change of slope at :math:`p_i` (the first slope at :math:`p_0 = 0`): the
+    linear interpolation extended with its last slope, exactly, in a form that is elementwise (no
+    segment search) and so fuses into one loop under ``vmap``."""
+    slopes = jnp.diff(curve_f, axis=-1) / jnp.diff(curve_p, axis=-1)
+    dslope = slopes - jnp.concatenate([jnp.zeros_like(slopes[..., :1]), slopes[..., :-1]], axis=-1)
+    return curve_p[..., :-1], dslope
 
 
 def curve_force(curve_p, curve_f, p):
     """F(p) (N) for penetrations p (m, one per stop): the curve interpolated linearly, extended with
     its last slope, 0 for p <= 0."""
-    p0, f0, slope = _segment(curve_p, curve_f, p)
-    return jnp.where(p > 0, f0 + slope * (p - p0), 0.0)
+    return curve_force_and_slope(curve_p, curve_f, p)[0]
+
+
+def curve_force_and_slope(curve_p, curve_f, p):
+    """``(F(p), F'(p))`` (N, N/m) for penetrations p (m), from :func:`hinges`."""
+    knots, dslope = hinges(curve_p, curve_f)
+    f = k = jnp.zeros_like(p)
+    for i in range(knots.shape[-1]):  # a few points: unrolled, elementwise (a reduction is a kernel of its own)
+        past = p - knots[..., i]
+        f = f + dslope[..., i] * jnp.maximum(past, 0.0)
+        k = k + jnp.where(past > 0, dslope[..., i], 0.0)
+    return f, k
 
 
 def curve_energy(curve_p, curve_f, p):
     """U(p) = ∫_0^p F dp (J), the energy a stop stores at penetration p (0 for p <= 0)."""
-    p0, f0, slope = _segment(curve_p, curve_f, p)
-    # the areas of the whole segments before segment i, then the part of segment i up to p
-    widths = jnp.diff(curve_p, axis=-1)
-    areas = 0.5 * (curve_f[..., 1:] + curve_f[..., :-1]) * widths
-    before = jnp.sum(jnp.where(curve_p[..., 1:] <= p0[..., None], areas, 0.0), axis=-1)
-    d = p - p0
-    inside = f0 * d + 0.5 * slope * d * d
-    return jnp.where(p > 0, before + inside, 0.0)
+    knots, dslope = hinges(curve_p, curve_f)
+    return sum(0.5 * dslope[..., i] * jnp.maximum(p - knots[..., i], 0.0) ** 2 for i in range(knots.shape[-1]))
 
 
 def penetrations(stop, s):
@@ -70,11 +74,22 @@ def penetrations(stop, s):
 def force(stop, s, sdot):
     """The stops' forces resisting extension h (N) at strokes s (m) and stroke rates sdot (m/s)
     (the module docstring's h)."""
+    return force_and_slopes(stop, s, sdot)[0]
+
+
+def force_and_slopes(stop, s, sdot):
+    """``(h, ∂h/∂s, ∂h/∂ṡ)`` (N, N/m, N s/m) at strokes s and stroke rates sdot: :func:`force` and
+    its slopes where it is (0 out of contact and where the clamp to a pushing force holds)."""
     pr, pc = penetrations(stop, s)
-    fr = curve_force(stop["curve_p"], stop["curve_f"], pr)
-    fc = curve_force(stop["curve_p"], stop["curve_f"], pc)
+    fr, kr = curve_force_and_slope(stop["curve_p"], stop["curve_f"], pr)
+    fc, kc = curve_force_and_slope(stop["curve_p"], stop["curve_f"], pc)
     damping = stop["damping"] * sdot
-    return jnp.where(pr > 0, jnp.maximum(fr + damping, 0.0), jnp.where(pc > 0, jnp.minimum(-fc + damping, 0.0), 0.0))
+    hr, hc = fr + damping, -fc + damping
+    rebound, compression = (pr > 0) & (hr > 0), (pc > 0) & (hc < 0)
+    h = jnp.where(rebound, hr, jnp.where(compression, hc, 0.0))
+    dh_ds = jnp.where(rebound, kr, jnp.where(compression, kc, 0.0))
+    dh_dsdot = jnp.where(rebound | compression, stop["damping"], 0.0)
+    return h, dh_ds, dh_dsdot
 
 
 def energy(stop, s):

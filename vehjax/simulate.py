@@ -404,6 +404,7 @@ class StepMatrices(NamedTuple):
     corr: jnp.ndarray  # (ns, 2n + 2 ns): w -> the rest of [x1, D q̈1] (2n without D q̈)
     accT: jnp.ndarray  # (2n + 2 n_road + ns, n): [x1, u1, u̇, g1] -> q̈1
     lT: jnp.ndarray  # (n_road, ns)
+    stops: StopMatrices | None = None  # a model with bump stops: its step's maps (:func:`stop_matrices`)
 
 
 def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = True) -> StepMatrices:
@@ -426,7 +427,8 @@ def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = 
         blocks.append(D @ (Ax @ to_y + direct))
         corr.append(D @ (Ax @ disc.E1 + Ag))
     W = jnp.concatenate(blocks + [disc.V @ to_y])
-    return StepMatrices(big=W.T, corr=jnp.concatenate(corr).T, accT=acc.T, lT=sys.l.T)
+    stops = stop_matrices(sys, disc, dt) if sys.bs.shape[0] else None
+    return StepMatrices(big=W.T, corr=jnp.concatenate(corr).T, accT=acc.T, lT=sys.l.T, stops=stops)
 
 
 def _thin_product(a, M):
@@ -522,7 +524,8 @@ def _input_row(lT, x, vx, u0, udot, dc0, dc1):
 def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     """:func:`step` with the coefficients (c0, c1) of the step given."""
     if sys.bs.shape[0]:
-        return _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1)
+        sm = stop_matrices(sys, disc, config.dt) if mats is None or mats.stops is None else mats.stops
+        return _advance_with_stops(sys, config, state, u0, u1, c0, c1, sm)
     dt = config.dt
     m = disc.Phi.shape[0]
     ns = sys.b.shape[0]
@@ -551,45 +554,106 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
 
 
-STOP_NEWTON_ITERATIONS = 4  # per sub-step: the residual is piecewise linear, exact once the contact set holds
+STOP_NEWTON_ITERATIONS = 2  # per sub-step, from h0: the residual is piecewise linear, exact once the contact set holds
 STOP_SUBSTEPS = 2  # sub-steps per step for a model with bump stops (Discrete.sub): a quarter of the error
 
 
-def _stop_substep(sys, d, x, u0, u1, udot, c0, c1):
-    r"""One sub-step (its discretisation ``d``) of a model with bump stops. Their
-    forces h enter as the dampers' deviations do, linear over the sub-step between their values at
-    both ends, the end one implicit:
+class StopMatrices(NamedTuple):
+    r"""The maps of a step of a model with bump stops (:func:`_advance_with_stops`), stacked as
+    :class:`StepMatrices` are (row-vector form: under ``vmap`` each product is one GEMM), on the
+    sub-step's discretisation. R: the rows of the stops' strokes and stroke rates
+    :math:`\sigma = [s, \dot s]` (2 nst) in the state.
+
+    Sub-step j maps ``[x, u0, u̇, g0, dc1 l u̇, h0]`` (u0 and u̇ the step's: the sub-step's road
+    samples folded in) to ``[y, V y, R y - L]`` (L the road's part of σ at the sub-step's end), y
+    the state at the sub-step's end with the dampers' and the stops' end values left out:
+    :math:`x_1 = y + E_1 w + E_{s1} h_1`."""
+
+    start: jnp.ndarray  # (2n + 2 n_road, 2 nst): [x, u0, u̇] -> σ at the step's start
+    big: jnp.ndarray  # (STOP_SUBSTEPS, 2n + 2 n_road + 2 ns + nst, 2n + ns + 2 nst)
+    S: jnp.ndarray  # (ns, ns) V E1 of the sub-step
+    VEs1: jnp.ndarray  # (ns, nst)
+    RE1: jnp.ndarray  # (2 nst, ns)
+    REs1: jnp.ndarray  # (2 nst, nst)
+    ends: jnp.ndarray  # (ns + nst, 2n): [w, h1] -> x1 - y
+    acc: jnp.ndarray  # (2n + 2 n_road + ns + nst, n + 2 ns): [x1, u0, u̇, g1, h1] -> [q̈1, D q̈1]
+
+
+def stop_matrices(sys: LinearSystem, disc: Discrete, dt: float) -> StopMatrices:
+    """Pure: the :class:`StopMatrices` of (sys, disc) at step ``dt`` (s), computed once per rollout."""
+    d = disc.sub
+    n, nst = sys.M.shape[0], sys.bs.shape[0]
+    dtype = sys.M.dtype
+    zero = jnp.zeros_like(sys.bs)
+    R = jnp.concatenate([jnp.concatenate([sys.bs, zero], 1), jnp.concatenate([zero, sys.bs], 1)])
+    zl = jnp.zeros_like(sys.ls)
+
+    def road(a):  # [u0, u̇] -> the road's part of σ at u0 + a dt u̇, (2 n_road, 2 nst)
+        return jnp.concatenate([jnp.concatenate([sys.ls, zl]), jnp.concatenate([a * dt * sys.ls, sys.ls])], axis=1).T
+
+    start = jnp.concatenate([R.T, -road(0.0)])
+    big = []
+    for j in range(STOP_SUBSTEPS):
+        a, b = j / STOP_SUBSTEPS, (j + 1) / STOP_SUBSTEPS
+        # y = Φ x + Gu0 u_a + Gu1 u_b + Gv u̇ + E0 g0 - E1 (dc1 l u̇) + Es0 h0, u_a,b = u0 + (a, b) dt u̇
+        to_y = jnp.concatenate(
+            [d.Phi, d.Gu0 + d.Gu1, d.Gv + dt * (a * d.Gu0 + b * d.Gu1), d.E0, -d.E1, d.Es0], axis=1
+        ).T
+        nx = to_y.shape[0]
+        sig_road = jnp.zeros((nx, 2 * nst), dtype).at[2 * n : 2 * n + 2 * sys.ls.shape[1]].set(road(b))
+        big.append(jnp.concatenate([to_y, to_y @ d.V.T, to_y @ R.T - sig_road], axis=1))
+    Minv = sys.Minv
+    Au = Minv @ sys.Kr
+    acc = jnp.concatenate(
+        [-Minv @ sys.K, -Minv @ sys.C, Au, Minv @ sys.Cr + dt * Au, -Minv @ sys.b.T, -Minv @ sys.bs.T], axis=1
+    )  # [x1, u0, u̇, g1, h1] -> q̈1 (u1 = u0 + dt u̇)
+    D = damper_end_rows(sys).reshape(-1, n)
+    return StopMatrices(
+        start=start,
+        big=jnp.stack(big),
+        S=d.S,
+        VEs1=d.V @ d.Es1,
+        RE1=R @ d.E1,
+        REs1=R @ d.Es1,
+        ends=jnp.concatenate([d.E1, d.Es1], axis=1).T,
+        acc=jnp.concatenate([acc, D @ acc]).T,
+    )
+
+
+def _stop_substep(sys, sm: StopMatrices, j, x, vx, u0, udot, road_v, c0, c1, sig):
+    r"""Sub-step j of a model with bump stops, from state x (``vx`` = V x, ``sig`` = σ its stops'
+    strokes and rates). Their forces h enter as the dampers' deviations do, linear over the
+    sub-step between their values at both ends, the end one implicit:
 
     .. math:: x_1 = y + E_1 w + E_{s1} h_1, \qquad h_1 = H(s_1, \dot s_1),
 
     y holding everything known at the start (:math:`E_{s0} h_0` included), w = dc1 ⊙ V x1 the
     dampers' part (linear in x1) and H the stop law of :mod:`vehjax.bumpstop`, piecewise linear in
-    the end strokes and stroke rates, which are linear in h1. Newton's method on
-    :math:`h_1 - H(s_1(h_1), \dot s_1(h_1)) = 0` from :math:`h_0`, with H's slopes where it is,
-    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count, unrolled: jit- and differentiable). Returns x1."""
+    the end strokes and stroke rates, which are affine in h1 once the dampers' ns × ns system is
+    solved for them: :math:`\sigma_1 = \sigma_0 + \Sigma_h h_1`. Newton's method on
+    :math:`h_1 - H(\sigma_1(h_1)) = 0` from :math:`h_0`, with H's slopes where it is,
+    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count, unrolled: jit- and differentiable).
+    Returns ``(x1, V x1, σ1)``."""
     ns, nst = sys.b.shape[0], sys.bs.shape[0]
+    m = x.shape[0]
     dtype = x.dtype
     dc0, dc1 = c0 - sys.c_nom, c1 - sys.c_nom
-    road_v = sys.l @ udot
-    h0 = stop_forces(sys, x, u0, udot)
-    g0 = dc0 * (d.V @ x - road_v)
-    y = d.Phi @ x + d.Gu0 @ u0 + d.Gu1 @ u1 + d.Gv @ udot + d.E0 @ g0 - d.E1 @ (dc1 * road_v) + d.Es0 @ h0
-    # the dampers' part solved for any h1: V x1 = A^-1 (V y + V Es1 h1), A = I - S diag(dc1)
-    Ainv = _small_solve(jnp.eye(ns, dtype=dtype) - d.S * dc1[None, :], jnp.eye(ns, dtype=dtype))
-    x_0 = y + d.E1 @ (dc1 * (Ainv @ (d.V @ y)))  # x1 at h1 = 0
-    X_h = d.Es1 + d.E1 @ (dc1[:, None] * (Ainv @ (d.V @ d.Es1)))  # d x1 / d h1
-    zero = jnp.zeros_like(sys.bs)
-    rows = jnp.concatenate([jnp.concatenate([sys.bs, zero], 1), jnp.concatenate([zero, sys.bs], 1)])  # [s1, ṡ1]
-    sig_0 = rows @ x_0 - jnp.concatenate([sys.ls @ u1, sys.ls @ udot])
-    sig_h = rows @ X_h
-    eye, ones = jnp.eye(nst, dtype=dtype), jnp.ones(nst, dtype)
+    h0 = bumpstop.force(sys.stop, sig[:nst], sig[nst:])
+    # (behind a barrier, the input row stays one GEMM: XLA would split the product of a
+    # concatenation into one per piece, and sum them)
+    v = jax.lax.optimization_barrier(jnp.concatenate([x, u0, udot, dc0 * (vx - road_v), dc1 * road_v, h0]))
+    out = v @ sm.big[j]
+    y, vy, sig_y = out[:m], out[m : m + ns], out[m + ns :]
+    # the dampers' part for any h1: V x1 = z0 + Z_h h1, from (I - S diag(dc1)) V x1 = V y + V Es1 h1
+    Z = _small_solve(jnp.eye(ns, dtype=dtype) - sm.S * dc1[None, :], jnp.concatenate([vy[:, None], sm.VEs1], 1))
+    z0, Z_h = Z[:, 0], Z[:, 1:]
+    sig_0 = sig_y + _thin_product(dc1 * z0, sm.RE1.T)
+    sig_h = sm.REs1 + sum(sm.RE1[:, k, None] * (dc1[k] * Z_h[k]) for k in range(ns))  # (2 nst, nst)
+    eye = jnp.eye(nst, dtype=dtype)
 
     def residual(h):
-        sig = sig_0 + sig_h @ h
-        s, sd = sig[:nst], sig[nst:]
-        # H is elementwise per stop: its slopes in the stroke and the stroke rate, where it is
-        H, ds = jax.jvp(lambda a: bumpstop.force(sys.stop, a, sd), (s,), (ones,))
-        dsd = jax.jvp(lambda b: bumpstop.force(sys.stop, s, b), (sd,), (ones,))[1]
+        sig = sig_0 + _thin_product(h, sig_h.T)
+        H, ds, dsd = bumpstop.force_and_slopes(sys.stop, sig[:nst], sig[nst:])
         return h - H, ds, dsd
 
     # a contact damping's jump at first contact can leave no exact solution, and Newton then
@@ -602,36 +666,59 @@ def _stop_substep(sys, d, x, u0, u1, udot, c0, c1):
         better = size < best_r
         best, best_r = jnp.where(better, h, best), jnp.where(better, size, best_r)
         J = eye - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
-        h = h - _small_solve(J, r)
+        h = h - _stop_solve(J, r)
     h1 = jnp.where(jnp.sum(residual(h)[0] ** 2) <= best_r, h, best)
-    return x_0 + X_h @ h1
+    z1 = z0 + _thin_product(h1, Z_h.T)
+    x1 = y + jnp.concatenate([dc1 * z1, h1]) @ sm.ends
+    return x1, z1, sig_0 + _thin_product(h1, sig_h.T)
 
 
-def _advance_with_stops(sys, disc, config, state, u0, u1, c0, c1):
+def _stop_solve(J, r):
+    r"""Solve J δ = r for the stops' Newton step, :math:`J = I + \mathrm{diag}(k) C_s +
+    \mathrm{diag}(c) C_v`: k, c ≥ 0 the stop law's slopes in the stroke and its rate, :math:`C_s,
+    C_v` the sub-step's compliances (-Σ_h), positive semi-definite and nearly proportional. With
+    one diagonal D the leading minors are :math:`\det(I + D^{1/2} C D^{1/2}) \ge 1`, so
+    Gauss-Jordan needs no pivoting (on truck48 with stops every pivot is at least its row's largest
+    entry: docs/performance.md). In array form, one row operation per column (a few fused loops
+    under ``vmap``; the entry-by-entry form of :func:`_gauss_jordan` compiles to far more), on
+    [J | r] materialised once (fused into each elimination, J's construction is recomputed per
+    entry)."""
+    n = J.shape[0]
+    M = jax.lax.optimization_barrier(jnp.concatenate([J, r[:, None]], axis=1))
+    for k in range(n):
+        row = M[k] / M[k, k]
+        M = (M - M[:, k : k + 1] * row[None, :]).at[k].set(row)
+    return M[:, n]
+
+
+def _advance_with_stops(sys, config, state, u0, u1, c0, c1, sm: StopMatrices):
     """:func:`_advance` for a model with bump stops: :data:`STOP_SUBSTEPS` sub-steps
     (:func:`_stop_substep`, on ``disc.sub``), the road's first-order hold and the damper coefficient
     (its exact lag) sampled at their ends."""
     dt = config.dt
     m = STOP_SUBSTEPS
+    nst = sys.bs.shape[0]
     udot = (u1 - u0) / dt
-    x = state.x
+    road_v = sys.l @ udot
     if config.damper_lag > 0:  # the exact lag at the sub-steps' ends: c = cmd + (c0 - cmd) exp(-t / lag)
         decay = math.exp(-dt / config.damper_lag)
         command = (c1 - c0 * decay) / (1 - decay)
         coefficient = [command + (c0 - command) * decay ** (j / m) for j in range(m + 1)]
     else:
         coefficient = [c0 + (j / m) * (c1 - c0) for j in range(m + 1)]
+    x, vx = state.x, state.vx
+    sig = jnp.concatenate([x, u0, udot]) @ sm.start
     for j in range(m):
-        a, b = j / m, (j + 1) / m
-        u_a, u_b = u0 + a * (u1 - u0), u0 + b * (u1 - u0)
-        x = _stop_substep(sys, disc.sub, x, u_a, u_b, udot, coefficient[j], coefficient[j + 1])
-    qdd = accelerations(sys, x, u1, udot, c1)
-    a_end = damper_end_accelerations(sys, qdd)
+        x, vx, sig = _stop_substep(sys, sm, j, x, vx, u0, udot, road_v, coefficient[j], coefficient[j + 1], sig)
+    h1 = bumpstop.force(sys.stop, sig[:nst], sig[nst:])
+    n = sys.M.shape[0]
+    out = jnp.concatenate([x, u0, udot, (c1 - sys.c_nom) * (vx - road_v), h1]) @ sm.acc
+    qdd, a_end = out[:n], out[n:].reshape(2, -1)
     v_est = state.v_est
     if config.velocity_tau > 0:
         alpha = jnp.exp(-dt / config.velocity_tau)
         v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
-    return SimState(x=x, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=disc.V @ x, a_end=a_end)
+    return SimState(x=x, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=vx, a_end=a_end)
 
 
 class Trajectory(NamedTuple):
