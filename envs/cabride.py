@@ -329,5 +329,7 @@ class CabRideVectorEnv(VectorEnv):
                 obs, _ = self._reset_where(ended, obs)
                 reward[ended] = 0.0
                 truncated[ended] = False
+                if info.stop_forces.shape[-1]:  # a reset step reports its new episode's (none yet)
+                    self._stop_stats = (np.array(self._state.contact_steps), np.array(self._state.peak_stop_force))
             self._needs_reset = truncated.copy()
         return obs, reward, truncated, info, final

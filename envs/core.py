@@ -66,7 +66,11 @@ semi-active damper against its limit with penalty weight p (written above for a 
 :math:`s_{lim}`; with limits [compression, rebound] the term is
 :math:`\max(0, s_j/s_{reb} - 1, -s_j/s_{comp} - 1)^2`). The limits are the clearances of the
 model's bump stop on the damper's mount and axis (:func:`stroke_limits`, ``EnvParams.stroke_limits``:
-the stop then also pushes back physically), else ``stroke_limit`` both ways. :math:`a_{ref}`
+the stop then also pushes back physically), else ``stroke_limit`` both ways. With stops acting
+physically the penalty is shaping: on the tuning roads every tuned classic controller picks the
+same gains with p = 0 as with the default p = 10, at the same seat r.m.s. and contact time (the
+term is 0.1–0.9 % of their reward; docs/results.md). It is kept so that a policy riding on the
+stops pays for it beyond the seat's weighted acceleration, for the stops' loads. :math:`a_{ref}`
 is the driver seat's Wk-weighted r.m.s. of the passive setting on a class-C road at 60 km/h
 (from its PSD), so passive scores about −1 per step there. ``EnvState.contact_steps`` and
 ``peak_stop_force`` count, per bump stop of the model, the steps ending in contact and the largest

@@ -170,15 +170,17 @@ def test_bump_stops_write_back_and_parse_the_same():
 
 
 def test_without_bump_stops_keeps_everything_else():
-    """``vehjax.without_bump_stops`` on examples/truck48_stops.toml (eight stops) gives truck48
-    exactly: the same topology and every parameter, no stops."""
+    """``vehjax.without_bump_stops`` on the preset truck48 (eight stops) gives the linear truck the
+    system-identification example measures (examples/sysid_truck48/truck48_linear.toml, a file of
+    its own) exactly: the same topology and every parameter, no stops."""
     from pathlib import Path
 
-    stops = vehjax.load_model(Path(__file__).parents[1] / "examples" / "truck48_stops.toml")
+    stops = vehjax.load_model("truck48")
     assert len(stops.topology.bump_stops) == 8
-    plain, preset = vehjax.without_bump_stops(stops), vehjax.load_model("truck48")
-    assert not plain.topology.bump_stops and plain.topology == preset.topology
+    linear = vehjax.load_model(Path(__file__).parents[1] / "examples" / "sysid_truck48" / "truck48_linear.toml")
+    plain = vehjax.without_bump_stops(stops)
+    assert not plain.topology.bump_stops and plain.topology == linear.topology
     for group in ("body", "mount", "semi_active"):
-        for leaf, value in preset.params[group].items():
+        for leaf, value in linear.params[group].items():
             np.testing.assert_array_equal(np.asarray(plain.params[group][leaf]), np.asarray(value))
     assert len(stops.topology.bump_stops) == 8  # the input is left as it was

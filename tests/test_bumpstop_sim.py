@@ -363,6 +363,15 @@ def test_cabride_on_a_truck_with_stops(tmp_path):
     over = np.maximum(np.maximum(s / 0.02, -s / 0.03) - 1.0, 0.0)
     penalty = 10.0 * (over**2).sum(axis=1)
     assert np.all(-np.array(rewards) >= penalty - 1e-4) and penalty.max() > 0
+    # the vector env (NEXT_STEP autoreset): the last step reports the episode's contacts, the
+    # reset step after it the new episode's, none yet
+    vec = gym.make_vec("CabRide-v0", num_envs=2, model=str(path), duration=1.0, stroke_limit=0.05)
+    vec.reset(seed=0, options={"road_class": "D", "speed": 80.0})
+    for _ in range(vec.unwrapped.config.n_steps):
+        _, _, _, truncated, info = vec.step(np.tile(soft, (2, 1)))
+    assert truncated.all() and np.all(info["stop_contact_s"].sum(axis=1) > 0)
+    _, _, _, _, info = vec.step(np.tile(soft, (2, 1)))
+    assert np.all(info["stop_contact_s"] == 0) and np.all(info["peak_stop_force"] == 0)
 
 
 def test_frequency_domain_refuses_stop_forces():

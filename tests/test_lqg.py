@@ -17,9 +17,7 @@ DT = 0.01
 
 @pytest.fixture(scope="module")
 def truck():
-    """truck48 without its bump stops: the LQG is designed on the linear, free-stroke model, and
-    these tests compare it with the simulator's linear step."""
-    model = vehjax.without_bump_stops(vehjax.load_model("truck48"))
+    model = vehjax.load_model("truck48")
     with jax.enable_x64(True):
         sys, disc = discrete_system(model.topology, as_jax(model.params), DT)
         sys, disc = (jax.tree_util.tree_map(np.asarray, t) for t in (sys, disc))

@@ -74,13 +74,16 @@ def test_episode_cost_is_the_road_scaled_mean_reward(short):
     np.testing.assert_allclose(np.asarray(core.episode_cost(r.rewards, r.state.road, SHORT.dt)), want, rtol=1e-5)
 
 
-def test_reward_weights_are_traced_and_their_gradient_is_the_penalty(short):
+def test_reward_weights_are_traced_and_their_gradient_is_the_penalty(short, linear_truck48):
     """Configs differing only in the reward's weights share one spec (one compiled step); the mean
-    reward's derivative with respect to the bump-stop penalty is minus the mean penalty term."""
+    reward's derivative with respect to the bump-stop penalty is minus the mean penalty term. (On
+    the truck without stops: its stroke limit is the config's, here a tight one, where the preset's
+    are its stops' clearances.)"""
     spec, params, roads = short
     _, spec2, params2 = core.make_cached(make_config(duration=0.5, stroke_penalty=3.0, w_roll=0.5))
     assert spec2 == spec and hash(spec2) == hash(spec) and float(params2.reward.stroke_penalty) == 3.0
-    tight = make_config(duration=0.5, stroke_limit=0.002)  # a 2 mm stop: strokes past it within 0.5 s
+    # a 2 mm limit: strokes past it within 0.5 s
+    tight = make_config(duration=0.5, stroke_limit=0.002, model=linear_truck48)
     _, spec, params = core.make_cached(tight)
     ones = jnp.ones((SHORT.n_steps, spec.n_dampers), jnp.float32) * -1.0  # soft dampers
 

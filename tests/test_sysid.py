@@ -595,13 +595,14 @@ def test_example_dataset_is_what_its_command_makes(tmp_path, capsys):
     line = next(line for line in script.splitlines() if line.strip().startswith("vehjax simulate"))
     argv = shlex.split(line)[1:]
     argv[argv.index("--out") + 1] = str(tmp_path / "remade.csv")
+    argv[1] = str(EXAMPLE / argv[1])  # the model file, beside the script
     assert main(argv) == 0
     cols, remade = read_csv(tmp_path / "remade.csv")
     cols0, shipped = read_csv(EXAMPLE / "measured.csv")
     assert cols == cols0 == ["t"] + ROAD + list(TRUCK_CHANNELS) and shipped.shape == (2001, 10)
     np.testing.assert_allclose(remade, shipped, rtol=1e-7, atol=1e-12)
     # 5 % noise: the residual of the noise-free response is 5 % of each channel's r.m.s.
-    names, clean = sim.simulate(vehjax.load_model("truck48"), shipped[:, 1:5])
+    names, clean = sim.simulate(vehjax.load_model(EXAMPLE / "truck48_linear.toml"), shipped[:, 1:5])
     clean = clean[:, [list(names).index(c) for c in TRUCK_CHANNELS]]
     ratio = np.sqrt(np.mean((shipped[:, 5:] - clean) ** 2, axis=0) / np.mean(clean**2, axis=0))
     np.testing.assert_allclose(ratio, 0.05, rtol=0.05)

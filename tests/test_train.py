@@ -91,6 +91,9 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     for c in out["controllers"].values():
         for key in ("weighted_rms", "change_vs_nominal", "vdv", "max_stroke", "time_over_limit", "per_road"):
             assert key in c
+        # the stroke limits are the cab stops' clearances: over the limit is on a stop (the cab's, of all of them)
+        over, on = np.array(c["per_road"]["time_over_limit"]), np.array(c["per_road"]["stop_contact"])
+        assert np.all(over <= on + 1e-9) and np.all(np.array(c["per_road"]["peak_stop_force"]) >= 0)
     bound = np.array(out["controllers"]["bound"]["per_road"]["mean_reward"])
     for name, c in out["controllers"].items():
         assert np.all(bound >= np.array(c["per_road"]["mean_reward"]) - 1e-6), name

@@ -23,7 +23,10 @@ Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. 
 change against nominal passive (%), VDV (m/s^1.75), ISO 2631-1 comfort reaction, r.m.s. and max
 semi-active stroke (m: the largest |stroke| of any semi-active mount on each road, averaged like
 the rest; also the largest over the roads, ``max_stroke_worst``, and per road class,
-``max_stroke_by_class``), time over the stroke limit (s), mean reward per step.
+``max_stroke_by_class``), time over the stroke limit (s: with a model whose semi-active mounts
+have bump stops, the limits are their clearances, and this is the time any of those stops is in
+contact), the time in contact summed over every bump stop of the model (s, ``stop_contact``), the
+largest bump-stop force on the road (N, ``peak_stop_force``), mean reward per step.
 ``max_stroke_at_max_damping``: the largest stroke per road
 class with every damper held at its maximum, about the least a fixed setting gives (is the stroke
 limit reachable at all on those roads?). Plots (``--plots``):
@@ -125,6 +128,8 @@ def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
         "reward": r.rewards,
         "az": info.seat_acceleration[..., 2],
         "action": info.action,
+        "contact_steps": r.state.contact_steps,  # (roads, n_stops)
+        "peak_stop_force": r.state.peak_stop_force,
     }
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -170,6 +175,8 @@ def summarise(run, limits, dt):
         "rms_stroke": np.sqrt(np.mean(stroke**2, axis=(1, 2))),
         "max_stroke": s.max(axis=(1, 2)),
         "time_over_limit": ((stroke > limits[1]) | (stroke < -limits[0])).any(axis=2).sum(axis=1) * dt,
+        "stop_contact": run["contact_steps"].sum(axis=1) * dt,
+        "peak_stop_force": run["peak_stop_force"].max(axis=1, initial=0.0),
         "mean_reward": reward.mean(axis=1),
     }
 
@@ -331,14 +338,15 @@ def _by_class(roads, values):
 def table(result) -> str:
     rows = [
         "| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] "
-        "| worst road [mm] | over limit [s] | reward/step |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| worst road [mm] | over limit [s] | on stops [s] | peak stop force [kN] | reward/step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, c in result["controllers"].items():
         rows.append(
             f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
             f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
-            f"{c['time_over_limit']:.2f} | {c['mean_reward']:.4f} |"
+            f"{c['time_over_limit']:.2f} | {c['stop_contact']:.2f} | {1e-3 * c['peak_stop_force']:.1f} | "
+            f"{c['mean_reward']:.4f} |"
         )
     if "gap_closed" in result["controllers"].get("policy", {}):
         g = result["controllers"]["policy"]["gap_closed"]

@@ -34,15 +34,17 @@ from .common import TUNED_BASELINES, TUNING_SEEDS, Roads, episodes, roads_spread
 
 def episode_scores(spec, params, policy, policy_params, policy_state, roads: Roads):
     """Pure: per road, (mean reward per step, seat Wk-weighted r.m.s., minus the training
-    objective :func:`envs.core.episode_cost`: the road-scaled reward ``python -m train`` trains on)
-    of one episode under ``policy``."""
+    objective :func:`envs.core.episode_cost`: the road-scaled reward ``python -m train`` trains on,
+    the time in contact summed over the model's bump stops (s)) of one episode under ``policy``."""
     r = episodes(spec, params, policy, policy_params, policy_state, roads.keys, roads.gd0, roads.speed)
+    dt = spec.config.dt
     rms = jnp.sqrt(r.state.sum_aw2 / spec.config.n_steps)
-    return r.rewards.mean(axis=-1), rms, -core.episode_cost(r.rewards, r.state.road, spec.config.dt)
+    contact = jnp.sum(r.state.contact_steps, axis=-1) * dt
+    return r.rewards.mean(axis=-1), rms, -core.episode_cost(r.rewards, r.state.road, dt), contact
 
 
 def grid_search(spec, params, name, grid: dict, roads: Roads):
-    """Scores (n_grid,) of every grid point averaged over the roads (:func:`episode_scores`' three),
+    """Scores (n_grid,) of every grid point averaged over the roads (:func:`episode_scores`' four),
     in one vmapped call (for ``lqg``: one design per point, its arrays stacked)."""
     n_points = len(next(iter(grid.values())))
     if name == "lqg":
@@ -70,7 +72,10 @@ def grids(params, n: int) -> dict:
     gain = np.geomspace(lo, 8 * hi, n)
     h = max(3, n // 3)
     hyb = list(itertools.product(np.geomspace(lo, 8 * hi, h), np.geomspace(lo, 8 * hi, h), [0.25, 0.5, 0.75]))
-    lqg_w = np.geomspace(0.03, 3.0, max(3, n // 2))  # each of (stroke_weight, force_weight)
+    # (stroke_weight, force_weight): with bump stops the best stroke weight is near 3 (the stops'
+    # hits cost comfort), so its grid reaches ten times past that
+    stroke_w = np.geomspace(0.03, 30.0, max(3, n // 2) + 2)
+    force_w = np.geomspace(0.03, 3.0, max(3, n // 2))
     return {
         "passive": {"c": c},
         "skyhook": {"c_sky": gain},
@@ -80,7 +85,10 @@ def grids(params, n: int) -> dict:
             "c_gnd": np.array([x[1] for x in hyb]),
             "alpha": np.array([x[2] for x in hyb]),
         },
-        "lqg": {"stroke_weight": np.repeat(lqg_w, len(lqg_w)), "force_weight": np.tile(lqg_w, len(lqg_w))},
+        "lqg": {
+            "stroke_weight": np.repeat(stroke_w, len(force_w)),
+            "force_weight": np.tile(force_w, len(stroke_w)),
+        },
     }
 
 
@@ -97,6 +105,7 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
             "duration": config.duration,
             "damper_lag": config.damper_lag,
             "stroke_limit": config.stroke_limit,
+            "stroke_penalty": config.stroke_penalty,
         },
         "training_roads": roads.infos,
         "score": "mean reward per step",
@@ -104,18 +113,19 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
     }
     for name, grid in grids(params, n_grid).items():
         t0 = time.perf_counter()
-        reward, rms, scaled = (np.asarray(a) for a in grid_search(spec, params, name, grid, roads))
+        reward, rms, scaled, contact = (np.asarray(a) for a in grid_search(spec, params, name, grid, roads))
         best = int(np.argmax(reward))
         gains = {k: float(v[best]) for k, v in grid.items()}
         result["controllers"][name] = {
             "gains": gains,
             "mean_reward": float(reward[best]),
             "weighted_rms": float(rms[best]),
+            "stop_contact": float(contact[best]),
             "grid_points": len(reward),
         }
         log(
-            f"{name:<11} best {gains} mean reward {reward[best]:.4f}, seat Wk rms {rms[best]:.4f} m/s² "
-            f"({len(reward)} points x {n_roads} roads, {time.perf_counter() - t0:.1f} s)"
+            f"{name:<11} best {gains} mean reward {reward[best]:.4f}, seat Wk rms {rms[best]:.4f} m/s², "
+            f"on stops {contact[best]:.2f} s ({len(reward)} points x {n_roads} roads, {time.perf_counter() - t0:.1f} s)"
         )
         if name == "lqg":  # the imitation teacher of python -m train: tuned for the road-scaled reward it trains on
             t = int(np.argmax(scaled))
@@ -135,9 +145,15 @@ def main(argv=None) -> int:
     parser.add_argument("--roads", type=int, default=12, help="training roads per grid point (default 12)")
     parser.add_argument("--grid", type=int, default=16, help="grid points per gain (default 16)")
     parser.add_argument("--model", default="truck48", help="preset or TOML model (default truck48)")
+    parser.add_argument(
+        "--stroke-penalty",
+        type=float,
+        default=core.CabRideConfig.stroke_penalty,
+        help=f"the reward's bump-stop penalty (default the environment's, {core.CabRideConfig.stroke_penalty})",
+    )
     args = parser.parse_args(argv)
     try:
-        config = make_config(model=args.model)
+        config = make_config(model=args.model, stroke_penalty=args.stroke_penalty)
         result = tune(config, args.roads, args.grid)
     except (ValueError, OSError) as err:
         print(f"tune_baselines: error: {' '.join(str(err).split())}", file=sys.stderr)

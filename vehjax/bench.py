@@ -6,6 +6,10 @@ docs/performance.md come from it).
 Every row is measured in the same process on the same machine, so the ratios between rows are
 what to read (absolute times on a shared machine move with its load). Rows:
 
+The linear rows (assembly, sim, limit, grad) run truck48 with its bump stops removed
+(:func:`vehjax.without_bump_stops`: the linear truck their history was measured on); the
+``stops`` rows time the preset as shipped, stops and all, against it.
+
 - ``assembly/*``: M, C, K of ``n`` truck48 parameter variants, ``jax.vmap`` (one jitted call)
   vs a plain NumPy loop over the variants (the same formulas, written in NumPy).
 - ``sim/*``: truck48, passive dampers through the semi-active update (default damper lag),
@@ -26,6 +30,10 @@ what to read (absolute times on a shared machine move with its load). Rows:
   ``steps`` times in a ``lax.scan``: the hardware limit of the time stepping. ``+store`` also
   stores every X (the trajectory's memory traffic). A ``sim`` row's ratio against it is the
   simulator's overhead.
+- ``stops/*``: ``sim/jax-stops``, the passive rollout of the preset truck48 with its eight bump
+  stops (four cab mounts, four axle), against ``sim/jax-no-stops``, the same without them (the
+  closed loop's exact step vs the sub-stepped, Newton-solved one; a fixed Newton count, so the
+  cost does not depend on how often the stops are in contact).
 - ``grad/*``: a 10 s time-domain loss (mean squared driver-seat acceleration, float64) and its
   gradient with respect to every mount stiffness and damping (reverse mode through the scan);
   ``-unroll8``: the same pair with ``SimConfig(unroll=8)``.
@@ -210,9 +218,10 @@ def machine_info(settings: Settings) -> dict:
 
 @functools.cache
 def _truck():
+    """truck48 without its bump stops: the linear truck of the linear rows."""
     import vehjax
 
-    return vehjax.load_model("truck48")
+    return vehjax.without_bump_stops(vehjax.load_model("truck48"))
 
 
 def _roads(n: int, steps: int, seed: int = 0) -> np.ndarray:
@@ -772,29 +781,11 @@ def _fill_ratios(rows: list[Row]) -> None:
             r.ratio = other.steps_per_s / r.steps_per_s
 
 
-# a polyurethane cab-mount stop: progressive, about 1.5 kN at 10 mm and 10 kN at 20 mm (N at m)
-STOP_CURVE = [[0.0, 0.0], [0.005, 500.0], [0.01, 1500.0], [0.015, 4000.0], [0.02, 10000.0], [0.025, 25000.0]]
-
-
-def truck_with_stops(clearance: float = 0.05):
-    """truck48 with a bump stop (:data:`STOP_CURVE`, ``clearance`` m both ways) on each semi-active
-    cab mount's damper axis: the benchmark's model with stops."""
-    import copy
-
-    import vehjax
-
-    model = _truck()
-    doc = copy.deepcopy(model.document)
-    for st in model.topology.semi_active:
-        doc["mount"][st.mount]["bump_stop"] = {"axis": "xyz"[st.axis], "clearance": clearance, "curve": STOP_CURVE}
-    return vehjax.parse_model(vehjax.dumps_model(doc), source="truck48 + cab-mount bump stops")
-
-
 def bench_stops(s: Settings) -> list[Row]:
-    """``sim/jax-stops``: the passive truck48 rollout (whole trajectory, float32) with bump stops on
-    the four cab mounts (1 cm clearance: in contact a good part of the time on these class-C roads)
-    against the same truck without them, in the same run: the cost of the stops' sub-stepped,
-    Newton-solved step (and of leaving the open loop, which a model with stops cannot use)."""
+    """``sim/jax-stops``: the passive rollout of the preset truck48 with its bump stops (whole
+    trajectory, float32) against the same truck without them (``sim/jax-no-stops``), in the same
+    run: the cost of the stops' sub-stepped, Newton-solved step (and of leaving the open loop,
+    which a model with stops cannot use)."""
     from vehjax import control
     from vehjax.assembly import as_jax
     from vehjax.simulate import SimConfig, discrete_system, rollout
@@ -802,7 +793,9 @@ def bench_stops(s: Settings) -> list[Row]:
     cfg, ctrl = SimConfig(dt=DT), control.passive()
     rows: list[Row] = []
     systems = {}
-    for label, model in (("plain", _truck()), ("stops", truck_with_stops(0.01))):
+    import vehjax
+
+    for label, model in (("plain", _truck()), ("stops", vehjax.load_model("truck48"))):
         with jax.enable_x64(True):
             sys64, disc64 = discrete_system(model.topology, as_jax(model.params), DT)
         systems[label] = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a), jnp.float32), (sys64, disc64))
@@ -817,10 +810,9 @@ def bench_stops(s: Settings) -> list[Row]:
         t = measure(calls, s.repeats, s.min_sample_s)
         work = N * s.steps
         key = f"sim/jax-no-stops@{N}"
-        rows.append(Row("sim/jax-no-stops", N, t["plain"], work, note="float32; passive truck48, whole trajectory"))
-        rows.append(
-            Row("sim/jax-stops", N, t["stops"], work, vs=key, note="the same with bump stops on the four cab mounts")
-        )
+        plain_note, stops_note = "float32; passive truck48 without stops, whole trajectory", "the preset, 8 stops"
+        rows.append(Row("sim/jax-no-stops", N, t["plain"], work, note=plain_note))
+        rows.append(Row("sim/jax-stops", N, t["stops"], work, vs=key, note=stops_note))
     return rows
 
 

@@ -1,4 +1,4 @@
-"""Write truck48_guess.toml: the truck48 preset with its four cab mounts' vertical stiffness and
+"""Write truck48_guess.toml: the truck48 preset without its bump stops, with its four cab mounts' vertical stiffness and
 damping 50 % off (up or down), the "guesses" that `vehjax fit` starts from."""
 
 from pathlib import Path
@@ -13,7 +13,7 @@ FACTORS = {  # (stiffness.z, damping.z) multipliers per cab mount
     "cab_RR": (1.5, 0.5),
 }
 
-truth = vehjax.load_model("truck48")
+truth = vehjax.without_bump_stops(vehjax.load_model("truck48"))  # truck48_linear.toml
 values = {}
 for mount, (fk, fc) in FACTORS.items():
     i = truth.topology.mount_names.index(mount)
