@@ -1,6 +1,7 @@
 """Training end to end on a tiny budget, checkpoint resume, evaluation JSON, the bound."""
 
 import json
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +13,13 @@ from train.common import TUNED_BASELINES as DEFAULT_OUT
 from train.evaluate import CONTROLLERS, parse_seeds
 from train.evaluate import main as evaluate_main
 
-TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1", "--history", "1"]
+# the training pipeline's tests run on truck48 without its bump stops (the sysid example's file, which
+# test_bumpstop checks is exactly that): what they check is the pipeline (options, files,
+# checkpoints, the evaluation's rows), which compiles about 2.4 times faster on the linear truck;
+# the stops in CabRide are tested in test_bumpstop_sim, PPO on the preset in test_rollout
+LINEAR = str(Path(__file__).parents[1] / "examples" / "sysid_truck48" / "truck48_linear.toml")
+TINY = ["--timesteps", "512", "--num-envs", "4", "--duration", "0.5", "--no-progress", "--seed", "1"]
+TINY += ["--model", LINEAR, "--history", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -91,9 +98,7 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     for c in out["controllers"].values():
         for key in ("weighted_rms", "change_vs_nominal", "vdv", "max_stroke", "time_over_limit", "per_road"):
             assert key in c
-        # the stroke limits are the cab stops' clearances: over the limit is on a stop (the cab's, of all of them)
-        over, on = np.array(c["per_road"]["time_over_limit"]), np.array(c["per_road"]["stop_contact"])
-        assert np.all(over <= on + 1e-9) and np.all(np.array(c["per_road"]["peak_stop_force"]) >= 0)
+        assert c["stop_contact"] == 0 and c["peak_stop_force"] == 0  # the linear truck has no stops
     bound = np.array(out["controllers"]["bound"]["per_road"]["mean_reward"])
     for name, c in out["controllers"].items():
         assert np.all(bound >= np.array(c["per_road"]["mean_reward"]) - 1e-6), name
@@ -210,7 +215,9 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     policy_spec = ctx[-1]["policy"].spec
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
     assert env["lqg_gain"] == str(FITTED)
+    assert env["model"] == LINEAR
     config = make_config(
+        model=LINEAR,
         duration=0.5,
         observation="estimated",
         action="lqg_residual",
@@ -220,7 +227,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     _, spec, params = core.make_cached(config)
     roads = roads_by_seed(config, [1000, 1001])
     zero = run(Controller(spec, params, policies.zero(spec), ()), roads)
-    _, plain_spec, plain_params = core.make_cached(make_config(duration=0.5, observation="estimated"))
+    _, plain_spec, plain_params = core.make_cached(make_config(model=LINEAR, duration=0.5, observation="estimated"))
     K = jnp.asarray(json.loads(FITTED.read_text())["K"], jnp.float32)
 
     def lqg(arrays):
@@ -239,6 +246,27 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     np.testing.assert_allclose(zero["reward"], ref["reward"], rtol=1e-3, atol=1e-6)
     design = run(lqg(lqg_params(plain_spec, plain_params, gains)), roads)
     assert np.abs(design["action"] - zero["action"]).max() > 0.05
+
+
+def test_summary_of_strokes_and_stop_contacts():
+    """``summarise``'s stroke and stop figures against their definitions on a hand-made run: 3
+    steps of 2 dampers with limits [compression, rebound], two stops."""
+    from train.evaluate import summarise
+
+    stroke = np.array([[[0.01, -0.02], [0.031, 0.0], [0.0, -0.045]]])  # (roads, steps, dampers)
+    run = {
+        "aw": np.ones((1, 3)),
+        "stroke": stroke,
+        "reward": -np.ones((1, 3)),
+        "contact_steps": np.array([[1, 2]]),
+        "peak_stop_force": np.array([[1500.0, 800.0]]),
+    }
+    limits = np.array([[0.04, 0.04], [0.03, 0.03]])  # compression 40 mm, rebound 30 mm
+    m = summarise(run, limits, 0.01)
+    np.testing.assert_allclose(m["time_over_limit"], [0.02])  # step 2 (rebound) and step 3 (compression)
+    np.testing.assert_allclose(m["max_stroke"], [0.045])
+    np.testing.assert_allclose(m["stop_contact"], [0.03])
+    np.testing.assert_allclose(m["peak_stop_force"], [1500.0])
 
 
 def test_parse_seeds():

@@ -18,7 +18,8 @@ gain of ``--lqg-gain``, by default the one ``python -m train.fit_gain`` fitted, 
 ``teacher_gains``; the imitation then fits the value function and a zero residual; ``damping``: the
 policy commands the dampers, warm started by imitating the LQG) and
 ``--stroke-penalty`` (the bump-stop penalty of the training reward; train.evaluate scores every
-controller on the environment's own).
+controller on the environment's own), ``--model`` (the truck: a preset or a model file; the
+evaluation runs the policy and every reference controller on it).
 """
 
 from __future__ import annotations
@@ -276,6 +277,12 @@ def main(argv=None) -> int:
         help="CabRide stroke_penalty= of the training environment (default: the profile's, else the environment's; "
         "train.evaluate always scores on the environment's default)",
     )
+    parser.add_argument(
+        "--model",
+        default=None,
+        help="CabRide model= of the training environment: a preset or a model file (default truck48; train.evaluate "
+        "evaluates the policy on it)",
+    )
     parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
     parser.add_argument(
         "--reward-scale",
@@ -312,6 +319,7 @@ def main(argv=None) -> int:
             ("action", args.action),
             ("stroke_penalty", args.stroke_penalty),
             ("lqg_gain", args.lqg_gain),
+            ("model", args.model),
         )
         if v is not None
     }

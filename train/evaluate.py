@@ -7,10 +7,10 @@ tuning or fitting) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/
 mod 3. On every road each controller drives the same episode, all of them pure JAX policies in
 :func:`envs.core.rollout` (one compiled scan per controller): ``policy`` (the SB3 policy with
 its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment
-with the observation and action options (``history``, ``observation``, ``action``, ``lqg_weights``,
-``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal`` (the model file's setting), the
-tuned ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``, ``hybrid_tuned``, ``lqg_tuned``
-(the clipped-optimal LQG on the same sensors, its own Kalman filter; all
+with the model and the observation and action options (``model``, ``history``, ``observation``,
+``action``, ``lqg_weights``, ``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal``
+(the model file's setting), the tuned ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``,
+``hybrid_tuned``, ``lqg_tuned`` (the clipped-optimal LQG on the same sensors, its own Kalman filter; all
 ``train/tuned_baselines.json``), ``lqg_teacher`` (that LQG with the weights tuned for the training
 reward: what ``python -m train`` imitates, or adds its residual to), ``lqg_fitted`` (that LQG with
 its gain fitted to the clipped closed loop through the differentiable simulator,
@@ -218,6 +218,8 @@ class LearnedPolicy:
                 "'privileged'"
             )
         self.env_options = {"history": int(env.get("history", 0)), "observation": observation}
+        if "model" in env:  # the truck it was trained on
+            self.env_options["model"] = env["model"]
         # what its action means: a damping command, or a residual on the LQG of these weights
         self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain") if k in env}
 
