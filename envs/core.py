@@ -373,15 +373,17 @@ def stroke_limits(model: vehjax.Model, default: float) -> np.ndarray:
 
 def design_lqg(config: CabRideConfig, model: vehjax.Model, a_ref, weights: dict | None = None) -> dict:
     """:func:`vehjax.control.lqg_design` (float64) for this environment's reward: the seat's
-    Wk-weighted vertical acceleration against ``a_ref`` (m/s²), the strokes against
-    ``stroke_limit``, cost ``weights`` (default the config's ``lqg_weights``), the config's step and lag."""
+    Wk-weighted vertical acceleration against ``a_ref`` (m/s²), the strokes against the tightest
+    of the semi-active strokes' limits (:func:`stroke_limits`: the stops' clearances where the
+    model has them, else ``stroke_limit``), cost ``weights`` (default the config's
+    ``lqg_weights``), the config's step and lag."""
     weights = {"stroke_weight": config.lqg_weights[0], "force_weight": config.lqg_weights[1], **(weights or {})}
     return control.lqg_default_params(
         model,
         config.dt,
         config.damper_lag,
         seat=config.seat,
-        stroke_limit=config.stroke_limit,
+        stroke_limit=float(np.min(stroke_limits(model, config.stroke_limit))),
         output_scale=float(a_ref),
         **{k: float(v) for k, v in weights.items()},
     )

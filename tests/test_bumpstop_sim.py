@@ -384,3 +384,23 @@ def test_frequency_domain_refuses_stop_forces():
         frf.frf(model, ["road.L"], ["cab_F.stop_force"], np.array([1.0, 2.0]))
     H = frf.frf(model, ["road.L"], ["cab_F.strokez", "fr_R.strokez"], np.array([1.0, 2.0]))
     assert not np.allclose(H[:, 0], H[:, 1])
+
+
+def test_lqg_design_scales_strokes_by_the_stops_clearances():
+    """The environment's LQG weighs the strokes against the stops' clearances where the model has
+    stops: the config's ``stroke_limit`` then changes nothing (no second constant to keep in step);
+    on the truck without stops it is the scale."""
+    import dataclasses
+
+    from envs import core
+
+    truck = vehjax.load_model("truck48")
+    config = core.CabRideConfig()
+    loose = dataclasses.replace(config, stroke_limit=0.5)
+    K = np.asarray(core.design_lqg(config, truck, 1.0)["K"])
+    np.testing.assert_array_equal(np.asarray(core.design_lqg(loose, truck, 1.0)["K"]), K)
+    linear = vehjax.without_bump_stops(truck)  # the same 50 mm as the stops' clearances: the same design
+    np.testing.assert_allclose(
+        np.asarray(core.design_lqg(config, linear, 1.0)["K"]), K, rtol=1e-9, atol=1e-9 * np.abs(K).max()
+    )
+    assert np.abs(np.asarray(core.design_lqg(loose, linear, 1.0)["K"]) - K).max() > 0.01 * np.abs(K).max()
