@@ -407,17 +407,31 @@ class StepMatrices(NamedTuple):
     stops: StopMatrices | None = None  # a model with bump stops: its step's maps (:func:`stop_matrices`)
 
 
+def _acceleration_rows(sys: LinearSystem):
+    """``(A_x, A_u, A_u̇, A_g)``: q̈ = A_x x + A_u u + A_u̇ u̇ + A_g g, the rows of
+    :func:`accelerations` (g the dampers' deviations; without the stops' forces)."""
+    Minv = sys.Minv
+    return jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C], axis=1), Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
+
+
+def _velocity_estimates(config: SimConfig, state: SimState, a_end):
+    """The leaky-integrated velocities of the damper ends (``SimState.v_est``) one step on, from
+    the end accelerations before (``state.a_end``) and after it (``a_end``), trapezoidal."""
+    if config.velocity_tau <= 0:
+        return state.v_est
+    alpha = jnp.exp(-config.dt / config.velocity_tau)
+    return alpha * state.v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
+
+
 def step_matrices(sys: LinearSystem, disc: Discrete, dt: float, sensors: bool = True) -> StepMatrices:
     """Pure: the stacked maps of :func:`step` at step ``dt`` (s; the discretisation's), computed
     once per rollout, outside its scan. ``sensors=False``: without the damper-end accelerations
     (see :class:`StepMatrices`)."""
-    Minv = sys.Minv
     R = jnp.concatenate(
         [disc.Gu0 + disc.Gu1, disc.Gv + dt * disc.Gu1, disc.E0, -disc.E1], axis=1
     )  # [u0, u̇, g0, dc1 l u̇] -> y
     to_y = jnp.concatenate([disc.Phi, R], axis=1)
-    Ax = jnp.concatenate([-Minv @ sys.K, -Minv @ sys.C], axis=1)
-    Au, Aud, Ag = Minv @ sys.Kr, Minv @ sys.Cr, -Minv @ sys.b.T
+    Ax, Au, Aud, Ag = _acceleration_rows(sys)
     acc = jnp.concatenate([Ax, Au, Aud, Ag], axis=1)
     blocks, corr = [to_y], [disc.E1]
     if sensors:
@@ -545,10 +559,7 @@ def _advance(sys, disc, config, state, u0, u1, c0, c1, mats=None):
     qdd = jnp.concatenate([x1, u1, udot, w - dc1 * road_v]) @ mats.accT
     if n_end:
         a_end = rest[m:].reshape(2, ns)
-        v_est = state.v_est
-        if config.velocity_tau > 0:
-            alpha = jnp.exp(-dt / config.velocity_tau)
-            v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
+        v_est = _velocity_estimates(config, state, a_end)
     else:  # not tracked
         a_end = v_est = jnp.full_like(state.a_end, jnp.nan)
     return SimState(x=x1, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=z, a_end=a_end)
@@ -602,11 +613,9 @@ def stop_matrices(sys: LinearSystem, disc: Discrete, dt: float) -> StopMatrices:
         nx = to_y.shape[0]
         sig_road = jnp.zeros((nx, 2 * nst), dtype).at[2 * n : 2 * n + 2 * sys.ls.shape[1]].set(road(b))
         big.append(jnp.concatenate([to_y, to_y @ d.V.T, to_y @ R.T - sig_road], axis=1))
-    Minv = sys.Minv
-    Au = Minv @ sys.Kr
-    acc = jnp.concatenate(
-        [-Minv @ sys.K, -Minv @ sys.C, Au, Minv @ sys.Cr + dt * Au, -Minv @ sys.b.T, -Minv @ sys.bs.T], axis=1
-    )  # [x1, u0, u̇, g1, h1] -> q̈1 (u1 = u0 + dt u̇)
+    Ax, Au, Aud, Ag = _acceleration_rows(sys)
+    # [x1, u0, u̇, g1, h1] -> q̈1, u1 = u0 + dt u̇
+    acc = jnp.concatenate([Ax, Au, Aud + dt * Au, Ag, -sys.Minv @ sys.bs.T], axis=1)
     D = damper_end_rows(sys).reshape(-1, n)
     return StopMatrices(
         start=start,
@@ -714,11 +723,7 @@ def _advance_with_stops(sys, config, state, u0, u1, c0, c1, sm: StopMatrices):
     n = sys.M.shape[0]
     out = jnp.concatenate([x, u0, udot, (c1 - sys.c_nom) * (vx - road_v), h1]) @ sm.acc
     qdd, a_end = out[:n], out[n:].reshape(2, -1)
-    v_est = state.v_est
-    if config.velocity_tau > 0:
-        alpha = jnp.exp(-dt / config.velocity_tau)
-        v_est = alpha * v_est + config.velocity_tau * (1 - alpha) * 0.5 * (state.a_end + a_end)
-    return SimState(x=x, c=c1, qdd=qdd, v_est=v_est, udot=udot, vx=vx, a_end=a_end)
+    return SimState(x=x, c=c1, qdd=qdd, v_est=_velocity_estimates(config, state, a_end), udot=udot, vx=vx, a_end=a_end)
 
 
 class Trajectory(NamedTuple):
