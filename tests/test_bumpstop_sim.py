@@ -404,3 +404,42 @@ def test_lqg_design_scales_strokes_by_the_stops_clearances():
         np.asarray(core.design_lqg(config, linear, 1.0)["K"]), K, rtol=1e-9, atol=1e-9 * np.abs(K).max()
     )
     assert np.abs(np.asarray(core.design_lqg(loose, linear, 1.0)["K"]) - K).max() > 0.01 * np.abs(K).max()
+
+
+def test_stop_newton_jacobian_needs_no_pivoting(x64):
+    """The stops' Newton step solves J δ = r without pivoting (``simulate._stop_solve``). On
+    truck48, with the dampers at every combination of their limits and random contact sets (slopes
+    up to three times the curves', contact damping on or off), every pivot of the elimination is
+    its row's largest entry, and the float32 solve agrees with float64's."""
+    import itertools
+
+    from vehjax import bumpstop
+
+    model = vehjax.load_model("truck48")
+    sys, disc = simulate.discrete_system(model.topology, as_jax(model.params), 0.01)
+    sm = simulate.stop_matrices(sys, disc, 0.01)
+    nst, ns = sys.bs.shape[0], sys.b.shape[0]
+    slopes = np.cumsum(np.asarray(bumpstop.hinges(sys.stop["curve_p"], sys.stop["curve_f"])[1]), axis=-1)
+    S, VEs1, RE1, REs1 = (np.asarray(a) for a in (sm.S, sm.VEs1, sm.RE1, sm.REs1))
+    rng = np.random.default_rng(0)
+    worst_pivot, Js = np.inf, []
+    for ends in itertools.product([0, 1], repeat=ns):
+        dc1 = np.where(np.array(ends), np.asarray(sys.c_max), np.asarray(sys.c_min)) - np.asarray(sys.c_nom)
+        Z_h = np.linalg.solve(np.eye(ns) - S * dc1[None], VEs1)
+        sig_h = REs1 + (RE1 * dc1[None]) @ Z_h
+        for _ in range(50):
+            on = rng.random(nst) < 0.6
+            segment = rng.integers(0, slopes.shape[1], nst)
+            k = np.where(on, slopes[np.arange(nst), segment] * rng.uniform(0.5, 3.0, nst), 0.0)
+            c = np.where(on & (rng.random(nst) < 0.7), np.asarray(sys.stop["damping"]), 0.0)
+            J = np.eye(nst) - k[:, None] * sig_h[:nst] - c[:, None] * sig_h[nst:]
+            M = J.copy()
+            for i in range(nst):  # Gaussian elimination without pivoting: each pivot against its row
+                worst_pivot = min(worst_pivot, abs(M[i, i]) / np.abs(M[i]).max())
+                M[i + 1 :] -= np.outer(M[i + 1 :, i] / M[i, i], M[i])
+            Js.append(J)
+    Js, rs = np.array(Js), rng.normal(size=(len(Js), nst))
+    want = np.linalg.solve(Js, rs[..., None])[..., 0]
+    got = np.asarray(jax.vmap(simulate._stop_solve)(jnp.asarray(Js, jnp.float32), jnp.asarray(rs, jnp.float32)))
+    worst_error = np.max(np.abs(got - want).max(axis=1) / np.abs(want).max(axis=1))
+    assert worst_pivot >= 1.0 - 1e-12 and worst_error < 1e-5, (worst_pivot, worst_error)

@@ -687,8 +687,8 @@ def _stop_solve(J, r):
     \mathrm{diag}(c) C_v`: k, c ≥ 0 the stop law's slopes in the stroke and its rate, :math:`C_s,
     C_v` the sub-step's compliances (-Σ_h), positive semi-definite and nearly proportional. With
     one diagonal D the leading minors are :math:`\det(I + D^{1/2} C D^{1/2}) \ge 1`, so
-    Gauss-Jordan needs no pivoting (on truck48 with stops every pivot is at least its row's largest
-    entry: docs/performance.md). In array form, one row operation per column (a few fused loops
+    Gauss-Jordan needs no pivoting (on truck48 with stops every pivot is its row's largest entry:
+    tests/test_bumpstop_sim.py). In array form, one row operation per column (a few fused loops
     under ``vmap``; the entry-by-entry form of :func:`_gauss_jordan` compiles to far more), on
     [J | r] materialised once (fused into each elimination, J's construction is recomputed per
     entry)."""
