@@ -45,7 +45,7 @@ from vehjax import road as road_mod
 from . import core
 
 RESERVED_ROAD_SEEDS = 100_000  # road seeds below this are never drawn at random
-_MAX_SEED = 2**31 - 1
+MAX_SEED = 2**31 - 1
 
 
 def make_config(**kwargs) -> core.CabRideConfig:
@@ -63,7 +63,7 @@ def make_config(**kwargs) -> core.CabRideConfig:
     return core.CabRideConfig(**{k: plain(v) for k, v in kwargs.items()})
 
 
-def _spaces(spec: core.EnvSpec):
+def spaces_of(spec: core.EnvSpec):
     obs = spaces.Box(-core.OBS_BOUND, core.OBS_BOUND, (spec.obs_size,), np.float32)
     act = spaces.Box(-1.0, 1.0, (spec.n_dampers,), np.float32)
     return obs, act
@@ -115,7 +115,7 @@ class EpisodeSampler:
 
 
 def _random_seed(rng: np.random.Generator) -> int:
-    seed = int(rng.integers(_MAX_SEED))
+    seed = int(rng.integers(MAX_SEED))
     if seed < RESERVED_ROAD_SEEDS:  # (one draw in 21 000 lands here: the named sets' seeds are never drawn)
         seed += RESERVED_ROAD_SEEDS
     return seed
@@ -197,7 +197,7 @@ class CabRideEnv(gym.Env):
         self.model, self.core_spec, self.params = core.make_cached(self.config)
         self.truck_params = self.params
         self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None
-        self.observation_space, self.action_space = _spaces(self.core_spec)
+        self.observation_space, self.action_space = spaces_of(self.core_spec)
         self.render_mode = render_mode
         self._sampler = EpisodeSampler(self.config)
         self._state = None
@@ -274,7 +274,7 @@ class CabRideVectorEnv(VectorEnv):
         self.model, self.core_spec, self.params = core.make_cached(self.config)
         self.truck_params = self.params
         self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None
-        self.single_observation_space, self.single_action_space = _spaces(self.core_spec)
+        self.single_observation_space, self.single_action_space = spaces_of(self.core_spec)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = render_mode

@@ -282,7 +282,7 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
 
     from envs.core import road_severity
     from envs.sb3 import CabRideVecEnv
-    from train.__main__ import _road_scaled_reward_class
+    from train.ppo import _road_scaled_reward_class
 
     def make():
         env = VecMonitor(CabRideVecEnv(num_envs=4, duration=0.05))

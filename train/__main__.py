@@ -1,6 +1,6 @@
 """Train a semi-active cab-damping policy on CabRide-v0 with Stable-Baselines3.
 
-    python -m train [--profile quick|full] [--algo ppo|sac] [--out DIR] [--resume] [--seed 0]
+    python -m train [--profile quick|full] [--algo ppo|sac|shac] [--out DIR] [--resume] [--seed 0]
 
 Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, the road-scaled
 training reward of :func:`envs.core.road_scale`, VecNormalize) → algorithm → imitation warm start → learn
@@ -27,214 +27,33 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-PROFILES = {
-    # minutes on a 2-core CPU: see the README for the measured time and result
-    # both: a residual on the LQG whose gain python -m train.fit_gain fitted (train/lqg_fitted.json)
-    "quick": dict(
-        timesteps=4_000_000,
-        num_envs=64,
-        n_steps=128,
-        batch_size=1024,
-        n_epochs=5,
-        learning_rate=1e-4,
-        gamma=0.98,
-        gae_lambda=0.95,
-        net=(64, 64),
-        log_std_init=-2.5,
-        imitate="lqg",
-        imitate_episodes=2,
-        reward_scale="road",
-        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
-    ),
-    "full": dict(
-        timesteps=30_000_000,
-        num_envs=256,
-        n_steps=128,
-        batch_size=4096,
-        n_epochs=5,
-        learning_rate=1e-4,
-        gamma=0.98,
-        gae_lambda=0.95,
-        net=(128, 128),
-        log_std_init=-2.5,
-        imitate="lqg",
-        imitate_episodes=2,
-        reward_scale="road",
-        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
-    ),
-}
-CHECKPOINT_EVERY = 500_000  # environment steps
-
-
-def atomic_save(save, path: Path) -> None:
-    """``save(tmp)`` then rename over ``path``: a crash never leaves a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    save(tmp)
-    os.replace(tmp, path)
-
-
-def _road_scaled_reward_class():
-    from stable_baselines3.common.vec_env import VecEnvWrapper
-
-    from envs.core import road_scale
-
-    class RoadScaledReward(VecEnvWrapper):
-        """Training reward = CabRide reward / :func:`envs.core.road_scale` of the episode's road (the
-        per-step form of :func:`envs.core.episode_cost`, the training objective; VecNormalize
-        rescales anyway). Logged episode rewards (VecMonitor, below this wrapper) stay the
-        environment's."""
-
-        def __init__(self, venv):
-            super().__init__(venv)
-            self.base = venv.unwrapped
-            self.scale = np.ones(venv.num_envs)
-
-        def _scales(self):
-            v = self.base.venv
-            # on the device, one number per episode back: a host view of the road would also block
-            # the next step's donation of the state
-            return np.asarray(road_scale(v.state.road, v.config.dt))
-
-        def reset(self):
-            obs = self.venv.reset()
-            self.scale = self._scales()
-            return obs
-
-        def step_wait(self):
-            obs, reward, done, infos = self.venv.step_wait()
-            reward = reward / self.scale  # the ended episodes' rewards: their own roads' scale
-            if done.any():
-                self.scale = np.where(done, self._scales(), self.scale)  # the new episodes' roads
-            return obs, reward.astype(np.float32), done, infos
-
-    return RoadScaledReward
-
-
-def make_env(profile: dict, seed: int, norm_path: Path | None = None):
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
-
-    from envs.sb3 import CabRideVecEnv
-
-    venv = VecMonitor(CabRideVecEnv(num_envs=profile["num_envs"], **profile.get("env", {})))
-    if profile.get("reward_scale") == "road":
-        venv = _road_scaled_reward_class()(venv)
-    venv.seed(seed)
-    if norm_path is not None and norm_path.exists():
-        return VecNormalize.load(str(norm_path), venv)
-    return VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=profile["gamma"])
-
-
-def make_algo(name: str, env, profile: dict, seed: int, out: Path):
-    from stable_baselines3 import PPO, SAC
-
-    policy_kwargs = dict(net_arch=list(profile["net"]))
-    if name == "ppo":
-        policy_kwargs["log_std_init"] = profile["log_std_init"]
-        batch = min(profile["batch_size"], profile["n_steps"] * profile["num_envs"])
-        return PPO(
-            "MlpPolicy",
-            env,
-            n_steps=profile["n_steps"],
-            batch_size=batch,
-            n_epochs=profile["n_epochs"],
-            learning_rate=profile["learning_rate"],
-            gamma=profile["gamma"],
-            gae_lambda=profile["gae_lambda"],
-            policy_kwargs=policy_kwargs,
-            seed=seed,
-            device="cpu",
-            verbose=0,
-        )
-    return SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=profile["learning_rate"],
-        gamma=profile["gamma"],
-        batch_size=256,
-        train_freq=1,
-        gradient_steps=1,
-        policy_kwargs=policy_kwargs,
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
-
-
-def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> None:
-    """Warm start: behaviour-clone the tuned ``teacher`` controller (``train/tuned_baselines.json``)
-    into the policy's mean action and fit the value function to the teacher's discounted returns,
-    on ``episodes`` episodes of every environment. PPO then improves on the teacher."""
-    import torch
-
-    from envs.policies import LqgPolicy, ReferencePolicy, lqg_params
-
-    from .common import tuned_controllers
-
-    tuned = tuned_controllers()[teacher]
-    gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
-    base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
-    residual = base.config.action == "lqg_residual"
-    if residual and teacher != "lqg":
-        raise ValueError(f"action='lqg_residual' imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}")
-    if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
-        policy = lambda obs: np.zeros((obs.shape[0], base.venv.core_spec.n_dampers), np.float32)  # noqa: E731
-    elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
-        spec, params = base.venv.core_spec, base.venv.params
-        lqg = LqgPolicy(spec, params, lqg_params(spec, params, gains))
-        policy = lambda obs: lqg(obs)  # noqa: E731
-    else:
-        reference = ReferencePolicy(teacher, base.venv, gains)
-        policy = lambda obs: reference.predict(obs)[0]  # noqa: E731
-    n_steps = base.config.n_steps
-    obs = env.reset()
-    observations, actions, rewards = [], [], []
-    for t in range(episodes * n_steps):
-        if teacher == "lqg" and not residual and t % n_steps == 0:  # the episodes start together
-            lqg.reset(env.num_envs)
-        a = policy(env.get_original_obs())
-        observations.append(obs)
-        actions.append(a)
-        obs, r, done, _ = env.step(a)
-        rewards.append(r)
-    rewards = np.array(rewards)  # (T, N), normalised by VecNormalize
-    returns = np.zeros_like(rewards)
-    acc = np.zeros(rewards.shape[1])
-    for t in range(len(rewards) - 1, -1, -1):  # episodes end together: reset the sum at each boundary
-        acc = rewards[t] + gamma * acc * (0.0 if (t + 1) % n_steps == 0 else 1.0)
-        returns[t] = acc
-    X = torch.as_tensor(np.concatenate(observations), dtype=torch.float32)
-    A = torch.as_tensor(np.concatenate(actions), dtype=torch.float32)
-    R = torch.as_tensor(returns.reshape(-1), dtype=torch.float32)
-    pol = algo.policy
-    optim = torch.optim.Adam([p for n, p in pol.named_parameters() if n != "log_std"], lr=1e-3)
-    for _ in range(30):
-        perm = torch.randperm(len(X))
-        for i in range(0, len(X), 2048):
-            idx = perm[i : i + 2048]
-            features = pol.extract_features(X[idx], pol.pi_features_extractor)
-            latent_pi, latent_vf = pol.mlp_extractor(features)
-            loss = ((pol.action_net(latent_pi) - A[idx]) ** 2).mean() + 0.5 * (
-                (pol.value_net(latent_vf).squeeze(-1) - R[idx]) ** 2
-            ).mean()
-            optim.zero_grad()
-            loss.backward()
-            optim.step()
-    log(f"imitated {teacher} on {len(X)} samples: final loss {loss.item():.4f}")
+from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
 
 
 def main(argv=None) -> int:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default="ppo")
+    if pre.parse_known_args(argv)[0].algo == "shac":  # the gradient trainer has its own options
+        from .shac import main as shac_main
+
+        return shac_main(argv)
     parser = argparse.ArgumentParser(
         prog="python -m train", description="Train a semi-active damping policy on CabRide-v0."
     )
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    parser.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    parser.add_argument(
+        "--algo",
+        choices=("ppo", "sac", "shac"),
+        default="ppo",
+        help="ppo, sac (Stable-Baselines3) or shac (through the simulator's gradients: python -m train --algo shac "
+        "--help)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/<timestamp>)")
     parser.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     parser.add_argument("--seed", type=int, default=0)

@@ -1,18 +1,83 @@
 """The whole benchmark, every row side by side in one process: ``python -m train.bench [--quick]
 [--json] [--out FILE] [--only GROUPS]``: the library's rows (:mod:`vehjax.bench`: assembly,
-simulation, gradient, float64) and the environments' (:mod:`envs.bench`), with the targets of both.
-Rows and columns are described in :mod:`vehjax.bench`."""
+simulation, gradient, float64), the environments' (:mod:`envs.bench`) and training's (``learn``
+below), with the targets of all. Rows and columns are described in :mod:`vehjax.bench`.
+
+- ``learn/ppo``: environment steps per second of ``python -m train``'s quick profile learning
+  (Stable-Baselines3 PPO: its rollouts through the SB3 adapter and its five epochs of updates),
+  timed over whole rollout-and-update rounds after a first one (compilation);
+- ``learn/shac``: the same for ``python -m train --algo shac``'s quick profile (its iterations:
+  the window's forward and backward pass, the critic's regression, and its validation episodes at
+  the profile's rate), against ``learn/ppo``."""
 
 from __future__ import annotations
 
+import time
+
 from envs import bench as env_bench
 from vehjax import bench
+from vehjax.bench import Row, Settings, slowdown, target_rows
 
-GROUPS = {**bench.GROUPS, **env_bench.GROUPS}
+
+def bench_learn(s: Settings) -> list[Row]:
+    import jax
+    import torch
+
+    from . import shac
+    from .common import LQG_FITTED
+    from .ppo import PROFILES, make_algo, make_env
+
+    torch.set_num_threads(1)  # as python -m train sets it
+    profile = dict(PROFILES["quick"])
+    profile["env"] = {**profile["env"], "lqg_gain": str(LQG_FITTED), "lqg_weights": _fitted_weights()}
+    env = make_env(profile, 0)
+    algo = make_algo("ppo", env, profile, 0, None)
+    per_round = profile["n_steps"] * profile["num_envs"]
+    rounds = 1 if s.quick else 4
+    algo.learn(per_round)  # compiles the environment's step and reset
+    t0 = time.perf_counter()
+    algo.learn(rounds * per_round, reset_num_timesteps=False)
+    ppo = Row("learn/ppo", profile["num_envs"], (time.perf_counter() - t0) / rounds, per_round, note="SB3 PPO, quick")
+    env.close()
+    args = shac.parse([])
+    settings, env_kwargs = shac.settings_from(args)
+    from envs.cabride import make_config
+
+    trainer = shac.Trainer(make_config(**env_kwargs), settings)
+    ts, stats = trainer.init(0)
+    ts, m = trainer.step(ts, stats)
+    trainer.validate(ts.actor, stats)  # compiled
+    iterations = 10 if s.quick else settings["eval_every"] * 2
+    t0 = time.perf_counter()
+    for i in range(iterations):
+        ts, m = trainer.step(ts, stats)
+        if (i + 1) % settings["eval_every"] == 0:
+            trainer.validate(ts.actor, stats)
+    jax.block_until_ready(m)
+    per_iteration = trainer.n * trainer.horizon
+    seconds = (time.perf_counter() - t0) / iterations
+    return [ppo, Row("learn/shac", trainer.n, seconds, per_iteration, vs="learn/ppo@64", note="train.shac, quick")]
+
+
+def _fitted_weights():
+    import json
+
+    from .common import LQG_FITTED
+
+    return tuple(json.loads(LQG_FITTED.read_text())["lqg_weights"])
+
+
+GROUPS = {**bench.GROUPS, **env_bench.GROUPS, "learn": bench_learn}
 
 
 def targets(result: dict) -> list[dict]:
-    return bench.targets(result) + env_bench.targets(result)
+    slower = slowdown(result)
+    learn = [("learning: train.shac >= 5x PPO's environment steps/s", slower("learn/ppo@64", "learn/shac@128"))]
+    return (
+        bench.targets(result)
+        + env_bench.targets(result)
+        + target_rows([(t, x, lambda x: x >= 5.0, None) for t, x in learn])
+    )
 
 
 def main(argv=None) -> int:

@@ -9,6 +9,7 @@ set             seeds            used by
 evaluation      1000 – 9999      ``python -m train.evaluate`` (default 1000–1049): held out
 tuning          10 000 – 19 999  ``python -m train.tune_baselines``
 fitting         20 000 – 29 999  ``python -m train.fit_gain``
+validation      30 000 – 39 999  ``python -m train --algo shac`` (choosing its best policy)
 (random)        ≥ 100 000        every episode ``python -m train`` draws
 ==============  ===============  =======================================================
 """
@@ -34,7 +35,8 @@ LQG_FITTED = HERE / "lqg_fitted.json"  # python -m train.fit_gain
 EVALUATION_SEEDS = range(1000, 10_000)
 TUNING_SEEDS = range(10_000, 20_000)
 FITTING_SEEDS = range(20_000, 30_000)
-if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop) > RESERVED_ROAD_SEEDS:
+VALIDATION_SEEDS = range(30_000, 40_000)
+if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop, VALIDATION_SEEDS.stop) > RESERVED_ROAD_SEEDS:
     raise RuntimeError("train.common: a named road set reaches the seeds the environment draws at random")
 
 EVALUATION_CLASSES, EVALUATION_SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)  # km/h

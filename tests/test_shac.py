@@ -1,0 +1,137 @@
+"""The gradient trainer (train.shac): its window gradient against finite differences, TD(λ) against
+a hand computation, the saved SB3 policy against the JAX one, and resume bit for bit."""
+
+import csv
+import json
+import pickle
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.cabride import make_config
+from train import shac
+
+SETTINGS = dict(
+    shac.PROFILES["quick"],
+    iterations=4,
+    num_envs=3,
+    horizon=10,
+    net=(16, 16),
+    eval_every=2,
+    eval_roads=2,
+    critic_iters=2,
+    critic_minibatches=2,
+)
+SETTINGS.pop("env")
+# two-tenths of a second of the profiles' environment (the LQG at its design, not the fitted gain)
+CONFIG = dict(duration=0.2, observation="estimated", action="lqg_residual")
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return shac.Trainer(make_config(**CONFIG), SETTINGS)
+
+
+def test_td_lambda_by_hand():
+    r = jnp.array([[1.0], [2.0], [3.0]])
+    v = jnp.array([[10.0], [20.0], [30.0]])  # V(s_1), V(s_2), V(s_3)
+    # G2 = 3 + .5 * 30 = 18; G1 = 2 + .5 (.5 * 20 + .5 * 18) = 11.5; G0 = 1 + .5 (.5 * 10 + .5 * 11.5) = 6.375
+    np.testing.assert_allclose(shac.td_lambda(r, v, 0.5, 0.5)[:, 0], [6.375, 11.5, 18.0])
+    # λ = 0: one-step TD targets; λ = 1: the discounted return bootstrapped at the window's end
+    np.testing.assert_allclose(shac.td_lambda(r, v, 0.5, 0.0)[:, 0], [1 + 5, 2 + 10, 3 + 15])
+    np.testing.assert_allclose(shac.td_lambda(r, v, 0.5, 1.0)[:, 0], [1 + 1 + 0.75 + 3.75, 2 + 1.5 + 7.5, 18])
+
+
+def test_window_gradient_matches_finite_differences(trainer):
+    ts, stats = trainer.init(0)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
+    n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
+    # a non-zero actor (the initial one has a zero output layer, which hides the hidden layers' gradient)
+    actor = shac.mlp_init(k1, (n_obs, 16, 16, n_act), last_scale=0.3)
+    ts = ts._replace(target=shac.mlp_init(k2, (n_obs, 16, 16, 1)))
+    loss = jax.jit(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0])
+    grad = jax.grad(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0])(actor)
+    leaves, tree = jax.tree_util.tree_flatten(actor)
+    direction = jax.tree_util.tree_unflatten(
+        tree, [jax.random.normal(k, x.shape) for k, x in zip(jax.random.split(k3, len(leaves)), leaves)]
+    )
+    analytic = sum(
+        float(jnp.vdot(g, d)) for g, d in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(direction))
+    )
+    for eps in (3e-3, 1e-3):  # (the central difference converges here; at 1e-2 the clips' kinks show)
+        shifted = lambda s: jax.tree_util.tree_map(lambda a, d: a + s * d, actor, direction)  # noqa: E731
+        numeric = (float(loss(shifted(eps))) - float(loss(shifted(-eps)))) / (2 * eps)
+        assert abs(analytic) > 1e-3  # the check has something to check
+        assert numeric == pytest.approx(analytic, rel=5e-3)
+
+
+def test_saved_policy_acts_as_the_jax_policy(trainer, tmp_path):
+    from stable_baselines3 import PPO
+
+    from train.sb3_policy import from_sb3
+
+    ts, stats = trainer.init(0)
+    key = jax.random.PRNGKey(2)
+    n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
+    actor = shac.mlp_init(key, (n_obs, 16, 16, n_act), last_scale=1.0)
+    stats = shac.ObsStats(stats.mean, stats.var * 3.0 + 0.1)
+    shac.save_sb3(tmp_path, trainer.spec, actor, ts.critic, stats, 0.99, (16, 16), 60)
+    algo = PPO.load(str(tmp_path / "policy.zip"), device="cpu")
+    norm = pickle.loads((tmp_path / "vecnormalize.pkl").read_bytes())
+    obs = np.asarray(jax.random.normal(key, (64, n_obs)) * 3.0, np.float32)
+    mine = np.asarray(jax.vmap(lambda o: shac.act((stats, actor), o, (), None)[0])(jnp.asarray(obs)))
+    theirs, _ = algo.predict(norm.normalize_obs(obs), deterministic=True)
+    assert np.abs(mine).max() > 0.1 and (np.abs(mine) == 1.0).any()  # the clip is exercised, as are the insides
+    np.testing.assert_allclose(theirs, mine, atol=2e-6)
+    # the critic is the PPO's value net, and train.evaluate's reading of the files is the same policy
+    import torch
+
+    v = algo.policy.predict_values(torch.as_tensor(norm.normalize_obs(obs))).detach().numpy()[:, 0]
+    np.testing.assert_allclose(v, np.asarray(shac.value(ts.critic, stats, jnp.asarray(obs))), rtol=1e-5, atol=1e-5)
+    policy, params = from_sb3(algo, norm)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda o: policy(params, o, (), None)[0])(obs)), mine, atol=2e-6)
+
+
+def _leaves(path):
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_resume_continues_bit_for_bit(trainer, tmp_path):
+    straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
+    for d in (straight, interrupted):
+        d.mkdir()
+    quiet = lambda *a: None  # noqa: E731
+    shac.train(trainer, straight, 0, False, quiet, checkpoint_every=1)
+
+    def stop_at_3(i, total, val, best):
+        if i == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        shac.train(trainer, interrupted, 0, False, stop_at_3, checkpoint_every=1)
+    assert json.loads(str(np.load(interrupted / "checkpoint.npz")["extra"]))["env_steps"] == 3 * 3 * 10
+    shac.train(trainer, interrupted, 0, True, quiet, checkpoint_every=1)
+    a, b = _leaves(straight / "checkpoint.npz"), _leaves(interrupted / "checkpoint.npz")
+    assert a.keys() == b.keys()
+    for k in a:
+        if k != "extra":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    rows = [
+        [r[:2] + r[3:] for r in csv.reader((d / "progress.csv").read_text().splitlines())]  # less the wall time
+        for d in (straight, interrupted)
+    ]
+    assert len(rows[0]) == 1 + 1 + 4 and rows[0] == rows[1]  # the header, iteration 0 (the start's score), 1-4
+    assert (straight / "policy.zip").exists() and (interrupted / "vecnormalize.pkl").exists()
+
+
+def test_cli_help_and_bad_horizon(capsys):
+    from train.__main__ import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--algo", "shac", "--help"])
+    assert exit_.value.code == 0 and "--horizon" in capsys.readouterr().out
+    assert main(["--algo", "shac", "--horizon", "7", "--out", "/nonexistent/never"]) == 2
+    assert "must divide the episode's 1000 steps" in capsys.readouterr().err

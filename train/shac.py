@@ -1,0 +1,638 @@
+r"""SHAC: a policy trained through the simulator's gradients (short-horizon actor-critic).
+
+    python -m train --algo shac [--profile quick|full] [--env ID] [--out DIR] [--resume] [--seed 0]
+
+Short-Horizon Actor-Critic (Xu et al., ICLR 2022), on the pure-JAX CabRide core. ``N`` environments
+step together; each iteration runs one window of ``h`` steps from where the last one ended and
+takes the gradient of
+
+.. math:: L(\theta) = -\frac{1}{N h}\sum_{n=1}^{N}\Big[\sum_{t=0}^{h-1}\gamma^t r^n_t
+          + \gamma^h V_{\bar\phi}(s^n_h)\Big]
+
+through the window (the simulator, the Kalman filter, the LQG command and the clip: truncated
+backpropagation, the window's start state held fixed), the value beyond it from the target critic
+:math:`V_{\bar\phi}`. :math:`r_t` is the CabRide reward divided by the episode's
+:func:`envs.core.road_scale` (the training objective of ``python -m train`` and
+``train.fit_gain``), times 1 − γ (values then of the order of a step's reward). One Adam step
+on θ (its gradient clipped to a global norm; a step whose gradient is not finite is skipped),
+then the critic: ``critic_iters`` passes of minibatch Adam on
+:math:`(V_\phi(s_t) - G^\lambda_t)^2` over the window's states, the TD(λ) targets (:func:`td_lambda`)
+
+.. math:: G^\lambda_{h-1} = r_{h-1} + \gamma V_{\bar\phi}(s_h),\qquad
+          G^\lambda_t = r_t + \gamma\big[(1-\lambda)V_{\bar\phi}(s_{t+1}) + \lambda G^\lambda_{t+1}\big],
+
+then :math:`\bar\phi \leftarrow \alpha\bar\phi + (1-\alpha)\phi`. Windows tile the episodes
+(``h`` divides the episode's steps): at an episode's end every environment is reset on a new
+random road (class and speed drawn as the environment draws them, road seeds ≥
+:data:`envs.cabride.RESERVED_ROAD_SEEDS`) and, on a fleet, a new random truck, the reset inside
+the jitted trainer. The episode's end is a truncation: the last window bootstraps from the critic.
+
+Policy. :math:`a = \mathrm{clip}(\mu_\theta(\bar o), -1, 1)` with :math:`\mu_\theta` an MLP (tanh
+hidden layers, linear output) on the normalised observation :math:`\bar o = \mathrm{clip}((o -
+m)/\sqrt{v + 10^{-8}}, \pm 10)` (Stable-Baselines3 ``VecNormalize``'s formula; m, v measured on
+one episode of every environment under the initial policy, then fixed). The output layer starts
+at zero: with the profiles' ``action="lqg_residual"`` (the fitted LQG's command plus the policy's)
+training starts exactly at ``lqg_fitted``. Deterministic: the gradient needs no exploration noise.
+Every ``eval_every`` iterations the policy is scored on the validation roads
+(:data:`train.common.VALIDATION_SEEDS`, apart from every other set) and the best is kept: the
+saved policy.
+
+Saved (all in ``--out``): ``policy.zip``, a Stable-Baselines3 ``PPO`` with the same networks
+(the critic as its value net), and ``vecnormalize.pkl`` with the observation statistics, so
+``PPO.load``, ``python -m train.evaluate DIR/policy.zip`` and PPO fine-tuning
+(``python -m train --init-from DIR``) take it unchanged; ``checkpoint.npz`` (atomic, every
+``CHECKPOINT_EVERY`` iterations and on Ctrl-C; ``--resume`` continues bit for bit);
+``progress.csv``; ``run.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from envs import core
+from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
+from vehjax import fleet as fleet_mod
+from vehjax import road as road_mod
+
+from .common import LQG_FITTED, VALIDATION_SEEDS, roads_by_seed, run_episodes, variant
+
+PROFILES = {
+    # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores
+    "quick": dict(
+        iterations=750,
+        num_envs=128,
+        horizon=40,
+        gamma=0.99,
+        lam=0.95,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        lr_end=0.1,  # the learning rates decay linearly to this fraction
+        max_grad_norm=1.0,
+        critic_iters=16,
+        critic_minibatches=4,
+        target_alpha=0.2,
+        net=(64, 64),
+        eval_every=25,
+        eval_roads=32,
+        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+    ),
+    "full": dict(
+        iterations=4000,
+        num_envs=256,
+        horizon=40,
+        gamma=0.99,
+        lam=0.95,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        lr_end=0.1,
+        max_grad_norm=1.0,
+        critic_iters=16,
+        critic_minibatches=4,
+        target_alpha=0.2,
+        net=(128, 128),
+        eval_every=50,
+        eval_roads=64,
+        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+    ),
+}
+CHECKPOINT_EVERY = 50  # iterations
+OBS_CLIP, OBS_EPS = 10.0, 1e-8  # VecNormalize's clip_obs (python -m train's) and epsilon
+LOG_STD = -2.5  # the saved PPO's action log-std (python -m train's log_std_init), for fine-tuning
+
+
+# --- networks ------------------------------------------------------------------------------------
+
+
+def mlp_init(key, sizes, last_scale: float = 1.0):
+    """``[(W, b), …]`` of an MLP with layer sizes ``sizes`` (input first), orthogonal weights (gain
+    √2 for the hidden layers, ``last_scale`` for the output; 0 gives a zero output), zero biases
+    (Stable-Baselines3's initialisation)."""
+    layers = []
+    keys = jax.random.split(key, len(sizes) - 1)
+    for i, (k, n_in, n_out) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
+        gain = last_scale if i == len(sizes) - 2 else math.sqrt(2.0)
+        W = jax.nn.initializers.orthogonal(gain)(k, (n_in, n_out), jnp.float32) if gain else jnp.zeros((n_in, n_out))
+        layers.append((W.astype(jnp.float32), jnp.zeros(n_out, jnp.float32)))
+    return layers
+
+
+def mlp(layers, x):
+    """tanh hidden layers, linear output (Stable-Baselines3's ``MlpPolicy``)."""
+    for W, b in layers[:-1]:
+        x = jnp.tanh(x @ W + b)
+    W, b = layers[-1]
+    return x @ W + b
+
+
+class ObsStats(NamedTuple):
+    """Observation mean and variance (obs_size,) for :func:`normalise`."""
+
+    mean: jnp.ndarray
+    var: jnp.ndarray
+
+
+def normalise(stats: ObsStats, obs):
+    """``VecNormalize.normalize_obs``: clip((obs - mean)/√(var + ε), ±clip_obs)."""
+    return jnp.clip((obs - stats.mean) / jnp.sqrt(stats.var + OBS_EPS), -OBS_CLIP, OBS_CLIP)
+
+
+def act(policy_params, obs, state, key):
+    """Pure policy of :func:`envs.core.rollout` (``policy_params = (stats, actor)``): the
+    deterministic action clip(μ(normalised obs), -1, 1), what SB3's ``predict`` gives."""
+    stats, actor = policy_params
+    return jnp.clip(mlp(actor, normalise(stats, obs)), -1.0, 1.0), state
+
+
+def value(critic, stats: ObsStats, obs):
+    """The critic's value of observations (…, obs_size) -> (…)."""
+    return mlp(critic, normalise(stats, obs))[..., 0]
+
+
+def td_lambda(rewards, next_values, gamma: float, lam: float):
+    """TD(λ) targets (h, N) of a window: ``rewards`` r_0…r_{h-1}, ``next_values`` V(s_1)…V(s_h)
+    (h, N); the module docstring's recursion, bootstrapped from V(s_h) at the window's end."""
+
+    def back(g, x):
+        r, v = x
+        g = r + gamma * ((1.0 - lam) * v + lam * g)
+        return g, g
+
+    _, targets = jax.lax.scan(back, next_values[-1], (rewards, next_values), reverse=True)
+    return targets
+
+
+# --- the trainer's state and one iteration -----------------------------------------------------------
+
+
+class TrainState(NamedTuple):
+    """Everything an iteration reads and writes (a pytree; :func:`save_checkpoint` stores it less
+    ``trucks``, rebuilt from ``truck_seeds``)."""
+
+    actor: list
+    critic: list
+    target: list
+    actor_opt: object
+    critic_opt: object
+    obs: jnp.ndarray  # (N, obs_size)
+    env: core.EnvState  # batched (N, …)
+    scale: jnp.ndarray  # (N,) each episode's road_scale
+    truck_seeds: jnp.ndarray  # (N,) int32, each env's truck seed (0 without a fleet)
+    trucks: dict | None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
+    key: jnp.ndarray
+    iteration: jnp.ndarray  # () int32, iterations done
+
+
+class Metrics(NamedTuple):
+    actor_loss: jnp.ndarray
+    critic_loss: jnp.ndarray
+    grad_norm: jnp.ndarray
+    mean_reward: jnp.ndarray  # the window's mean scaled reward per step
+
+
+class Trainer:
+    """The SHAC trainer of one environment config and settings (a profile's dict); its jitted
+    functions are built once per instance."""
+
+    def __init__(self, config: core.CabRideConfig, settings: dict):
+        self.config, self.settings = config, dict(settings)
+        self.model, self.spec, self.params = core.make_cached(config)
+        h = int(settings["horizon"])
+        if h < 1 or config.n_steps % h:
+            raise ValueError(f"--horizon {h} must divide the episode's {config.n_steps} steps")
+        self.horizon, self.n = h, int(settings["num_envs"])
+        self.windows_per_episode = config.n_steps // h
+        self.nominal = fleet_mod.nominal(self.model, jnp.float32) if config.fleet else None
+        self.gd0 = jnp.asarray([road_mod.iso8608_gd0(c) for c in config.road_classes], jnp.float32)
+        iters = int(settings["iterations"])
+        end = float(settings["lr_end"])
+
+        def optimiser(lr):
+            schedule = optax.linear_schedule(lr, lr * end, iters)
+            return optax.apply_if_finite(
+                optax.chain(optax.clip_by_global_norm(settings["max_grad_norm"]), optax.adam(schedule)), 1_000_000
+            )
+
+        self.actor_optimiser = optimiser(float(settings["actor_lr"]))
+        steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
+        self.critic_optimiser = optax.chain(
+            optax.clip_by_global_norm(settings["max_grad_norm"]),
+            optax.adam(optax.linear_schedule(float(settings["critic_lr"]), float(settings["critic_lr"]) * end, steps)),
+        )
+        self._reset = jax.jit(self.reset)
+        self._iteration = jax.jit(self.iteration)
+        self._trucks = jax.jit(self.build_trucks)
+        roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
+        self.validation_roads = roads
+
+    # the environments ---------------------------------------------------------------------------
+
+    @staticmethod
+    def _params(params, trucks):
+        return params if trucks is None else params._replace(**trucks)
+
+    def _axes(self, trucks):
+        return None if trucks is None else core.FLEET_AXES
+
+    def build_trucks(self, seeds):
+        """The TRUCK_FIELDS (N, …) of truck seeds (N,) (None without a fleet)."""
+        if self.nominal is None:
+            return None
+        draw = jax.vmap(core.draw_truck, in_axes=(None, None, 0))
+        return draw(self.spec, self.nominal, jax.vmap(core.truck_key)(seeds))[1]
+
+    def reset(self, params: core.EnvParams, ts: TrainState, key) -> TrainState:
+        """Every environment on a new random road (and truck), drawn as the environment draws them."""
+        k_cls, k_speed, k_road, k_truck = jax.random.split(key, 4)
+        n, cfg = self.n, self.config
+        gd0 = self.gd0[jax.random.randint(k_cls, (n,), 0, len(cfg.road_classes))]
+        speed = jax.random.uniform(k_speed, (n,), jnp.float32, *cfg.speed_range) * core.KMH
+        seeds = jax.random.randint(k_road, (n,), RESERVED_ROAD_SEEDS, MAX_SEED)
+        truck_seeds = (
+            jax.random.randint(k_truck, (n,), RESERVED_ROAD_SEEDS, MAX_SEED) if cfg.fleet else jnp.zeros(n, jnp.int32)
+        )
+        trucks = self.build_trucks(truck_seeds)
+        reset = jax.vmap(core.reset, in_axes=(None, self._axes(trucks), 0, 0, 0))
+        obs, env = reset(self.spec, self._params(params, trucks), jax.vmap(jax.random.PRNGKey)(seeds), gd0, speed)
+        scale = core.road_scale(env.road[:, : cfg.n_steps + 1], cfg.dt)
+        return ts._replace(obs=obs, env=env, scale=scale, truck_seeds=truck_seeds, trucks=trucks)
+
+    def window(self, params: core.EnvParams, actor, stats, ts: TrainState, n_steps: int):
+        """``n_steps`` steps of every environment under the actor: (last obs, last env state, scaled
+        rewards (T, N), observations after each step (T, N, obs_size))."""
+        step = jax.vmap(core.step, in_axes=(None, self._axes(ts.trucks), 0, 0))
+        policy = jax.vmap(lambda o: act((stats, actor), o, (), None)[0])
+        gamma = self.settings["gamma"]
+        params = self._params(params, ts.trucks)
+
+        def body(carry, _):
+            obs, env = carry
+            obs, env, r, _, _ = step(self.spec, params, env, policy(obs))
+            return (obs, env), (r * (1.0 - gamma) / ts.scale, obs)
+
+        (obs, env), (rewards, seen) = jax.lax.scan(body, (ts.obs, ts.env), None, length=n_steps)
+        return obs, env, rewards, seen
+
+    def actor_loss(self, actor, params: core.EnvParams, stats, ts: TrainState):
+        """The module docstring's L(θ) and what the critic's update needs."""
+        h, gamma = self.horizon, self.settings["gamma"]
+        obs, env, rewards, seen = self.window(params, actor, stats, ts, h)
+        discount = gamma ** jnp.arange(h, dtype=jnp.float32)
+        ret = jnp.sum(discount[:, None] * rewards, axis=0) + gamma**h * value(ts.target, stats, obs)
+        return -jnp.mean(ret) / h, (obs, env, rewards, seen)
+
+    def iteration(self, params: core.EnvParams, ts: TrainState, stats: ObsStats) -> tuple[TrainState, Metrics]:
+        """One window: the actor's step, the critic's TD(λ) regression, the target's update."""
+        s = self.settings
+        (loss, (obs, env, rewards, seen)), grad = jax.value_and_grad(self.actor_loss, has_aux=True)(
+            ts.actor, params, stats, ts
+        )
+        updates, actor_opt = self.actor_optimiser.update(grad, ts.actor_opt, ts.actor)
+        actor = optax.apply_updates(ts.actor, updates)
+        rewards, seen = jax.lax.stop_gradient((rewards, seen))
+        targets = td_lambda(rewards, value(ts.target, stats, seen), s["gamma"], s["lam"])
+        states = jnp.concatenate([ts.obs[None], seen[:-1]]).reshape(-1, ts.obs.shape[-1])
+        targets = targets.reshape(-1)
+        key, k_critic = jax.random.split(ts.key)
+        m = int(s["critic_minibatches"])
+        size = states.shape[0] // m
+
+        def critic_pass(carry, k):
+            critic, opt = carry
+            order = jax.random.permutation(k, states.shape[0])[: size * m].reshape(m, size)
+
+            def minibatch(carry, idx):
+                critic, opt = carry
+                loss_fn = lambda c: jnp.mean((value(c, stats, states[idx]) - targets[idx]) ** 2)  # noqa: E731
+                closs, g = jax.value_and_grad(loss_fn)(critic)
+                u, opt = self.critic_optimiser.update(g, opt, critic)
+                return (optax.apply_updates(critic, u), opt), closs
+
+            carry, losses = jax.lax.scan(minibatch, (critic, opt), order)
+            return carry, losses.mean()
+
+        (critic, critic_opt), closses = jax.lax.scan(
+            critic_pass, (ts.critic, ts.critic_opt), jax.random.split(k_critic, int(s["critic_iters"]))
+        )
+        alpha = s["target_alpha"]
+        target = jax.tree_util.tree_map(lambda t, c: alpha * t + (1 - alpha) * c, ts.target, critic)
+        ts = ts._replace(
+            actor=actor,
+            critic=critic,
+            target=target,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            obs=obs,
+            env=env,
+            key=key,
+            iteration=ts.iteration + 1,
+        )
+        return ts, Metrics(loss, closses[-1], optax.global_norm(grad), jnp.mean(rewards))
+
+    # set-up -------------------------------------------------------------------------------------
+
+    def init(self, seed: int) -> tuple[TrainState, ObsStats]:
+        """The initial state (networks, optimisers, environments on their first roads) and the
+        observation statistics of one episode of every environment under the initial actor."""
+        s = self.settings
+        k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 4)
+        n_obs, n_act = self.spec.obs_size, self.spec.n_dampers
+        actor = mlp_init(k_actor, (n_obs, *s["net"], n_act), last_scale=0.0)
+        critic = mlp_init(k_critic, (n_obs, *s["net"], 1))
+        empty = jnp.zeros((), jnp.int32)
+        ts = TrainState(
+            actor,
+            critic,
+            critic,
+            self.actor_optimiser.init(actor),
+            self.critic_optimiser.init(critic),
+            None,
+            None,
+            None,
+            None,
+            None,
+            k_run,
+            empty,
+        )
+        ts = self._reset(self.params, ts, k_env)
+        one = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))
+        _, _, _, seen = jax.jit(self.window, static_argnums=4)(self.params, actor, one, ts, self.config.n_steps)
+        stats = ObsStats(jnp.mean(seen, axis=(0, 1)), jnp.var(seen, axis=(0, 1)))
+        return ts, stats
+
+    def validate(self, actor, stats: ObsStats) -> float:
+        """Mean training objective (:func:`envs.core.episode_cost`) on the validation roads."""
+        r = self.validation_roads
+        out = run_episodes(self.spec, self.params, act, (stats, actor), (), r.keys, r.gd0, r.speed, trucks=r.trucks)
+        return float(jnp.mean(core.episode_cost(out.rewards, out.state.road, self.config.dt)))
+
+    def step(self, ts: TrainState, stats: ObsStats) -> tuple[TrainState, Metrics]:
+        """One iteration, first resetting the environments where the last window ended an episode."""
+        if int(ts.iteration) > 0 and int(ts.iteration) % self.windows_per_episode == 0:
+            ts = self._reset(self.params, ts, jax.random.fold_in(ts.key, 1))
+        return self._iteration(self.params, ts, stats)
+
+
+# --- saving: checkpoints and the Stable-Baselines3 policy -------------------------------------------
+
+
+def _atomic(write, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: Path, ts: TrainState, stats: ObsStats, best, extra: dict) -> None:
+    """The trainer's state (less the fleet's truck arrays), statistics, the best actor so far and
+    ``extra`` (JSON: its score, the steps and time) in one ``.npz``, written atomically."""
+    leaves = jax.tree_util.tree_leaves((ts._replace(trucks=None), stats, best))
+    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, extra=np.asarray(json.dumps(extra)), **arrays)
+
+    _atomic(write, path)
+
+
+def load_checkpoint(path: Path, trainer: Trainer, like: tuple[TrainState, ObsStats]):
+    """``(ts, stats, best, extra)`` from :func:`save_checkpoint`'s file, into the structure of ``like``
+    (an initial ``(ts, stats)``)."""
+    ts, stats = like
+    treedef = jax.tree_util.tree_structure((ts._replace(trucks=None), stats, ts.actor))
+    with np.load(path) as data:
+        leaves = [jnp.asarray(data[f"leaf{i}"]) for i in range(treedef.num_leaves)]
+        extra = json.loads(str(data["extra"]))
+    ts, stats, best = jax.tree_util.tree_unflatten(treedef, leaves)
+    return ts._replace(trucks=trainer._trucks(ts.truck_seeds)), stats, best, extra
+
+
+def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamma: float, net, count: int) -> None:
+    """``policy.zip`` (an SB3 ``PPO`` ``MlpPolicy`` with these networks: the actor as its policy
+    net and action net, the critic as its value net) and ``vecnormalize.pkl`` (``stats``)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from envs.cabride import spaces_of
+
+    class Spaces(gym.Env):  # the environment's spaces, for SB3's constructors (never stepped)
+        observation_space, action_space = spaces_of(spec)
+
+    venv = DummyVecEnv([Spaces])
+    net = list(net)
+    algo = PPO(
+        "MlpPolicy",
+        venv,
+        gamma=gamma,
+        policy_kwargs=dict(net_arch=dict(pi=net, vf=net), log_std_init=LOG_STD),
+        device="cpu",
+    )
+    pol = algo.policy
+
+    def copy(linears, layers):
+        for lin, (W, b) in zip(linears, layers):
+            lin.weight.copy_(torch.as_tensor(np.asarray(W).T))
+            lin.bias.copy_(torch.as_tensor(np.asarray(b)))
+
+    linear = lambda seq: [m for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
+    with torch.no_grad():
+        copy([*linear(pol.mlp_extractor.policy_net), pol.action_net], actor)
+        copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
+    _atomic(lambda p: algo.save(str(p)), out / "policy.zip")
+    norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=OBS_CLIP, gamma=gamma, epsilon=OBS_EPS)
+    norm.obs_rms.mean = np.asarray(stats.mean, np.float64)
+    norm.obs_rms.var = np.asarray(stats.var, np.float64)
+    norm.obs_rms.count = float(
+        count
+    )  # the samples they were measured on: fine-tuning updates them as VecNormalize does
+    _atomic(lambda p: norm.save(str(p)), out / "vecnormalize.pkl")
+
+
+# --- the command -------------------------------------------------------------------------------------
+
+
+def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkpoint_every=CHECKPOINT_EVERY) -> dict:
+    """Run ``trainer`` to its iterations, writing ``out`` (module docstring); ``progress(i, total,
+    validation or None, best)`` after each iteration. Returns the summary."""
+    s = trainer.settings
+    ckpt = out / "checkpoint.npz"
+    ts, stats = trainer.init(seed)
+    extra = {"best_cost": None, "best_iteration": None, "env_steps": 0, "wall_s": 0.0}
+    best = ts.actor
+    if resume:
+        ts, stats, best, extra = load_checkpoint(ckpt, trainer, (ts, stats))
+    fields = ["iteration", "env_steps", "wall_s", "actor_loss", "critic_loss", "grad_norm", "mean_reward", "val_cost"]
+    csv_path = out / "progress.csv"
+    if not resume or not csv_path.exists():
+        csv_path.write_text(",".join(fields) + "\n")
+    else:  # the rows up to the checkpoint (a crash after it may have written more)
+        rows = csv_path.read_text().splitlines()
+        csv_path.write_text(
+            "\n".join(r for r in rows if not r[0].isdigit() or int(r.split(",")[0]) <= int(ts.iteration)) + "\n"
+        )
+    steps_per_iteration = trainer.n * trainer.horizon
+    t0 = time.perf_counter() - extra["wall_s"]
+    total = int(s["iterations"])
+
+    def score(actor, i):
+        cost = trainer.validate(actor, stats)
+        if extra["best_cost"] is None or cost < extra["best_cost"]:
+            extra.update(best_cost=cost, best_iteration=i)
+            nonlocal best
+            best = actor
+        return cost
+
+    def checkpoint():
+        extra["wall_s"] = time.perf_counter() - t0
+        save_checkpoint(ckpt, ts, stats, best, extra)
+
+    if int(ts.iteration) == 0:
+        with open(csv_path, "a") as f:
+            f.write(f"0,0,{time.perf_counter() - t0:.2f},,,,,{score(ts.actor, 0):.6g}\n")
+    try:
+        with open(csv_path, "a", newline="") as f:
+            writer = csv.writer(f, lineterminator="\n")
+            while int(ts.iteration) < total:
+                ts, m = trainer.step(ts, stats)
+                i = int(ts.iteration)
+                val = score(ts.actor, i) if i % int(s["eval_every"]) == 0 or i == total else None
+                extra["env_steps"] = i * steps_per_iteration
+                row = [i, extra["env_steps"], round(time.perf_counter() - t0, 2)]
+                row += [f"{float(x):.6g}" for x in m] + ["" if val is None else f"{val:.6g}"]
+                writer.writerow(row)
+                f.flush()
+                progress(i, total, val, extra["best_cost"])
+                if i % checkpoint_every == 0:
+                    checkpoint()
+    except KeyboardInterrupt:
+        checkpoint()
+        raise
+    checkpoint()
+    save_sb3(out, trainer.spec, best, ts.critic, stats, s["gamma"], s["net"], trainer.n * trainer.config.n_steps)
+    return {**extra, "minutes": (time.perf_counter() - t0) / 60}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m train --algo shac", description=__doc__.split("\n\n")[0] + " (see train/shac.py)"
+    )
+    parser.add_argument("--algo", choices=("shac",), default="shac")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
+    parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/<timestamp>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env", default=None, help="the CabRide variant: CabRide-v0 (default), CabRideFleet-v0, …")
+    parser.add_argument("--iterations", type=int, default=None, help="override the profile's iterations (windows)")
+    parser.add_argument("--timesteps", type=int, default=None, help="total environment steps (iterations × N × h)")
+    parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
+    parser.add_argument("--horizon", type=int, default=None, help="the window's steps (divides the episode's)")
+    parser.add_argument("--lqg-gain", default=None, help="the residual's LQG gain file (default train/lqg_fitted.json)")
+    parser.add_argument("--model", default=None, help="CabRide model= (a preset or a model file)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (plain lines)")
+    return parser.parse_args(argv)
+
+
+def settings_from(args) -> tuple[dict, dict]:
+    """(settings, env kwargs) of the arguments; ValueError for a bad one."""
+    s = {k: v for k, v in PROFILES[args.profile].items() if k != "env"}
+    env = dict(PROFILES[args.profile]["env"])
+    if args.env is not None:
+        env = {**variant(args.env), **env}
+    for key, given in (("num_envs", args.num_envs), ("horizon", args.horizon), ("iterations", args.iterations)):
+        if given is not None:
+            if given < 1:
+                raise ValueError(f"--{key.replace('_', '-')} must be at least 1, got {given}")
+            s[key] = given
+    if args.timesteps is not None:
+        s["iterations"] = max(1, args.timesteps // (s["num_envs"] * s["horizon"]))
+    if args.lqg_gain is not None:
+        env["lqg_gain"] = args.lqg_gain
+    if args.model is not None:
+        env["model"] = args.model
+    if env.get("lqg_gain") == "fitted":
+        env["lqg_gain"] = str(LQG_FITTED)
+    if env.get("lqg_gain"):
+        try:
+            env["lqg_weights"] = tuple(json.loads(Path(env["lqg_gain"]).read_text())["lqg_weights"])
+        except (OSError, ValueError, KeyError) as err:
+            raise ValueError(
+                f"--lqg-gain {env['lqg_gain']}: not a train.fit_gain file ({type(err).__name__}: {err})"
+            ) from None
+    return s, env
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    try:
+        settings, env = settings_from(args)
+        if args.resume:
+            if not (out / "checkpoint.npz").exists():
+                raise ValueError(f"--resume: no checkpoint in {out}")
+            saved = json.loads((out / "run.json").read_text())
+            settings, env = saved["settings"], saved["settings_env"]
+            settings["net"] = tuple(settings["net"])
+        trainer = Trainer(make_config(**env), settings)
+    except (ValueError, TypeError) as err:
+        print(f"train: error: {err}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    run = {
+        "profile": args.profile,
+        "algo": "shac",
+        "seed": args.seed,
+        "settings": settings,
+        "settings_env": env,
+        "env": dataclasses.asdict(trainer.config),
+    }
+    (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
+    bar = None
+    if not args.no_progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(settings["iterations"]), unit="it", desc="shac")
+
+    def progress(i, total, val, best):
+        if bar is not None:
+            bar.n = i
+            bar.set_postfix(val=f"{best:.4f}")
+            bar.refresh()
+        elif val is not None and not args.no_progress:
+            print(f"shac: iteration {i}/{total}, validation {val:.4f} (best {best:.4f})", file=sys.stderr, flush=True)
+
+    try:
+        summary = train(trainer, out, args.seed, args.resume, progress)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: checkpoint saved in {out} (continue with --resume)", file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+    run.update(
+        train_minutes=summary["minutes"], best_iteration=summary["best_iteration"], best_cost=summary["best_cost"]
+    )
+    (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
+    print(
+        f"trained {summary['env_steps']} steps in {summary['minutes']:.1f} min; best validation cost "
+        f"{summary['best_cost']:.4f} (iteration {summary['best_iteration']}); policy: {out / 'policy.zip'}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
