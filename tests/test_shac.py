@@ -92,6 +92,22 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, tmp_path):
     np.testing.assert_allclose(v, np.asarray(shac.value(ts.critic, stats, jnp.asarray(obs))), rtol=1e-5, atol=1e-5)
     policy, params = from_sb3(algo, norm)
     np.testing.assert_allclose(np.asarray(jax.vmap(lambda o: policy(params, o, (), None)[0])(obs)), mine, atol=2e-6)
+    # python -m train --init-from: a fresh PPO of the same networks takes the policy and the statistics
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from envs.cabride import spaces_of
+    from train.__main__ import init_from
+
+    class Spaces(gym.Env):
+        observation_space, action_space = spaces_of(trainer.spec)
+
+    env = VecNormalize(DummyVecEnv([Spaces]))
+    fresh = PPO("MlpPolicy", env, policy_kwargs=dict(net_arch=[16, 16]), device="cpu")
+    init_from(fresh, env, tmp_path)
+    np.testing.assert_allclose(fresh.predict(env.normalize_obs(obs), deterministic=True)[0], mine, atol=2e-6)
+    with pytest.raises(ValueError, match="networks differ"):
+        init_from(PPO("MlpPolicy", env, policy_kwargs=dict(net_arch=[8]), device="cpu"), env, tmp_path)
 
 
 def _leaves(path):

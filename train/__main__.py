@@ -36,6 +36,29 @@ import numpy as np
 from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
 
 
+def init_from(algo, env, run: Path) -> None:
+    """Copy a run's policy (``run/policy.zip``: networks, log std) and observation statistics
+    (``run/vecnormalize.pkl``) into ``algo`` and ``env``; ValueError where they do not fit."""
+    import pickle
+
+    from stable_baselines3 import PPO
+
+    if not (run / "policy.zip").exists():
+        raise ValueError("no policy.zip there")
+    source = PPO.load(str(run / "policy.zip"), device="cpu")
+    if source.observation_space.shape != env.observation_space.shape:
+        raise ValueError(
+            f"it observes {source.observation_space.shape}, this environment gives {env.observation_space.shape}"
+        )
+    try:
+        algo.policy.load_state_dict(source.policy.state_dict())
+    except RuntimeError as err:
+        raise ValueError(f"its networks differ from the profile's ({str(err).splitlines()[0]})") from None
+    norm = run / "vecnormalize.pkl"
+    if norm.exists():
+        env.obs_rms = pickle.loads(norm.read_bytes()).obs_rms
+
+
 def main(argv=None) -> int:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="ppo")
@@ -116,9 +139,16 @@ def main(argv=None) -> int:
         help="training reward per episode: as the environment's, or divided by the root of its road's severity "
         "(default: the profile's)",
     )
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="start PPO from a run's policy.zip and vecnormalize.pkl (e.g. python -m train --algo shac's) instead of "
+        "the imitation; the networks and the observation must match",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    from .common import LQG_FITTED, teacher_lqg_weights
+    from .common import teacher_lqg_weights, variant_files
 
     profile = dict(PROFILES[args.profile])
     if args.timesteps is not None:
@@ -160,8 +190,8 @@ def main(argv=None) -> int:
     profile["env"] = {**profile.get("env", {}), **env_given}
     if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
-    if profile["env"].get("lqg_gain") == "fitted":
-        profile["env"]["lqg_gain"] = str(LQG_FITTED)
+    if profile["env"].get("lqg_gain") == "fitted":  # the variant's (on a fleet: fitted across its trucks)
+        profile["env"]["lqg_gain"] = str(variant_files(bool(profile["env"].get("fleet")))[1])
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
@@ -229,7 +259,13 @@ def main(argv=None) -> int:
         algo = (PPO if args.algo == "ppo" else SAC).load(str(ckpt), env=env, device="cpu")
     else:
         algo = make_algo(args.algo, env, profile, args.seed, out)
-        if profile.get("imitate") and args.algo == "ppo":
+        if args.init_from is not None:
+            try:
+                init_from(algo, env, args.init_from)
+            except ValueError as err:
+                print(f"train: error: --init-from {args.init_from}: {err}", file=sys.stderr)
+                return 2
+        elif profile.get("imitate") and args.algo == "ppo":
             imitate(
                 algo,
                 env,

@@ -31,6 +31,8 @@ from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler, Trucks
 HERE = Path(__file__).parent
 TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baselines
 LQG_FITTED = HERE / "lqg_fitted.json"  # python -m train.fit_gain
+FLEET_BASELINES = HERE / "tuned_baselines_fleet.json"  # python -m train.tune_baselines --env CabRideFleet-v0
+LQG_FITTED_FLEET = HERE / "lqg_fitted_fleet.json"  # python -m train.fit_gain --env CabRideFleet-v0
 
 EVALUATION_SEEDS = range(1000, 10_000)
 TUNING_SEEDS = range(10_000, 20_000)
@@ -65,6 +67,12 @@ def variant(env_id: str) -> dict:
     if env_id not in VARIANTS:
         raise ValueError(f"--env must be one of {', '.join(VARIANTS)}, got {env_id!r}")
     return dict(VARIANTS[env_id])
+
+
+def variant_files(fleet: bool) -> tuple[Path, Path]:
+    """``(tuned baselines, fitted LQG gain)`` files for an environment with or without a fleet:
+    the default fleet's (tuned and fitted over its trucks) on any fleet, else CabRide-v0's."""
+    return (FLEET_BASELINES, LQG_FITTED_FLEET) if fleet else (TUNED_BASELINES, LQG_FITTED)
 
 
 def tuned_controllers(path: Path = TUNED_BASELINES) -> dict:

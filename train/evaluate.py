@@ -63,14 +63,13 @@ from vehjax import comfort
 from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
-    LQG_FITTED,
-    TUNED_BASELINES,
     Roads,
     roads_by_seed,
     run_episodes,
     seeds_in,
     tuned_controllers,
     variant,
+    variant_files,
 )
 from .optim import adam_keep_best
 from .sb3_policy import from_sb3
@@ -297,11 +296,11 @@ def controllers(spec, params, tuned: dict, fitted_path=None) -> dict[str, Contro
 def evaluate(
     policy_path,
     seeds,
-    baselines_path=TUNED_BASELINES,
+    baselines_path=None,
     bound_iters=200,
     log=print,
     duration=None,
-    fitted_path=LQG_FITTED,
+    fitted_path=None,
     model=None,
     env_id=None,
 ):
@@ -313,6 +312,9 @@ def evaluate(
         options["model"] = model
     config = make_config(**options) if duration is None else make_config(duration=duration, **options)
     _, spec, params = core.make_cached(config)
+    defaults = variant_files(bool(config.fleet))  # (unless given: the variant's tuned and fitted files)
+    baselines_path = defaults[0] if baselines_path is None else baselines_path
+    fitted_path = defaults[1] if fitted_path is None else fitted_path
     if learned is not None:
         learned.check(spec)  # (the action options do not change the observation)
     roads = roads_by_seed(config, seeds_in(seeds, EVALUATION_SEEDS, "evaluation"))
@@ -531,11 +533,17 @@ def main(argv=None) -> int:
         "--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)"
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
-    parser.add_argument("--baselines", default=str(TUNED_BASELINES), help="tuned baselines file")
+    parser.add_argument(
+        "--baselines",
+        default=None,
+        help="tuned baselines file (default: the environment's, train/tuned_baselines.json or on a fleet "
+        "train/tuned_baselines_fleet.json)",
+    )
     parser.add_argument(
         "--fitted",
-        default=str(LQG_FITTED),
-        help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row)",
+        default=None,
+        help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row; default: the environment's, "
+        "train/lqg_fitted.json or on a fleet train/lqg_fitted_fleet.json)",
     )
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")

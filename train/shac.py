@@ -68,7 +68,7 @@ from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
-from .common import LQG_FITTED, VALIDATION_SEEDS, roads_by_seed, run_episodes, variant
+from .common import VALIDATION_SEEDS, roads_by_seed, run_episodes, variant, variant_files
 
 PROFILES = {
     # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores
@@ -541,7 +541,12 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--timesteps", type=int, default=None, help="total environment steps (iterations × N × h)")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--horizon", type=int, default=None, help="the window's steps (divides the episode's)")
-    parser.add_argument("--lqg-gain", default=None, help="the residual's LQG gain file (default train/lqg_fitted.json)")
+    parser.add_argument(
+        "--lqg-gain",
+        default=None,
+        help="the residual's LQG gain file (default: the variant's, train/lqg_fitted.json or, on a fleet, "
+        "train/lqg_fitted_fleet.json)",
+    )
     parser.add_argument("--model", default=None, help="CabRide model= (a preset or a model file)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (plain lines)")
     return parser.parse_args(argv)
@@ -564,8 +569,8 @@ def settings_from(args) -> tuple[dict, dict]:
         env["lqg_gain"] = args.lqg_gain
     if args.model is not None:
         env["model"] = args.model
-    if env.get("lqg_gain") == "fitted":
-        env["lqg_gain"] = str(LQG_FITTED)
+    if env.get("lqg_gain") == "fitted":  # the gain fitted on the variant (across the fleet's trucks on a fleet)
+        env["lqg_gain"] = str(variant_files(bool(env.get("fleet")))[1])
     if env.get("lqg_gain"):
         try:
             env["lqg_weights"] = tuple(json.loads(Path(env["lqg_gain"]).read_text())["lqg_weights"])
