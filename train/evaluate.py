@@ -17,7 +17,10 @@ its gain fitted to the clipped closed loop through the differentiable simulator,
 ``python -m train.fit_gain``, when ``train/lqg_fitted.json`` exists), on an environment with
 ``preview`` ``lqg_preview`` (the preview LQ controller: ``lqg_tuned``'s design with the previewed
 road, and the rear tyres' road a wheelbase later, fed forward, :func:`envs.policies.lqg_preview`)
-and ``bound``: the per-step
+``mpc`` (on the first ``--mpc-roads`` roads, default 9: every class and speed of the default seeds;
+:mod:`train.mpc`: receding-horizon optimisation of a residual on ``lqg_fitted`` through the
+simulator from the true state, the road ahead unknown, a causal reference; ``mpc_roads`` in the
+JSON gives every row's mean over those same roads) and ``bound``: the per-step
 damping commands optimised for that road, known in advance, by gradient descent through the
 differentiable simulator (warm-started from the best controller on the road, so it is at least as
 good as each), the best any semi-active controller could do (to the optimiser's accuracy).
@@ -60,6 +63,7 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import comfort
 
+from . import mpc
 from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
@@ -85,6 +89,7 @@ CONTROLLERS = (
     "lqg_teacher",
     "lqg_fitted",
     "lqg_preview",
+    "mpc",
     "bound",
 )
 
@@ -132,6 +137,10 @@ def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
         per_road=per_road,
         trucks=roads.trucks,
     )
+    return _arrays(r)
+
+
+def _arrays(r: core.Rollout) -> dict:
     info = r.info
     out = {
         "aw": info.weighted_acceleration,
@@ -303,6 +312,7 @@ def evaluate(
     fitted_path=None,
     model=None,
     env_id=None,
+    mpc_roads=0,
 ):
     learned = LearnedPolicy(policy_path) if policy_path is not None else None
     options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
@@ -340,20 +350,34 @@ def evaluate(
             plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
         )
         runs["bound"] = run(schedule, roads, per_road=True)
+    mpc_roads = min(int(mpc_roads), len(seeds))
+    if mpc_roads > 0:
+        if "lqg_fitted" not in acts:
+            raise ValueError("the mpc row plans a residual on lqg_fitted: it needs the fitted gain's file (--fitted)")
+        t0 = time.perf_counter()
+        runs["mpc"] = mpc_episodes(config, _first(roads, mpc_roads), fitted_path)
+        log(f"mpc: {mpc_roads} roads in {time.perf_counter() - t0:.1f} s")
     limits = np.asarray(params.stroke_limits)
     per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
     nominal = per["passive_nominal"]["weighted_rms"]
     result = {"roads": roads.infos, "controllers": {}}
+    if mpc_roads > 0:  # on its roads, each row's mean over the same roads
+        result["mpc_roads"] = {
+            "roads": mpc_roads,
+            "weighted_rms": {name: float(np.mean(m["weighted_rms"][:mpc_roads])) for name, m in per.items()},
+        }
+        nominal_mpc = per["passive_nominal"]["weighted_rms"][:mpc_roads]
     for name, m in per.items():
-        change = 100 * (m["weighted_rms"] / nominal - 1)
+        infos = roads.infos[:mpc_roads] if name == "mpc" else roads.infos
+        change = 100 * (m["weighted_rms"] / (nominal_mpc if name == "mpc" else nominal) - 1)
         entry = {k: float(np.mean(v)) for k, v in m.items()}
         entry["change_vs_nominal"] = float(np.mean(change))
         entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
-        entry["max_stroke_by_class"] = _by_class(roads.infos, m["max_stroke"])
+        entry["max_stroke_by_class"] = _by_class(infos, m["max_stroke"])
         entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
         if spec.fleet is not None:
-            entry["by_payload"] = _by_payload(roads.infos, spec.fleet.max_payload, m["weighted_rms"])
+            entry["by_payload"] = _by_payload(infos, spec.fleet.max_payload, m["weighted_rms"])
         result["controllers"][name] = entry
     # the least stroke any damper setting gives, for scale: every damper held at its maximum
     ones = jnp.ones((config.n_steps, spec.n_dampers), jnp.float32)
@@ -365,6 +389,23 @@ def evaluate(
         closed = c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]
         c["policy"]["gap_closed"] = float(closed / gap) if gap > 0 else None
     return result, runs, (spec, params, acts)
+
+
+def _first(roads: Roads, n: int) -> Roads:
+    """The first ``n`` roads of a set."""
+    cut = lambda x: x[:n]  # noqa: E731
+    trucks = None if roads.trucks is None else jax.tree_util.tree_map(cut, roads.trucks)
+    return Roads(roads.keys[:n], roads.gd0[:n], roads.speed[:n], roads.infos[:n], trucks)
+
+
+def mpc_episodes(config, roads: Roads, fitted_path) -> dict:
+    """The ``mpc`` row's episodes (:mod:`train.mpc`): a residual on the fitted LQG (``lqg_fitted``:
+    the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes."""
+    weights = tuple(json.loads(Path(fitted_path).read_text())["lqg_weights"])
+    options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
+    _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
+    r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, mpc.DEFAULT, roads.trucks)
+    return _arrays(r)
 
 
 PAYLOAD_BANDS = {"empty": (0.0, 1 / 3), "part": (1 / 3, 2 / 3), "laden": (2 / 3, 1.0)}  # of the fleet's maximum
@@ -393,7 +434,10 @@ def table(result) -> str:
         "| worst road [mm] | over limit [s] | on stops [s] | peak stop force [kN] | reward/step |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    mpc = result.get("mpc_roads")
     for name, c in result["controllers"].items():
+        if name == "mpc":
+            name = f"mpc (first {mpc['roads']} roads)"
         rows.append(
             f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
             f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
@@ -404,6 +448,11 @@ def table(result) -> str:
         g = result["controllers"]["policy"]["gap_closed"]
         rows.append(
             f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else ""
+        )
+    if mpc:
+        rows.append(
+            f"\nWk rms [m/s²] on mpc's {mpc['roads']} roads: "
+            + ", ".join(f"{name} {v:.4f}" for name, v in mpc["weighted_rms"].items())
         )
     classes = result.get("max_stroke_at_max_damping", {})
     if classes:
@@ -546,6 +595,13 @@ def main(argv=None) -> int:
         "train/lqg_fitted.json or on a fleet train/lqg_fitted_fleet.json)",
     )
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
+    parser.add_argument(
+        "--mpc-roads",
+        type=int,
+        default=9,
+        help="run the mpc row (train.mpc: receding-horizon optimisation through the simulator, a residual on "
+        "lqg_fitted) on the first N roads (default 9: every class and speed of the default seeds; 0: skip it)",
+    )
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
     parser.add_argument(
@@ -570,6 +626,7 @@ def main(argv=None) -> int:
             duration=args.duration,
             fitted_path=args.fitted,
             env_id=args.env,
+            mpc_roads=args.mpc_roads,
         )
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)
