@@ -8,7 +8,7 @@ below), with the targets of all. Rows and columns are described in :mod:`vehjax.
   timed over whole rollout-and-update rounds after a first one (compilation);
 - ``learn/shac``: the same for ``python -m train --algo shac``'s quick profile (its iterations:
   the window's forward and backward pass, the critic's regression, and its validation episodes at
-  the profile's rate), against ``learn/ppo``."""
+  the profile's rate), against ``learn/ppo``. Full mode only (the quick mode leaves them out)."""
 
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ from vehjax.bench import Row, Settings, slowdown, target_rows
 
 
 def bench_learn(s: Settings) -> list[Row]:
+    if s.quick:  # (it trains: minutes of compiling and learning, not for the quick mode's tests)
+        return []
     import jax
     import torch
 
@@ -33,7 +35,7 @@ def bench_learn(s: Settings) -> list[Row]:
     env = make_env(profile, 0)
     algo = make_algo("ppo", env, profile, 0, None)
     per_round = profile["n_steps"] * profile["num_envs"]
-    rounds = 1 if s.quick else 4
+    rounds = 4
     algo.learn(per_round)  # compiles the environment's step and reset
     t0 = time.perf_counter()
     algo.learn(rounds * per_round, reset_num_timesteps=False)
@@ -47,7 +49,7 @@ def bench_learn(s: Settings) -> list[Row]:
     ts, stats = trainer.init(0)
     ts, m = trainer.step(ts, stats)
     trainer.validate(ts.actor, stats)  # compiled
-    iterations = 10 if s.quick else settings["eval_every"] * 2
+    iterations = settings["eval_every"] * 2
     t0 = time.perf_counter()
     for i in range(iterations):
         ts, m = trainer.step(ts, stats)

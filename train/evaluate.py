@@ -545,6 +545,18 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
         import csv
 
         rows = list(csv.DictReader(progress.open()))
+        val = [(float(r["env_steps"]), float(r["wall_s"]), float(r["val_cost"])) for r in rows if r.get("val_cost")]
+        if val:  # python -m train --algo shac: the validation roads' cost against steps and wall time
+            fig = Figure(figsize=(9, 3.5), layout="constrained")
+            FigureCanvasAgg(fig)
+            steps, wall, cost = (np.asarray(v) for v in zip(*val))
+            for ax, x, label in zip(fig.subplots(1, 2, sharey=True), (steps / 1e6, wall / 60), ("M steps", "min")):
+                ax.plot(x, cost, lw=1.5, marker=".")
+                ax.set_xlabel(f"environment steps [{label}]" if label == "M steps" else "wall time [min]")
+                ax.grid(True, alpha=0.3)
+            fig.axes[0].set_ylabel("validation cost (training objective)")
+            fig.suptitle("training curve: the 32 validation roads, the policy every eval_every iterations")
+            fig.savefig(out / "training.png", dpi=110)
         pts = [
             (float(r["time/total_timesteps"]), float(r["rollout/ep_rew_mean"]))
             for r in rows

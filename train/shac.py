@@ -91,7 +91,7 @@ PROFILES = {
         env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
     ),
     "full": dict(
-        iterations=4000,
+        iterations=2000,
         num_envs=256,
         horizon=40,
         gamma=0.99,
