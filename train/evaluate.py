@@ -338,18 +338,6 @@ def evaluate(
         t0 = time.perf_counter()
         runs[name] = run(controller, roads)
         log(f"{name}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
-    if bound_iters > 0:
-        rewards = np.stack([runs[n]["reward"].mean(axis=1) for n in runs])  # (controllers, roads)
-        names = list(runs)
-        best = rewards.argmax(axis=0)
-        init = np.stack([runs[names[b]]["action"][i] for i, b in enumerate(best)])
-        # open loop, the observation unread: the plain sensor environment (the same dynamics and reward)
-        _, plain_spec, plain_params = core.make_cached(dataclasses.replace(config, observation="sensors", history=0))
-        actions = optimise_bound(plain_spec, plain_params, roads, init, iters=bound_iters, log=log)
-        schedule = Controller(
-            plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
-        )
-        runs["bound"] = run(schedule, roads, per_road=True)
     mpc_roads = min(int(mpc_roads), len(seeds))
     if mpc_roads > 0:
         if "lqg_fitted" not in acts:
@@ -357,6 +345,21 @@ def evaluate(
         t0 = time.perf_counter()
         runs["mpc"] = mpc_episodes(config, _first(roads, mpc_roads), fitted_path)
         log(f"mpc: {mpc_roads} roads in {time.perf_counter() - t0:.1f} s")
+    if bound_iters > 0:  # from the best controller on each road (mpc's on its roads, where it is the best)
+        names = [n for n in runs if n != "mpc"]
+        rewards = np.stack([runs[n]["reward"].mean(axis=1) for n in names])  # (controllers, roads)
+        best = rewards.argmax(axis=0)
+        init = np.stack([runs[names[b]]["action"][i] for i, b in enumerate(best)])
+        if mpc_roads > 0:
+            better = runs["mpc"]["reward"].mean(axis=1) > rewards.max(axis=0)[:mpc_roads]
+            init[:mpc_roads][better] = runs["mpc"]["action"][better]
+        # open loop, the observation unread: the plain sensor environment (the same dynamics and reward)
+        _, plain_spec, plain_params = core.make_cached(dataclasses.replace(config, observation="sensors", history=0))
+        actions = optimise_bound(plain_spec, plain_params, roads, init, iters=bound_iters, log=log)
+        schedule = Controller(
+            plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
+        )
+        runs["bound"] = run(schedule, roads, per_road=True)
     limits = np.asarray(params.stroke_limits)
     per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
     nominal = per["passive_nominal"]["weighted_rms"]
