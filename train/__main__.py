@@ -1,4 +1,5 @@
-"""Train a semi-active cab-damping policy on CabRide-v0 with Stable-Baselines3.
+"""Train a semi-active cab-damping policy on CabRide-v0 with Stable-Baselines3 (``--algo shac``:
+through the simulator's gradients instead, :mod:`train.shac`, its own options).
 
     python -m train [--profile quick|full] [--algo ppo|sac|shac] [--out DIR] [--resume] [--seed 0]
 

@@ -90,24 +90,11 @@ PROFILES = {
         eval_roads=32,
         env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
     ),
-    "full": dict(
-        iterations=2000,
-        num_envs=256,
-        horizon=40,
-        gamma=0.99,
-        lam=0.95,
-        actor_lr=1e-3,
-        critic_lr=1e-3,
-        lr_end=0.1,
-        max_grad_norm=1.0,
-        critic_iters=16,
-        critic_minibatches=4,
-        target_alpha=0.2,
-        net=(128, 128),
-        eval_every=50,
-        eval_roads=64,
-        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
-    ),
+}
+# full: the same with 5.3 times the environment steps, a wider network and more validation roads
+PROFILES["full"] = {
+    **PROFILES["quick"],
+    **dict(iterations=2000, num_envs=256, net=(128, 128), eval_every=50, eval_roads=64),
 }
 CHECKPOINT_EVERY = 50  # iterations
 OBS_CLIP, OBS_EPS = 10.0, 1e-8  # VecNormalize's clip_obs (python -m train's) and epsilon
@@ -220,23 +207,19 @@ class Trainer:
         iters = int(settings["iterations"])
         end = float(settings["lr_end"])
 
-        def optimiser(lr):
-            schedule = optax.linear_schedule(lr, lr * end, iters)
+        def optimiser(lr, steps):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
+            schedule = optax.linear_schedule(lr, lr * end, steps)
             return optax.apply_if_finite(
                 optax.chain(optax.clip_by_global_norm(settings["max_grad_norm"]), optax.adam(schedule)), 1_000_000
             )
 
-        self.actor_optimiser = optimiser(float(settings["actor_lr"]))
-        steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
-        self.critic_optimiser = optax.chain(
-            optax.clip_by_global_norm(settings["max_grad_norm"]),
-            optax.adam(optax.linear_schedule(float(settings["critic_lr"]), float(settings["critic_lr"]) * end, steps)),
-        )
+        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters)
+        critic_steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
+        self.critic_optimiser = optimiser(float(settings["critic_lr"]), critic_steps)
         self._reset = jax.jit(self.reset)
         self._iteration = jax.jit(self.iteration)
         self._trucks = jax.jit(self.build_trucks)
-        roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
-        self.validation_roads = roads
+        self.validation_roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
 
     # the environments ---------------------------------------------------------------------------
 
