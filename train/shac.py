@@ -429,8 +429,8 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
 
     def copy(linears, layers):
         for lin, (W, b) in zip(linears, layers):
-            lin.weight.copy_(torch.as_tensor(np.asarray(W).T))
-            lin.bias.copy_(torch.as_tensor(np.asarray(b)))
+            lin.weight.copy_(torch.tensor(np.asarray(W).T))
+            lin.bias.copy_(torch.tensor(np.asarray(b)))
 
     linear = lambda seq: [m for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
     with torch.no_grad():
