@@ -26,12 +26,12 @@ def bench_learn(s: Settings) -> list[Row]:
     import torch
 
     from . import shac
-    from .common import LQG_FITTED
+    from .common import LQG_FITTED, fitted_weights
     from .ppo import PROFILES, make_algo, make_env
 
     torch.set_num_threads(1)  # as python -m train sets it
     profile = dict(PROFILES["quick"])
-    profile["env"] = {**profile["env"], "lqg_gain": str(LQG_FITTED), "lqg_weights": _fitted_weights()}
+    profile["env"] = {**profile["env"], "lqg_gain": str(LQG_FITTED), "lqg_weights": fitted_weights(LQG_FITTED)}
     env = make_env(profile, 0)
     algo = make_algo("ppo", env, profile, 0, None)
     per_round = profile["n_steps"] * profile["num_envs"]
@@ -59,14 +59,6 @@ def bench_learn(s: Settings) -> list[Row]:
     per_iteration = trainer.n * trainer.horizon
     seconds = (time.perf_counter() - t0) / iterations
     return [ppo, Row("learn/shac", trainer.n, seconds, per_iteration, vs="learn/ppo@64", note="train.shac, quick")]
-
-
-def _fitted_weights():
-    import json
-
-    from .common import LQG_FITTED
-
-    return tuple(json.loads(LQG_FITTED.read_text())["lqg_weights"])
 
 
 GROUPS = {**bench.GROUPS, **env_bench.GROUPS, "learn": bench_learn}

@@ -75,6 +75,15 @@ def variant_files(fleet: bool) -> tuple[Path, Path]:
     return (FLEET_BASELINES, LQG_FITTED_FLEET) if fleet else (TUNED_BASELINES, LQG_FITTED)
 
 
+def fitted_weights(path) -> tuple[float, float]:
+    """The LQG design weights (stroke, force) whose filter and starting gain a ``python -m
+    train.fit_gain`` file's gain was fitted from; a ``ValueError`` naming the file otherwise."""
+    try:
+        return tuple(json.loads(Path(path).read_text())["lqg_weights"])
+    except (OSError, ValueError, KeyError) as err:
+        raise ValueError(f"{path}: not a train.fit_gain file ({type(err).__name__}: {err})") from None
+
+
 def tuned_controllers(path: Path = TUNED_BASELINES) -> dict:
     """The ``controllers`` of a ``python -m train.tune_baselines`` file (a clear error if absent)."""
     path = Path(path)

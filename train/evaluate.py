@@ -68,6 +68,7 @@ from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
     Roads,
+    fitted_weights,
     roads_by_seed,
     run_episodes,
     seeds_in,
@@ -404,7 +405,7 @@ def _first(roads: Roads, n: int) -> Roads:
 def mpc_episodes(config, roads: Roads, fitted_path) -> dict:
     """The ``mpc`` row's episodes (:mod:`train.mpc`): a residual on the fitted LQG (``lqg_fitted``:
     the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes."""
-    weights = tuple(json.loads(Path(fitted_path).read_text())["lqg_weights"])
+    weights = fitted_weights(fitted_path)
     options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
     _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
     r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, mpc.DEFAULT, roads.trucks)

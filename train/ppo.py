@@ -28,22 +28,10 @@ PROFILES = {
         reward_scale="road",
         env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
     ),
-    "full": dict(
-        timesteps=30_000_000,
-        num_envs=256,
-        n_steps=128,
-        batch_size=4096,
-        n_epochs=5,
-        learning_rate=1e-4,
-        gamma=0.98,
-        gae_lambda=0.95,
-        net=(128, 128),
-        log_std_init=-2.5,
-        imitate="lqg",
-        imitate_episodes=2,
-        reward_scale="road",
-        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
-    ),
+}
+PROFILES["full"] = {  # the quick one at 7.5 times the steps, four times the environments and batch, a wider net
+    **PROFILES["quick"],
+    **dict(timesteps=30_000_000, num_envs=256, batch_size=4096, net=(128, 128)),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
 

@@ -52,7 +52,6 @@ import csv
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -68,7 +67,8 @@ from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
-from .common import VALIDATION_SEEDS, roads_by_seed, run_episodes, variant, variant_files
+from .common import VALIDATION_SEEDS, fitted_weights, roads_by_seed, run_episodes, variant, variant_files
+from .ppo import atomic_save
 
 PROFILES = {
     # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores
@@ -219,6 +219,7 @@ class Trainer:
         self._reset = jax.jit(self.reset)
         self._iteration = jax.jit(self.iteration)
         self._trucks = jax.jit(self.build_trucks)
+        self._window = jax.jit(self.window, static_argnums=4)
         self.validation_roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
 
     # the environments ---------------------------------------------------------------------------
@@ -352,7 +353,7 @@ class Trainer:
         )
         ts = self._reset(self.params, ts, k_env)
         one = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))
-        _, _, _, seen = jax.jit(self.window, static_argnums=4)(self.params, actor, one, ts, self.config.n_steps)
+        _, _, _, seen = self._window(self.params, actor, one, ts, self.config.n_steps)
         stats = ObsStats(jnp.mean(seen, axis=(0, 1)), jnp.var(seen, axis=(0, 1)))
         return ts, stats
 
@@ -372,12 +373,6 @@ class Trainer:
 # --- saving: checkpoints and the Stable-Baselines3 policy -------------------------------------------
 
 
-def _atomic(write, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def save_checkpoint(path: Path, ts: TrainState, stats: ObsStats, best, extra: dict) -> None:
     """The trainer's state (less the fleet's truck arrays), statistics, the best actor so far and
     ``extra`` (JSON: its score, the steps and time) in one ``.npz``, written atomically."""
@@ -388,12 +383,12 @@ def save_checkpoint(path: Path, ts: TrainState, stats: ObsStats, best, extra: di
         with open(tmp, "wb") as f:
             np.savez(f, extra=np.asarray(json.dumps(extra)), **arrays)
 
-    _atomic(write, path)
+    atomic_save(write, path)
 
 
 def load_checkpoint(path: Path, trainer: Trainer, like: tuple[TrainState, ObsStats]):
     """``(ts, stats, best, extra)`` from :func:`save_checkpoint`'s file, into the structure of ``like``
-    (an initial ``(ts, stats)``)."""
+    (an initial ``(ts, stats)``, or its shapes)."""
     ts, stats = like
     treedef = jax.tree_util.tree_structure((ts._replace(trucks=None), stats, ts.actor))
     with np.load(path) as data:
@@ -436,14 +431,14 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
     with torch.no_grad():
         copy([*linear(pol.mlp_extractor.policy_net), pol.action_net], actor)
         copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
-    _atomic(lambda p: algo.save(str(p)), out / "policy.zip")
+    atomic_save(lambda p: algo.save(str(p)), out / "policy.zip")
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=OBS_CLIP, gamma=gamma, epsilon=OBS_EPS)
     norm.obs_rms.mean = np.asarray(stats.mean, np.float64)
     norm.obs_rms.var = np.asarray(stats.var, np.float64)
     norm.obs_rms.count = float(
         count
     )  # the samples they were measured on: fine-tuning updates them as VecNormalize does
-    _atomic(lambda p: norm.save(str(p)), out / "vecnormalize.pkl")
+    atomic_save(lambda p: norm.save(str(p)), out / "vecnormalize.pkl")
 
 
 # --- the command -------------------------------------------------------------------------------------
@@ -454,11 +449,12 @@ def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkp
     validation or None, best)`` after each iteration. Returns the summary."""
     s = trainer.settings
     ckpt = out / "checkpoint.npz"
-    ts, stats = trainer.init(seed)
-    extra = {"best_cost": None, "best_iteration": None, "env_steps": 0, "wall_s": 0.0}
-    best = ts.actor
-    if resume:
-        ts, stats, best, extra = load_checkpoint(ckpt, trainer, (ts, stats))
+    if resume:  # (the initial state's structure only: its episode of statistics is not run)
+        ts, stats, best, extra = load_checkpoint(ckpt, trainer, jax.eval_shape(lambda: trainer.init(seed)))
+    else:
+        ts, stats = trainer.init(seed)
+        extra = {"best_cost": None, "best_iteration": None, "env_steps": 0, "wall_s": 0.0}
+        best = ts.actor
     fields = ["iteration", "env_steps", "wall_s", "actor_loss", "critic_loss", "grad_norm", "mean_reward", "val_cost"]
     csv_path = out / "progress.csv"
     if not resume or not csv_path.exists():
@@ -556,11 +552,9 @@ def settings_from(args) -> tuple[dict, dict]:
         env["lqg_gain"] = str(variant_files(bool(env.get("fleet")))[1])
     if env.get("lqg_gain"):
         try:
-            env["lqg_weights"] = tuple(json.loads(Path(env["lqg_gain"]).read_text())["lqg_weights"])
-        except (OSError, ValueError, KeyError) as err:
-            raise ValueError(
-                f"--lqg-gain {env['lqg_gain']}: not a train.fit_gain file ({type(err).__name__}: {err})"
-            ) from None
+            env["lqg_weights"] = fitted_weights(env["lqg_gain"])
+        except ValueError as err:
+            raise ValueError(f"--lqg-gain {err}") from None
     return s, env
 
 
