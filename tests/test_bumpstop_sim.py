@@ -204,9 +204,9 @@ def test_energy_is_conserved_through_contacts(x64):
     assert drift[0.01] < 0.02 and drift[0.0025] < 0.25 * drift[0.01], drift
 
 
-def test_gradient_through_contacts_matches_finite_differences(x64):
-    """d(mean squared cab heave acceleration) / d(stop stiffness, stop clearance, mount stiffness)
-    through a run in and out of contact, against central differences."""
+def _contact_loss():
+    """d(mean squared cab heave acceleration) of (stop stiffness, stop clearance, mount stiffness)
+    scales, through a run in and out of contact."""
     model = _model("curve-asymmetric")
     road = jnp.asarray(_road(0.01, 1.0))
     params = as_jax(model.params)
@@ -227,14 +227,33 @@ def test_gradient_through_contacts_matches_finite_differences(x64):
         acc = simulate.trajectory_accelerations(sys, traj)
         return jnp.mean(acc[:, 2] ** 2)
 
+    return loss
+
+
+def test_gradient_through_contacts_matches_finite_differences(x64):
+    """The gradient (reverse mode) and the Jacobian (forward mode) against central differences."""
+    loss = _contact_loss()
     theta = jnp.ones(3)
     g = jax.grad(loss)(theta)
     assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(loss)(theta)), np.asarray(g), rtol=1e-9)
     for i in range(3):
         h = 1e-6
         e = jnp.zeros(3).at[i].set(h)
         fd = (float(loss(theta + e)) - float(loss(theta - e))) / (2 * h)
         assert float(g[i]) == pytest.approx(fd, rel=2e-3), i
+
+
+def test_implicit_contact_derivative_equals_differentiating_newton(x64, monkeypatch):
+    """The stops' forces differentiated implicitly at the root (``_contact_forces``' rule) give the
+    gradient that differentiating through its Newton iterations gives, where Newton converges."""
+    loss = _contact_loss()
+    theta = jnp.ones(3)
+    implicit = np.asarray(jax.grad(loss)(theta))
+    monkeypatch.setattr(simulate, "_contact_forces", simulate._contact_forces.fun)
+    through = np.asarray(jax.grad(loss)(theta))
+    assert np.abs(through).min() > 0
+    np.testing.assert_allclose(implicit, through, rtol=1e-7)
 
 
 def test_batched_stop_parameters_equal_single_runs(x64):

@@ -646,10 +646,8 @@ def _stop_substep(sys, sm: StopMatrices, j, x, vx, u0, udot, road_v, c0, c1, sig
     y holding everything known at the start (:math:`E_{s0} h_0` included), w = dc1 ⊙ V x1 the
     dampers' part (linear in x1) and H the stop law of :mod:`vehjax.bumpstop`, piecewise linear in
     the end strokes and stroke rates, which are affine in h1 once the dampers' ns × ns system is
-    solved for them: :math:`\sigma_1 = \sigma_0 + \Sigma_h h_1`. Newton's method on
-    :math:`h_1 - H(\sigma_1(h_1)) = 0` from :math:`h_0`, with H's slopes where it is,
-    :data:`STOP_NEWTON_ITERATIONS` times (a fixed count, unrolled: jit- and differentiable).
-    Returns ``(x1, V x1, σ1)``."""
+    solved for them: :math:`\sigma_1 = \sigma_0 + \Sigma_h h_1`, and h1 the root of
+    :math:`h_1 - H(\sigma_1(h_1)) = 0` (:func:`_contact_forces`). Returns ``(x1, V x1, σ1)``."""
     ns, nst = sys.b.shape[0], sys.bs.shape[0]
     m = x.shape[0]
     dtype = x.dtype
@@ -665,37 +663,67 @@ def _stop_substep(sys, sm: StopMatrices, j, x, vx, u0, udot, road_v, c0, c1, sig
     z0, Z_h = Z[:, 0], Z[:, 1:]
     sig_0 = sig_y + _thin_product(dc1 * z0, sm.RE1.T)
     sig_h = sm.REs1 + sum(sm.RE1[:, k, None] * (dc1[k] * Z_h[k]) for k in range(ns))  # (2 nst, nst)
-    eye = jnp.eye(nst, dtype=dtype)
-
-    def residual(h):
-        sig = sig_0 + _thin_product(h, sig_h.T)
-        H, ds, dsd = bumpstop.force_and_slopes(sys.stop, sig[:nst], sig[nst:])
-        return h - H, ds, dsd
-
-    # a contact damping's jump at first contact can leave no exact solution, and Newton then
-    # alternates between in and out of contact: keep the iterate of the smallest residual. The
-    # iterations are unrolled (a few: no loop for XLA, and an eager call compiles nothing new)
-    h, best, best_r = h0, h0, jnp.asarray(jnp.inf, dtype)
-    for _ in range(STOP_NEWTON_ITERATIONS):
-        r, ds, dsd = residual(h)
-        size = jnp.sum(r * r)
-        better = size < best_r
-        best, best_r = jnp.where(better, h, best), jnp.where(better, size, best_r)
-        J = eye - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
-        h = h - _stop_solve(J, r)
-    h1 = jnp.where(jnp.sum(residual(h)[0] ** 2) <= best_r, h, best)
+    h1 = _contact_forces(sys.stop, sig_0, sig_h, h0)
     z1 = z0 + _thin_product(h1, Z_h.T)
     x1 = y + jnp.concatenate([dc1 * z1, h1]) @ sm.ends
     return x1, z1, sig_0 + _thin_product(h1, sig_h.T)
+
+
+def _contact_residual(stop, sig_0, sig_h, h):
+    r"""``(r, J)``: the residual :math:`r = h - H(\sigma_0 + \Sigma_h h)` of the stops' forces h
+    (N) and its Jacobian :math:`J = I - \partial H/\partial\sigma\,\Sigma_h` there."""
+    nst = h.shape[0]
+    sig = sig_0 + _thin_product(h, sig_h.T)
+    H, ds, dsd = bumpstop.force_and_slopes(stop, sig[:nst], sig[nst:])
+    J = jnp.eye(nst, dtype=h.dtype) - ds[:, None] * sig_h[:nst] - dsd[:, None] * sig_h[nst:]
+    return h - H, J
+
+
+@jax.custom_jvp
+def _contact_forces(stop, sig_0, sig_h, h0):
+    r"""The stops' end forces :math:`h_1` (N, (nst,)), the root of :math:`h - H(\sigma_0 +
+    \Sigma_h h) = 0` (H the stop law, σ their strokes and rates): Newton's method from the start's
+    forces h0 with H's slopes where it is, :data:`STOP_NEWTON_ITERATIONS` times (a fixed count,
+    unrolled: jit-able; the residual is piecewise linear, so Newton is exact once the contact set
+    holds). A contact damping's jump at first contact can leave no exact root, and Newton then
+    alternates between in and out of contact: the iterate of the smallest residual is kept.
+
+    Derivatives by implicit differentiation at the root, :math:`J\,\dot h_1 = -\dot r` (J, r
+    of :func:`_contact_residual`, r's tangent with h held at h1): one solve with J (J^T in
+    reverse mode) instead of differentiating through the iterations and their selects: the same
+    derivative where Newton has converged, for less (docs/performance.md, "Learning")."""
+    h, best, best_r = h0, h0, jnp.asarray(jnp.inf, h0.dtype)
+    for _ in range(STOP_NEWTON_ITERATIONS):
+        r, J = _contact_residual(stop, sig_0, sig_h, h)
+        size = jnp.sum(r * r)
+        better = size < best_r
+        best, best_r = jnp.where(better, h, best), jnp.where(better, size, best_r)
+        h = h - _stop_solve(J, r)
+    return jnp.where(jnp.sum(_contact_residual(stop, sig_0, sig_h, h)[0] ** 2) <= best_r, h, best)
+
+
+@_contact_forces.defjvp
+def _contact_forces_jvp(primals, tangents):
+    stop, sig_0, sig_h, h0 = primals
+    h1 = _contact_forces(stop, sig_0, sig_h, h0)
+    J = _contact_residual(stop, sig_0, sig_h, h1)[1]
+    _, dr = jax.jvp(lambda *a: _contact_residual(*a, h1)[0], (stop, sig_0, sig_h), tangents[:3])
+    dh = jax.lax.custom_linear_solve(
+        lambda v: _thin_product(v, J.T),
+        dr,
+        solve=lambda _, b: _stop_solve(J, b),
+        transpose_solve=lambda _, b: _stop_solve(J.T, b),
+    )
+    return h1, -dh
 
 
 def _stop_solve(J, r):
     r"""Solve J δ = r for the stops' Newton step, :math:`J = I + \mathrm{diag}(k) C_s +
     \mathrm{diag}(c) C_v`: k, c ≥ 0 the stop law's slopes in the stroke and its rate, :math:`C_s,
     C_v` the sub-step's compliances (-Σ_h), positive semi-definite and nearly proportional. With
-    one diagonal D the leading minors are :math:`\det(I + D^{1/2} C D^{1/2}) \ge 1`, so
-    Gauss-Jordan needs no pivoting (on truck48 with stops every pivot is its row's largest entry:
-    tests/test_bumpstop_sim.py). In array form, one row operation per column (a few fused loops
+    one diagonal D the leading minors are :math:`\det(I + D^{1/2} C D^{1/2}) \ge 1`, and
+    :math:`J^T`'s are the same, so Gauss-Jordan needs no pivoting (on truck48 with stops every
+    pivot is its row's largest entry: tests/test_bumpstop_sim.py). In array form, one row operation per column (a few fused loops
     under ``vmap``; the entry-by-entry form of :func:`_gauss_jordan` compiles to far more), on
     [J | r] materialised once (fused into each elimination, J's construction is recomputed per
     entry)."""
