@@ -723,9 +723,9 @@ def _stop_solve(J, r):
     C_v` the sub-step's compliances (-Σ_h), positive semi-definite and nearly proportional. With
     one diagonal D the leading minors are :math:`\det(I + D^{1/2} C D^{1/2}) \ge 1`, and
     :math:`J^T`'s are the same, so Gauss-Jordan needs no pivoting (on truck48 with stops every
-    pivot is its row's largest entry: tests/test_bumpstop_sim.py). In array form, one row operation per column (a few fused loops
-    under ``vmap``; the entry-by-entry form of :func:`_gauss_jordan` compiles to far more), on
-    [J | r] materialised once (fused into each elimination, J's construction is recomputed per
+    pivot is its row's largest entry: tests/test_bumpstop_sim.py). In array form, one row
+    operation per column (a few fused loops under ``vmap``; the entry-by-entry form of
+    :func:`_gauss_jordan` compiles to far more), on [J | r] materialised once (fused into each elimination, J's construction is recomputed per
     entry)."""
     n = J.shape[0]
     M = jax.lax.optimization_barrier(jnp.concatenate([J, r[:, None]], axis=1))
