@@ -725,8 +725,8 @@ def _stop_solve(J, r):
     :math:`J^T`'s are the same, so Gauss-Jordan needs no pivoting (on truck48 with stops every
     pivot is its row's largest entry: tests/test_bumpstop_sim.py). In array form, one row
     operation per column (a few fused loops under ``vmap``; the entry-by-entry form of
-    :func:`_gauss_jordan` compiles to far more), on [J | r] materialised once (fused into each elimination, J's construction is recomputed per
-    entry)."""
+    :func:`_gauss_jordan` compiles to far more), on [J | r] materialised once (fused into each
+    elimination, J's construction is recomputed per entry)."""
     n = J.shape[0]
     M = jax.lax.optimization_barrier(jnp.concatenate([J, r[:, None]], axis=1))
     for k in range(n):
