@@ -160,12 +160,17 @@ BAD_DOCS = [
         "unknown key 'colour'",
         "allowed: cg, inertia, mass, name",
     ),
-    case("unknown-key-body-typo", rename("body", 0, "inertia", "inertial"), "body[0]", "unknown key 'inertial'"),
+    case(
+        "unknown-key-body-typo",
+        rename("body", 0, "inertia", "inertial"),
+        "body[0] 'cab'",
+        "unknown key 'inertial': did you mean 'inertia'?",
+    ),
     case(
         "unknown-key-mount",
         put("mount", 1, "stifness", [1.0, 1.0, 1.0]),
-        "mount[1]",
-        "unknown key 'stifness'",
+        "mount[1] 'm2'",
+        "unknown key 'stifness': did you mean 'stiffness'?",
         "semi_active",
     ),
     case("unknown-key-point", put("point", 0, "on", "cab"), "point[0]", "unknown key 'on'", "allowed: at, body, name"),
@@ -829,10 +834,21 @@ BAD_DOCS = [
 # Files that are not a document base_doc can be edited into.
 BAD_FILES = [
     pytest.param("[[body]\nname = 'cab'\n", "invalid TOML", ("line 1",), id="toml-unclosed-header"),
-    pytest.param("[[body]]\nname = 'cab'\nmass = 1300 kg\n", "invalid TOML", ("line 3",), id="toml-unit-after-number"),
+    pytest.param(
+        "[[body]]\nname = 'cab'\nmass = 1300 kg\n",
+        "invalid TOML",
+        ("line 3, column 13: 'mass = 1300 kg'",),
+        id="toml-unit-after-number",
+    ),
     pytest.param("[[body]]\nname = 'cab'\nname = 'frame'\n", "invalid TOML", (), id="toml-duplicate-key"),
     pytest.param("schema = 1\ngravity = yes\n", "invalid TOML", (), id="toml-bare-word"),
     pytest.param("cg = [0.0, 0.0,\n", "invalid TOML", (), id="toml-unclosed-array"),
+    pytest.param(  # tomllib gives up at line 5, column 1; the mistake is line 3's
+        "[[body]]\nname = 'cab'\ncg = [0.0, 0.0, 1.0\n\n# inertia\ninertia = [1.0, 1.0, 1.0]\n",
+        "invalid TOML",
+        ("Unclosed array (at the end of line 3: 'cg = [0.0, 0.0, 1.0')",),
+        id="toml-unclosed-array-points-at-its-line",
+    ),
     pytest.param("mass = " + "1" * 5000 + "\n", "invalid TOML", ("4300",), id="toml-integer-5000-digits"),
     pytest.param("cg = " + "[" * 50_000 + "]" * 50_000 + "\n", "invalid TOML", (), id="toml-deep-nesting"),
     pytest.param(b'name = "cab\xff"\n', "cannot read", (), id="not-utf8"),

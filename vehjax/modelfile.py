@@ -15,6 +15,7 @@ parses back to the model's parameters (``vehjax.sysid.set_parameters`` keeps the
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import tomllib
@@ -68,10 +69,31 @@ def parse_model(text: str, source: str = "<string>") -> Model:
     try:
         doc = tomllib.loads(text)
     except (ValueError, RecursionError) as err:  # TOMLDecodeError, an integer over 4300 digits, deep nesting
-        raise ModelError(f"{source}: invalid TOML: {err}") from None
+        raise ModelError.at(source, "invalid TOML", _toml_error(text, str(err))) from None
     model = _Parser(source).model(doc)
     check_weight_carried(model)
     return model
+
+
+def _toml_error(text: str, msg: str) -> str:
+    """tomllib's message with the line it means, quoted. An unclosed array or inline table is
+    reported where the parser gave up, at the start of the next statement: it is pointed at the
+    end of the last line before that which holds anything but a comment."""
+    found = re.search(r"\s*\(at line (\d+), column (\d+)\)$", msg)
+    if not found:
+        return msg
+    lines = text.splitlines()
+    line, column = int(found.group(1)), int(found.group(2))
+    problem = msg[: found.start()]
+    if problem.startswith("Unclosed") and column == 1 and line > 1:
+        line -= 1
+        while line > 1 and not lines[line - 1].split("#")[0].strip():
+            line -= 1
+        where = f"at the end of line {line}"
+    else:
+        where = f"at line {line}, column {column}"
+    quoted = repr(lines[line - 1].strip()) if line <= len(lines) else ""
+    return f"{problem} ({where}: {quoted})" if quoted else f"{problem} ({where})"
 
 
 class _Parser:
@@ -88,10 +110,14 @@ class _Parser:
     def keys(self, where: str, table: Any, required: set[str], optional: set[str]):
         if not isinstance(table, dict):
             self.fail(where, f"must be a table, got {type(table).__name__}")
+        allowed = sorted(required | optional)
+        if where.endswith("]") and isinstance(table.get("name"), str):  # the entry by its name too
+            where = f"{where} '{table['name']}'"
         for key in table:
-            if key not in required | optional:
-                allowed = ", ".join(sorted(required | optional))
-                self.fail(where, f"unknown key '{key}' (allowed: {allowed})")
+            if key not in allowed:
+                close = difflib.get_close_matches(str(key), allowed, n=1)
+                hint = f": did you mean '{close[0]}'?" if close else ""
+                self.fail(where, f"unknown key '{key}'{hint} (allowed: {', '.join(allowed)})")
         for key in sorted(required):
             if key not in table:
                 self.fail(where, f"missing required field '{key}'")
