@@ -1,5 +1,7 @@
 """Training end to end on a tiny budget, checkpoint resume, evaluation JSON, the bound."""
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
@@ -25,8 +27,19 @@ TINY += ["--model", LINEAR, "--history", "1"]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    assert train_main(TINY + ["--out", str(out)]) == 0
+    log = io.StringIO()
+    with contextlib.redirect_stderr(log):
+        assert train_main(TINY + ["--out", str(out)]) == 0
+    (out / "stderr.txt").write_text(log.getvalue())
     return out
+
+
+def test_progress_is_plain_lines_off_a_terminal(trained):
+    """Without a terminal (a log file; here a StringIO) training reports in lines as it goes."""
+    lines = [line for line in (trained / "stderr.txt").read_text().splitlines() if line.startswith("ppo: ")]
+    assert len(lines) >= 10, lines
+    assert lines[-1].startswith("ppo: 512/512 steps (100 %)"), lines[-1]
+    assert all("steps/s" in line for line in lines)
 
 
 def test_training_writes_everything(trained):

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import PlainProgress
 from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
 
 
@@ -147,7 +148,9 @@ def main(argv=None) -> int:
         help="start PPO from a run's policy.zip and vecnormalize.pkl (e.g. python -m train --algo shac's) instead of "
         "the imitation; the networks and the observation must match",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (plain lines, as when stderr is not a terminal)"
+    )
     args = parser.parse_args(argv)
     from .common import teacher_lqg_weights, variant_files
 
@@ -307,13 +310,21 @@ def main(argv=None) -> int:
                 self.next += CHECKPOINT_EVERY
             return True
 
+    bar = not args.no_progress and sys.stderr.isatty()
+    lines = PlainProgress(args.algo, profile["timesteps"], "steps")
+
+    class Lines(BaseCallback):  # progress for a log file, where SB3's bar shows nothing until the end
+        def _on_step(self) -> bool:
+            lines(self.num_timesteps)
+            return True
+
     remaining = max(0, profile["timesteps"] - algo.num_timesteps)
     t0 = time.perf_counter()
     try:
         algo.learn(
             total_timesteps=remaining,
-            callback=Checkpoints(),
-            progress_bar=not args.no_progress,
+            callback=[Checkpoints()] if bar else [Checkpoints(), Lines()],
+            progress_bar=bar,
             reset_num_timesteps=not args.resume,
         )
     except KeyboardInterrupt:

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import sys
+import time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -42,6 +44,38 @@ if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop, VALIDATION_
     raise RuntimeError("train.common: a named road set reaches the seeds the environment draws at random")
 
 EVALUATION_CLASSES, EVALUATION_SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)  # km/h
+
+
+class PlainProgress:
+    """Progress as plain lines on stderr, for output that is not a terminal (a log file, where a
+    progress bar shows nothing until the end): ``progress(done, note="")`` prints a line each time
+    ``done`` passes another ``every`` of ``total`` (and at the end), with the rate and the time left."""
+
+    def __init__(self, name: str, total: int, unit: str, every: float = 0.05, stream=None):
+        self.name, self.total, self.unit = name, int(total), unit
+        self.step = max(1, round(every * self.total))
+        self.next, self.stream = self.step, stream
+        self.t0 = time.perf_counter()
+        self.start = None  # the count when the clock started (a resumed run starts part-way)
+
+    def __call__(self, done: int, note: str = "") -> None:
+        if self.start is None:
+            self.start, self.t0 = done, time.perf_counter()
+            while self.next <= done:
+                self.next += self.step
+            return
+        if done < self.next and done < self.total:
+            return
+        while self.next <= done:
+            self.next += self.step
+        elapsed = time.perf_counter() - self.t0
+        rate = (done - self.start) / elapsed if elapsed > 0 else float("nan")
+        left = (self.total - done) / rate / 60 if rate > 0 else float("nan")
+        line = (
+            f"{self.name}: {done}/{self.total} {self.unit} ({100 * done / self.total:.0f} %), {rate:,.0f} {self.unit}/s"
+        )
+        line += f", {left:.1f} min left" if done < self.total else f", {elapsed / 60:.1f} min"
+        print(line + (f"; {note}" if note else ""), file=self.stream or sys.stderr, flush=True)
 
 
 def seeds_in(seeds, named: range, what: str) -> list[int]:

@@ -189,4 +189,5 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
             optim.zero_grad()
             loss.backward()
             optim.step()
-    log(f"imitated {teacher} on {len(X)} samples: final loss {loss.item():.4f}")
+    what = "warm start: a zero residual on the LQG and its value function" if residual else f"imitated {teacher}"
+    log(f"{what}, on {len(X)} samples: final loss {loss.item():.4f}")

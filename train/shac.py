@@ -67,7 +67,7 @@ from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
-from .common import VALIDATION_SEEDS, fitted_weights, roads_by_seed, run_episodes, variant, variant_files
+from .common import VALIDATION_SEEDS, PlainProgress, fitted_weights, roads_by_seed, run_episodes, variant, variant_files
 from .ppo import atomic_save
 
 PROFILES = {
@@ -583,7 +583,7 @@ def main(argv=None) -> int:
         "env": dataclasses.asdict(trainer.config),
     }
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
-    bar = None
+    bar, lines = None, PlainProgress("shac", int(settings["iterations"]), "iterations")
     if not args.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
 
@@ -594,8 +594,8 @@ def main(argv=None) -> int:
             bar.n = i
             bar.set_postfix(val=f"{best:.4f}")
             bar.refresh()
-        elif val is not None and not args.no_progress:
-            print(f"shac: iteration {i}/{total}, validation {val:.4f} (best {best:.4f})", file=sys.stderr, flush=True)
+        else:
+            lines(i, f"best validation cost {best:.4f}" if best is not None else "")
 
     try:
         summary = train(trainer, out, args.seed, args.resume, progress)
