@@ -71,3 +71,43 @@ def test_console_script_runs_modes_truck48():
         [sys.executable, "-m", "vehjax", "modes", "no_such_model"], capture_output=True, text=True, timeout=300
     )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+# every `python -m` entry point of the repository (and the `vehjax` script)
+ENTRY_POINTS = [
+    "vehjax",
+    "vehjax.bench",
+    "envs.render",
+    "train",
+    "train.evaluate",
+    "train.fit_gain",
+    "train.tune_baselines",
+    "train.bench",
+]
+
+
+@pytest.mark.parametrize("module", ENTRY_POINTS)
+def test_help_runs_nothing(module, tmp_path):
+    """``--help`` prints its usage and exits 0 at once, writing nothing (no episode, no file)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage: ") and not proc.stderr, proc.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.startswith(f"vehjax {vehjax.__version__} (jax ")
+
+
+def test_a_closed_pipe_ends_quietly():
+    """``vehjax matrices truck48 | head -1``: the reader stops early; no error, no traceback."""
+    proc = subprocess.Popen(["vehjax", "matrices", "truck48"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout.readline().startswith(b"M (48x48)")
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 141 and err == b"", err

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -307,8 +308,17 @@ def _fit(args) -> int:
     return 0
 
 
+def _version() -> str:
+    import jax
+
+    from . import __version__
+
+    return f"vehjax {__version__} (jax {jax.__version__}, Python {sys.version.split()[0]})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vehjax", description="Vehicle rigid-body ride dynamics in JAX.")
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("matrices", help="print the mass, damping and stiffness matrices")
@@ -410,6 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
+    except BrokenPipeError:  # the reader closed the pipe (`vehjax modes truck48 | head`): end quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the exit's flush would fail again)
+        return 141  # as a shell's command killed by SIGPIPE
     except (ModelError, DataError, ValueError, OSError, ImportError) as err:
         message = " ".join(str(err).split())  # always one line
         print(f"vehjax {args.command}: error: {message}", file=sys.stderr)
