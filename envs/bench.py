@@ -7,10 +7,18 @@ beside the library's (:mod:`vehjax.bench`, whose timing and table it uses).
   (``env/reset``, ``env/reset-fleet``: every sub-env's truck drawn and its arrays rebuilt), each
   against CabRide-v0's.
 - ``compile/env-*``: the first environment's construction and the first reset and step.
+- ``start/*``: a new Python process's ``gym.make("CabRide-v0")``, reset and first step, from
+  the interpreter's start: with an empty compilation cache (``start/cold``) and again with the
+  cache the first one filled (``start/warm``, vs cold; :mod:`vehjax.compile_cache`). Full mode
+  only (two processes of about 15 s).
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -153,6 +161,31 @@ def _variant_rows(s: Settings, N: int, env, actions, key: str, timed_steps) -> l
     return rows
 
 
+_START = (
+    "import gymnasium as gym, numpy as np, envs; e = gym.make('CabRide-v0'); e.reset(seed=0); "
+    "e.step(np.zeros(4, np.float32))"
+)
+
+
+def bench_start(s: Settings) -> list[Row]:
+    """``start/cold`` and ``start/warm``: the module docstring's (wall time of the whole process)."""
+    if s.quick:
+        return []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "VEHJAX_CACHE_DIR": cache, "VEHJAX_COMPILE_CACHE": "1"}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", _START], env=env, check=True, capture_output=True)
+            times.append(time.perf_counter() - t0)
+    note = "a new process: gym.make('CabRide-v0'), reset, one step"
+    return [
+        Row("start/cold", 1, times[0], None, note=note + ", empty compilation cache"),
+        Row("start/warm", 1, times[1], None, vs="start/cold@1", note=note + ", the cache of the cold run"),
+    ]
+
+
 def targets(result: dict) -> list[dict]:
     """The environments' targets read off the rows (:func:`vehjax.bench.targets`' form)."""
     slower = slowdown(result)
@@ -176,4 +209,4 @@ def targets(result: dict) -> list[dict]:
     return target_rows(checks)
 
 
-GROUPS = {"env": bench_env}
+GROUPS = {"env": bench_env, "start": bench_start}

@@ -39,6 +39,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from vehjax import compile_cache
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
@@ -194,6 +195,7 @@ class CabRideEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.config = make_config(**kwargs)
+        compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
         self.model, self.core_spec, self.params = core.make_cached(self.config)
         self.truck_params = self.params
         self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None
@@ -271,6 +273,7 @@ class CabRideVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
         self.num_envs = num_envs
         self.config = make_config(**kwargs)
+        compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
         self.model, self.core_spec, self.params = core.make_cached(self.config)
         self.truck_params = self.params
         self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None

@@ -111,3 +111,21 @@ def test_a_closed_pipe_ends_quietly():
     proc.stdout.close()
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 141 and err == b"", err
+
+
+def test_compile_cache_directory_and_switch(tmp_path):
+    """``vehjax`` commands cache their compilations in $VEHJAX_CACHE_DIR; VEHJAX_COMPILE_CACHE=0
+    turns that off (vehjax.compile_cache; the start-up time it saves is a benchmark row)."""
+    import os
+
+    cache = tmp_path / "cache"
+    env = {**os.environ, "VEHJAX_CACHE_DIR": str(cache)}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    cmd = ["vehjax", "simulate", "truck48", "--road", "C", "--speed", "60", "--duration", "1"]
+    off = subprocess.run(cmd, env={**env, "VEHJAX_COMPILE_CACHE": "0"}, capture_output=True, text=True, timeout=300)
+    assert off.returncode == 0, off.stderr
+    assert not cache.exists()
+    on = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert on.returncode == 0, on.stderr
+    assert on.stdout == off.stdout
+    assert len(list(cache.iterdir())) > 0

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vehjax import compile_cache
+
 from .common import PlainProgress
 from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
 
@@ -152,6 +154,7 @@ def main(argv=None) -> int:
         "--no-progress", action="store_true", help="no progress bar (plain lines, as when stderr is not a terminal)"
     )
     args = parser.parse_args(argv)
+    compile_cache.enable()
     from .common import teacher_lqg_weights, variant_files
 
     profile = dict(PROFILES[args.profile])

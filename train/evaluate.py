@@ -61,7 +61,7 @@ import numpy as np
 
 from envs import core, policies
 from envs.cabride import make_config
-from vehjax import comfort
+from vehjax import comfort, compile_cache
 
 from . import mpc
 from .common import (
@@ -627,6 +627,7 @@ def main(argv=None) -> int:
         "fleet each held-out road's truck has its seed",
     )
     args = parser.parse_args(argv)
+    compile_cache.enable()
 
     def log(msg):
         print(msg, file=sys.stderr)

@@ -33,6 +33,7 @@ import numpy as np
 
 from envs import core, policies
 from envs.cabride import make_config
+from vehjax import compile_cache
 
 from .common import FITTING_SEEDS, LQG_FITTED, Roads, episodes, roads_by_seed, teacher_lqg_weights, variant
 from .optim import adam_keep_best
@@ -86,6 +87,7 @@ def main(argv=None) -> int:
         "fitting set's trucks)",
     )
     args = parser.parse_args(argv)
+    compile_cache.enable()
     for name, value, ok in (
         ("--iters", args.iters, args.iters >= 1),
         ("--roads", args.roads, args.roads >= 1),

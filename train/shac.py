@@ -64,6 +64,7 @@ import optax
 
 from envs import core
 from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
+from vehjax import compile_cache
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
@@ -560,6 +561,7 @@ def settings_from(args) -> tuple[dict, dict]:
 
 def main(argv=None) -> int:
     args = parse(argv)
+    compile_cache.enable()
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     try:
         settings, env = settings_from(args)

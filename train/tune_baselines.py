@@ -28,6 +28,7 @@ import numpy as np
 
 from envs import core, policies
 from envs.cabride import make_config
+from vehjax import compile_cache
 
 from .common import ENV_OPTIONS, TUNED_BASELINES, TUNING_SEEDS, Roads, episodes, roads_spread, variant
 
@@ -158,6 +159,7 @@ def main(argv=None) -> int:
         help=f"the reward's bump-stop penalty (default the environment's, {core.CabRideConfig.stroke_penalty})",
     )
     args = parser.parse_args(argv)
+    compile_cache.enable()
     try:
         config = make_config(**{**variant(args.env), "model": args.model, "stroke_penalty": args.stroke_penalty})
         result = tune(config, args.roads, args.grid)

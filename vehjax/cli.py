@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 
+from . import compile_cache
 from .assembly import assemble
 from .data import DataError, FrfMeasurements
 from .model import ModelError
@@ -418,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    compile_cache.enable()
     try:
         return args.run(args)
     except BrokenPipeError:  # the reader closed the pipe (`vehjax modes truck48 | head`): end quietly
