@@ -1,6 +1,6 @@
 """Fit the LQG controller's feedback gain to the clipped closed loop, through the differentiable simulator.
 
-    python -m train.fit_gain [--iters 60] [--roads 64] [--stroke-penalty 25] [--out train/lqg_fitted.json]
+    python -m train.fit_gain [--iters 60] [--roads 64] [--stroke-penalty 25] [--out runs/lqg_fitted.json]
 
 The clipped-optimal LQG (:func:`vehjax.control.lqg`) commands the force deviation
 :math:`g = -K\\hat X` (:math:`\\hat X` its Kalman filter's estimate), which the damper makes where it
@@ -16,7 +16,9 @@ roads of the fitting set (:mod:`train.common`: seeds from 20 000, class and spee
 evaluation maps its own; never the evaluation's seeds), the gradient taken through the simulator,
 the filter and the clip (zero where a damper is clipped). The filter and the starting K are the
 design at the LQG's ``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the
-training roads is kept. ``train.evaluate`` reports the result as ``lqg_fitted``.
+training roads is kept. ``train.evaluate --fitted FILE`` reports the result as ``lqg_fitted``
+(by default it reads the one shipped, ``train/lqg_fitted.json``, which ``--out`` that file
+remakes; the default ``--out`` writes beside the runs, over no tracked file).
 """
 
 from __future__ import annotations
@@ -79,7 +81,12 @@ def main(argv=None) -> int:
         help="bump-stop penalty of the fitted cost (the environment's is 10)",
     )
     parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
-    parser.add_argument("--out", type=Path, default=LQG_FITTED)
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/lqg_fitted.json"),
+        help=f"JSON file to write (default %(default)s; the shipped one, which the others read: {LQG_FITTED})",
+    )
     parser.add_argument(
         "--env",
         default="CabRide-v0",
@@ -128,6 +135,7 @@ def main(argv=None) -> int:
         "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr", "env")},
         "minutes": (time.perf_counter() - t0) / 60,
     }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(f".{args.out.name}.tmp")
     tmp.write_text(json.dumps(result) + "\n")
     tmp.replace(args.out)

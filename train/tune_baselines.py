@@ -1,6 +1,6 @@
 """Tune the classic controllers on CabRide training roads by one batched search each.
 
-    python -m train.tune_baselines [--out train/tuned_baselines.json] [--roads 12] [--grid 16]
+    python -m train.tune_baselines [--out runs/tuned_baselines.json] [--roads 12] [--grid 16]
 
 Passive damping c, the skyhook gain c_sky, the groundhook gain c_gnd and the hybrid (c_sky,
 c_gnd, alpha) are searched on a log grid over each damper's range (the same value on every damper),
@@ -9,8 +9,10 @@ LQG's cost weights (stroke_weight, force_weight: :func:`envs.core.design_lqg`) o
 design per point (and, as ``teacher_gains``, the weights that maximise the road-scaled reward
 ``python -m train`` trains on: its imitation teacher). The score is the mean
 episode reward (what a learned policy maximises: comfort and the bump-stop penalty). The roads
-are the tuning set of :mod:`train.common` (seeds from 10 000, disjoint from the evaluation's). The file written is what
-``python -m train.evaluate`` reads: the tuned baselines are what a learned policy has to beat.
+are the tuning set of :mod:`train.common` (seeds from 10 000, disjoint from the evaluation's). The
+file shipped, ``train/tuned_baselines.json`` (``--out`` that file remakes it; the default writes
+beside the runs, over no tracked file), is what ``python -m train.evaluate`` reads unless
+``--baselines FILE``: the tuned baselines are what a learned policy has to beat.
 """
 
 from __future__ import annotations
@@ -144,7 +146,10 @@ def tune(config: core.CabRideConfig, n_roads: int = 12, n_grid: int = 16, log=pr
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.tune_baselines", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--out", type=Path, default=TUNED_BASELINES, help=f"JSON file to write (default {TUNED_BASELINES})"
+        "--out",
+        type=Path,
+        default=Path("runs/tuned_baselines.json"),
+        help=f"JSON file to write (default %(default)s; the shipped one, which the others read: {TUNED_BASELINES})",
     )
     parser.add_argument("--roads", type=int, default=12, help="training roads per grid point (default 12)")
     parser.add_argument("--grid", type=int, default=16, help="grid points per gain (default 16)")
@@ -166,10 +171,11 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as err:
         print(f"tune_baselines: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(f".{args.out.name}.tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(args.out)
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} (python -m train.evaluate --baselines {args.out})")
     return 0
 
 
