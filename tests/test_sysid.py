@@ -159,6 +159,18 @@ def test_set_parameters_updates_params_and_document(mini, tmp_path):
         and truck.params["body"]["inertia"][0, 2, 2] == 975.0
     )
     assert vehjax.parse_model(vehjax.dumps_model(truck.document)).params["mount"]["damping"][-1, 2] == 1.0
+    # a model read from a file is written back with that file's comments, only the changed values rewritten
+    truck_path = tmp_path / "truck.toml"
+    vehjax.write_model(truck_path, truck, marks={("body", 0, "inertia"): "changed"})
+    written = truck_path.read_text()
+    comments = [line.strip() for line in truck.text.splitlines() if line.strip().startswith("#")]
+    assert len(comments) > 20 and all(c in written for c in comments)
+    assert "inertia = [900.0, 1100.0, 975.0]" in written and "changed" in written.split("inertia = ")[1].split("\n")[0]
+    assert sum(a != b for a, b in zip(truck.text.splitlines(), written.splitlines())) == 2  # inertia, tyre damping
+    back = vehjax.load_model(truck_path)
+    for group in ("body", "mount", "point", "semi_active", "bump_stop"):
+        for leaf, arr in truck.params[group].items():
+            np.testing.assert_array_equal(back.params[group][leaf], arr)
     with pytest.raises(ValueError, match="unknown parameter 'cab.cg.x'"):
         sysid.set_parameters(mini, {"cab.cg.x": 1.0})
     # params changed behind the document's back are refused, not silently dropped
@@ -656,6 +668,13 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
         [sysid_params.value(fitted.params, p) for p in sysid_params.lookup(fitted.topology, names)], value, rtol=1e-12
     )
     assert fitted.topology == guess.topology
+    # the starting file's comments kept, each fitted line marked, the description no longer the guess's
+    text = out.read_text()
+    assert all(line in text for line in guess.text.splitlines() if line.startswith("#"))
+    assert (
+        text.count("# fitted: stiffness.z ") == 4 and text.count("; damping.z ") + text.count("fitted: damping.z") == 4
+    )
+    assert fitted.document["description"].startswith("fitted by vehjax fit to ")
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ from . import compile_cache
 from .assembly import assemble
 from .data import DataError, FrfMeasurements
 from .model import ModelError
-from .modelfile import load_model, write_model
+from .modelfile import load_model
 from .modes import modes
 
 
@@ -289,7 +289,7 @@ def _fit(args) -> int:
     options = sysid.FitOptions(bounds=bounds or None, n_starts=args.starts, seed=args.seed, max_iter=args.max_iter)
     result = sysid.fit(model, data, args.free, options, progress=progress)
     if args.out:
-        write_model(args.out, result.model, comment=result.comment())
+        result.write(args.out)
     if args.plot:
         from .plot import fit_figure
 

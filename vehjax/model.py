@@ -103,12 +103,14 @@ class Topology:
 @dataclasses.dataclass(frozen=True)
 class Model:
     """A loaded model: static :attr:`topology`, parameter pytree :attr:`params` (NumPy float64),
-    the file it came from and the parsed TOML document (kept so a fitted model can be written back)."""
+    the file it came from, the parsed TOML document and the file's text (kept so a fitted model
+    can be written back, its comments and layout with it)."""
 
     topology: Topology
     params: dict
     source: str
     document: dict = dataclasses.field(repr=False, compare=False)
+    text: str | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def dofs(self) -> tuple[str, ...]:

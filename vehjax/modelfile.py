@@ -15,6 +15,7 @@ parses back to the model's parameters (``vehjax.sysid.set_parameters`` keeps the
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import re
@@ -70,7 +71,7 @@ def parse_model(text: str, source: str = "<string>") -> Model:
         doc = tomllib.loads(text)
     except (ValueError, RecursionError) as err:  # TOMLDecodeError, an integer over 4300 digits, deep nesting
         raise ModelError.at(source, "invalid TOML", _toml_error(text, str(err))) from None
-    model = _Parser(source).model(doc)
+    model = dataclasses.replace(_Parser(source).model(doc), text=text)
     check_weight_carried(model)
     return model
 
@@ -493,6 +494,58 @@ def without_bump_stops(model: Model) -> Model:
     return parse_model(dumps_model(document), source=f"{model.source} (bump stops removed)")
 
 
+def edit_model_text(text: str, document: dict, comment: str | None = None, marks: dict | None = None) -> str:
+    """``text``, a model file, edited to hold ``document`` (the parsed form of a file, changed):
+    every value that differs is set in place (tomlkit), keys it lacks are added and keys it has
+    not removed, so the comments and the layout stay; ``marks`` and ``comment`` as
+    :func:`write_model` has them."""
+    import tomlkit
+
+    tdoc = tomlkit.parse(text)
+    _sync(tdoc, document)
+    for (table, index, field), note in (marks or {}).items():
+        item = tdoc[table][index][field]
+        old = item.trivia.comment.lstrip("#").strip()
+        item.comment(f"{old}; {note}" if old else note)
+    out = tomlkit.dumps(tdoc)
+    if comment:
+        out = "\n".join(f"# {line}" if line else "#" for line in comment.splitlines()) + "\n\n" + out
+    return out
+
+
+def _sync(tdoc, doc: dict) -> None:
+    """Make the tomlkit table ``tdoc`` hold the plain table ``doc`` (:func:`edit_model_text`)."""
+    for key in [k for k in tdoc if k not in doc]:
+        del tdoc[key]
+    for key, value in doc.items():
+        if key not in tdoc:
+            tdoc[key] = value
+        elif isinstance(value, dict):
+            _sync(tdoc[key], value)
+        elif (
+            isinstance(value, list)
+            and value
+            and all(isinstance(e, dict) for e in value)
+            and len(value) == len(tdoc[key])
+        ):
+            for t, d in zip(tdoc[key], value):
+                _sync(t, d)
+        elif tdoc[key].unwrap() != value:
+            _set_value(tdoc, key, value)
+
+
+def _set_value(container, key, value) -> None:
+    """Set ``container[key] = value``, a list element by element where the shapes agree (an
+    array's layout and comments stay)."""
+    current = container[key]
+    if isinstance(value, list) and isinstance(current, list) and len(current) == len(value):
+        for j, v in enumerate(value):
+            if current[j] != v:
+                _set_value(current, j, v)
+    else:
+        container[key] = value
+
+
 def dumps_model(document: dict, comment: str | None = None) -> str:
     """TOML text of a model document (the parsed file, e.g. ``model.document``): top-level values,
     then ``[[body]]``, ``[[mount]]``, ``[[point]]`` arrays of tables (comments are not kept)."""
@@ -508,10 +561,16 @@ def dumps_model(document: dict, comment: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_model(path: str | Path, model: Model, comment: str | None = None) -> None:
+def write_model(path: str | Path, model: Model, comment: str | None = None, marks: dict | None = None) -> None:
     """Write ``model.document`` as a model file (atomically), after checking that it parses back to
-    the same parameters."""
-    text = dumps_model(model.document, comment)
+    the same parameters. A model read from a file (``model.text``) keeps that file's comments and
+    layout: only the values that differ are rewritten (:func:`edit_model_text`), ``marks``
+    (``{(table, index, field): note}``, e.g. ``{("mount", 0, "stiffness"): "fitted"}``) appended
+    to their lines' comments; ``comment`` becomes the file's header comment either way."""
+    if model.text is not None:
+        text = edit_model_text(model.text, model.document, comment, marks)
+    else:
+        text = dumps_model(model.document, comment)
     back = parse_model(text, source=str(path))
     for group in ("body", "mount"):
         for leaf, arr in model.params[group].items():

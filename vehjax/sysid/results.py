@@ -29,7 +29,7 @@ class FitResult:
     """What :func:`vehjax.sysid.fit` found. Arrays follow :attr:`names`; ``correlation`` is the parameters'
     correlation matrix (NaN rows for unidentifiable ones); ``nrmse`` per measured channel is
     r.m.s.(fitted − measured) / r.m.s.(measured); ``model`` has the fitted values (write it with
-    :func:`vehjax.modelfile.write_model`)."""
+    :meth:`write`)."""
 
     names: tuple[str, ...]
     initial: np.ndarray
@@ -57,6 +57,31 @@ class FitResult:
             )
             for k, n in enumerate(self.names)
         }
+
+    def write(self, path) -> None:
+        """Write the fitted model file (atomically): the starting file with the fitted values set in
+        place, its comments kept, each fitted value's line marked ``fitted`` (with the value it
+        replaced and its interval), a new ``description`` and :meth:`comment` as the header."""
+        from ..modelfile import write_model
+        from .parameters import lookup
+
+        marks: dict = {}
+        for k, p in enumerate(lookup(self.model.topology, self.names)):
+            table = "body" if p.leaf in ("mass", "inertia") else "mount"
+            part = self.names[k].split(".", 1)[1]
+            ci = self.ci95[k]
+            interval = f", 95 % [{ci[0]:.5g}, {ci[1]:.5g}]" if np.all(np.isfinite(ci)) else ", not identifiable"
+            note = f"{part} {self.value[k]:.6g} (was {self.initial[k]:.6g}{interval})"
+            key = (table, p.index[0], p.leaf)
+            marks[key] = f"{marks[key]}; {note}" if key in marks else f"fitted: {note}"
+        source = self.data.source if self.data is not None else "data"
+        described = self.model.document.get("description")
+        document = dict(self.model.document)
+        document["description"] = f"fitted by vehjax fit to {source} ({len(self.names)} values, marked 'fitted')" + (
+            f"; the starting model: {described}" if described else ""
+        )
+        header = self.comment() + "\n\nThe comments below are the starting file's; the values marked 'fitted' are this fit's."
+        write_model(path, dataclasses.replace(self.model, document=document), comment=header, marks=marks)
 
     def to_dict(self) -> dict:
         """The JSON of ``vehjax fit --json`` (strict JSON: null where a number is not finite)."""
