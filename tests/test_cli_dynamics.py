@@ -176,12 +176,15 @@ def test_simulate_bad_input_csv(tmp_path, capsys, content, message):
     assert err.count("\n") == 1 and "bad.csv" in err and message in err, err
 
 
-def test_plots_are_written(tmp_path):
+def test_plots_are_written(tmp_path, capsys):
     pytest.importorskip("matplotlib")
     assert (
         main(["frf", "cab6", "--from", "driver_seat.fz", "--to", "driver_seat.az", "--plot", str(tmp_path / "f.png")])
         == 0
     )
+    out = capsys.readouterr()
+    assert out.out.startswith("# FRF driver_seat.fz -> driver_seat.az") and f"wrote {tmp_path / 'f.png'}" in out.err
     assert main(["simulate", "truck48", "--road", "B", "--duration", "3", "--plot", str(tmp_path / "s.png")]) == 0
+    assert f"wrote {tmp_path / 's.png'}" in capsys.readouterr().err
     for name in ("f.png", "s.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -109,13 +109,15 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     out = json.loads(capsys.readouterr().out)
     assert set(out["controllers"]) == set(CONTROLLERS) - {"lqg_preview"} and len(out["roads"]) == 3  # no preview
     for c in out["controllers"].values():
-        for key in ("weighted_rms", "change_vs_nominal", "vdv", "max_stroke", "time_over_limit", "per_road"):
+        keys = ("weighted_rms", "change_vs_nominal", "change_vs_tuned", "vdv", "max_stroke", "time_over_limit")
+        for key in (*keys, "per_road"):
             assert key in c
         assert c["stop_contact"] == 0 and c["peak_stop_force"] == 0  # the linear truck has no stops
     bound = np.array(out["controllers"]["bound"]["per_road"]["mean_reward"])
     for name, c in out["controllers"].items():
         assert np.all(bound >= np.array(c["per_road"]["mean_reward"]) - 1e-6), name
     assert out["controllers"]["passive_nominal"]["change_vs_nominal"] == 0.0
+    assert out["controllers"]["passive_tuned"]["change_vs_tuned"] == 0.0
     classes = {r["road_class"] for r in out["roads"]}
     assert set(out["max_stroke_at_max_damping"]) == classes
     for c in out["controllers"].values():  # max stroke: per road, averaged like every figure; the worst road's too

@@ -31,9 +31,10 @@ only the nominal truck, and the figures are also given by the trucks' payload (`
 empty, part and fully laden thirds of the fleet's maximum).
 
 Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. (m/s²), its
-change against nominal passive (%), VDV (m/s^1.75), ISO 2631-1 comfort reaction, r.m.s. and max
-semi-active stroke (m: the largest |stroke| of any semi-active mount on each road, averaged like
-the rest; also the largest over the roads, ``max_stroke_worst``, and per road class,
+change against tuned passive (%, the mean of each road's; ``change_vs_tuned``, and
+``change_vs_nominal`` against the model file's passive setting), VDV (m/s^1.75), ISO 2631-1
+comfort reaction, r.m.s. and max semi-active stroke (m: the largest |stroke| of any semi-active
+mount on each road, averaged like the rest; also the largest over the roads, ``max_stroke_worst``, and per road class,
 ``max_stroke_by_class``), time over the stroke limit (s: with a model whose semi-active mounts
 have bump stops, the limits are their clearances, and this is the time any of those stops is in
 contact), the time in contact summed over every bump stop of the model (s, ``stop_contact``), the
@@ -363,23 +364,26 @@ def evaluate(
         runs["bound"] = run(schedule, roads, per_road=True)
     limits = np.asarray(params.stroke_limits)
     per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
-    nominal = per["passive_nominal"]["weighted_rms"]
     result = {"roads": roads.infos, "controllers": {}}
     if mpc_roads > 0:  # on its roads, each row's mean over the same roads
         result["mpc_roads"] = {
             "roads": mpc_roads,
             "weighted_rms": {name: float(np.mean(m["weighted_rms"][:mpc_roads])) for name, m in per.items()},
         }
-        nominal_mpc = per["passive_nominal"]["weighted_rms"][:mpc_roads]
+    references = {"nominal": "passive_nominal", "tuned": "passive_tuned"}  # change_vs_*, per road (%)
     for name, m in per.items():
         infos = roads.infos[:mpc_roads] if name == "mpc" else roads.infos
-        change = 100 * (m["weighted_rms"] / (nominal_mpc if name == "mpc" else nominal) - 1)
         entry = {k: float(np.mean(v)) for k, v in m.items()}
-        entry["change_vs_nominal"] = float(np.mean(change))
+        changes = {}
+        for what, ref in references.items():
+            if ref in per:
+                base = per[ref]["weighted_rms"][: len(m["weighted_rms"])]  # (mpc: its roads only)
+                changes[f"change_vs_{what}"] = 100 * (m["weighted_rms"] / base - 1)
+                entry[f"change_vs_{what}"] = float(np.mean(changes[f"change_vs_{what}"]))
         entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
         entry["max_stroke_by_class"] = _by_class(infos, m["max_stroke"])
-        entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, "change_vs_nominal": change}.items()}
+        entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, **changes}.items()}
         if spec.fleet is not None:
             entry["by_payload"] = _by_payload(infos, spec.fleet.max_payload, m["weighted_rms"])
         result["controllers"][name] = entry
@@ -434,8 +438,8 @@ def _by_class(roads, values):
 
 def table(result) -> str:
     rows = [
-        "| controller | Wk rms [m/s²] | vs nominal | VDV [m/s^1.75] | comfort | rms stroke [mm] | max stroke [mm] "
-        "| worst road [mm] | over limit [s] | on stops [s] | peak stop force [kN] | reward/step |",
+        "| controller | Wk rms [m/s²] | vs tuned passive | VDV [m/s^1.75] | comfort | rms stroke [mm] "
+        "| max stroke [mm] | worst road [mm] | over limit [s] | on stops [s] | peak stop force [kN] | reward/step |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     mpc = result.get("mpc_roads")
@@ -443,7 +447,8 @@ def table(result) -> str:
         if name == "mpc":
             name = f"mpc (first {mpc['roads']} roads)"
         rows.append(
-            f"| {name} | {c['weighted_rms']:.4f} | {c['change_vs_nominal']:+.1f} % | {c['vdv']:.3f} | {c['comfort']} | "
+            f"| {name} | {c['weighted_rms']:.4f} | {c.get('change_vs_tuned', float('nan')):+.1f} % | {c['vdv']:.3f} | "
+            f"{c['comfort']} | "
             f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
             f"{c['time_over_limit']:.2f} | {c['stop_contact']:.2f} | {1e-3 * c['peak_stop_force']:.1f} | "
             f"{c['mean_reward']:.4f} |"
@@ -488,6 +493,10 @@ def table(result) -> str:
 _bump_trace = jax.jit(core.rollout, static_argnums=(0, 2), static_argnames=("n_steps",))
 
 
+PSD_ROWS = ("passive_tuned", "skyhook_tuned", "lqg_fitted", "mpc", "bound", "policy")  # the PSD plot's lines
+PSD_COLOURS = {"passive_tuned": "C0", "skyhook_tuned": "C1", "lqg_fitted": "C2", "mpc": "C4", "bound": "C3"}
+
+
 def plots(result, runs, ctx, out: Path, policy_path) -> None:
     """PSD per controller with |Wk|², time trace over a bump, training curve."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -497,19 +506,27 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     spec, params, acts = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
     dt = spec.config.dt
     out.mkdir(parents=True, exist_ok=True)
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    fig = Figure(figsize=(9, 5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    skip = min(100, spec.config.n_steps // 2)  # the start-up transient: 1 s, or half a shorter episode
-    for name, run in runs.items():
-        f, S = welch(run["az"][:, skip:], 1 / dt, nperseg=min(256, run["az"].shape[1] - skip))
-        ax.loglog(f[1:], S.mean(axis=0)[1:], lw=1, label=name)
+    # the whole episode in one window (10 s: 0.1 Hz resolution, the ride modes' 1-2 Hz resolved),
+    # averaged over the roads; the policy drawn last and thickest, a few references beside it
+    shown = [n for n in PSD_ROWS if n in runs]
+    for name in sorted(shown, key=lambda n: n == "policy"):
+        az = runs[name]["az"]
+        f, S = welch(az, 1 / dt, nperseg=az.shape[1])
+        style = dict(lw=2.4, color="k", zorder=5) if name == "policy" else dict(lw=1.1, color=PSD_COLOURS[name])
+        label = f"mpc (first {az.shape[0]} roads)" if name == "mpc" else name
+        ax.semilogy(f[1:], S.mean(axis=0)[1:], label=label, **style)
+    ax.set_xlim(0.2, 20)
+    ax.set_xscale("log")
     tw = ax.twinx()
-    tw.loglog(f[1:], np.abs(np.asarray(comfort.weighting("Wk", f[1:]))) ** 2, "k--", lw=0.8)
-    tw.set_ylabel("|Wk|² (dashed)")
+    tw.plot(f[1:], np.abs(np.asarray(comfort.weighting("Wk", f[1:]))) ** 2, "--", color="0.5", lw=0.8)
+    tw.set_ylabel("ISO 2631-1 |Wk|² (dashed)")
     ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel("seat acceleration PSD [(m/s²)²/Hz]")
-    ax.legend(fontsize=7)
+    ax.set_ylabel("seat vertical acceleration PSD [(m/s²)²/Hz]")
+    ax.set_title(f"Driver-seat acceleration PSD, mean over the {len(result['roads'])} held-out roads (0.1 Hz bins)")
+    ax.legend(fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     fig.savefig(out / "psd.png", dpi=110)
     # a 60 mm (1 - cos) bump, 1 m long, at 40 km/h on every tyre (the rear axle later)

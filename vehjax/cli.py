@@ -105,9 +105,10 @@ def _frf(args) -> int:
         from .plot import frf_figure
 
         frf_figure(f, H, args.source, args.target, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
     if args.json:
         print(json.dumps({"f_hz": f.tolist(), "re": H.real.tolist(), "im": H.imag.tolist()}))
-    elif not args.plot:
+    else:
         print(f"# FRF {args.source} -> {args.target} (SI units per unit input)")
         print(f"{'f [Hz]':>10}  {'|H|':>12}  {'phase [deg]':>11}  {'re':>12}  {'im':>12}")
         for fi, h in zip(f, H):
@@ -212,6 +213,7 @@ def _simulate(args) -> int:
         y = y + rng.normal(size=y.shape) * (rms / 10 ** (args.noise / 20))[None, :]
     if args.out:
         write_csv(args.out, ["t"] + [f"road.{c}" for c in topo.road_channels] + names, np.column_stack([t, u, y]))
+        print(f"wrote {args.out}", file=sys.stderr)
     # a comfort summary for each point's vertical acceleration
     filt = comfort.design_discrete("Wk", dt)
     summary = []
@@ -259,6 +261,7 @@ def _simulate(args) -> int:
             f"{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
         )
         time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
+        print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
 
@@ -290,6 +293,7 @@ def _fit(args) -> int:
     result = sysid.fit(model, data, args.free, options, progress=progress)
     if args.out:
         result.write(args.out)
+        print(f"wrote {args.out}", file=sys.stderr)
     if args.plot:
         from .plot import fit_figure
 
@@ -305,6 +309,7 @@ def _fit(args) -> int:
             frf=frf_data,
             title=f"{model.source} fitted to {data.source}: {', '.join(args.free)}",
         )
+        print(f"wrote {args.plot}", file=sys.stderr)
     print(result.to_json() if args.json else result.table())
     return 0
 

@@ -70,7 +70,7 @@ def time_figure(
         axes[1].legend(loc="upper right", fontsize=7, ncol=2)
         axes[1].grid(True, alpha=0.3)
     dt = float(t[1] - t[0])
-    f, S = welch(accel, 1 / dt, nperseg=min(len(accel), max(256, int(8 / dt))))
+    f, S = welch(accel, 1 / dt, nperseg=min(len(accel), round(10 / dt)))  # 0.1 Hz resolution (a 10 s window)
     keep = f > 0
     ax_psd.loglog(f[keep], S[keep], color="C0", lw=0.8, label=f"PSD {channel}")
     ax_psd.set_xlabel("frequency [Hz]")

@@ -80,7 +80,8 @@ class FitResult:
         document["description"] = f"fitted by vehjax fit to {source} ({len(self.names)} values, marked 'fitted')" + (
             f"; the starting model: {described}" if described else ""
         )
-        header = self.comment() + "\n\nThe comments below are the starting file's; the values marked 'fitted' are this fit's."
+        after = "The comments below are the starting file's; the values marked 'fitted' are this fit's."
+        header = f"{self.comment()}\n\n{after}"
         write_model(path, dataclasses.replace(self.model, document=document), comment=header, marks=marks)
 
     def to_dict(self) -> dict:
