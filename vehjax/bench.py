@@ -967,14 +967,18 @@ def markdown(result: dict) -> str:
             f"{_fmt(r['ratio'])} | {r['vs'] or ''} | {r['note'] or ''} |"
         )
     checks = result.get("targets") or targets(result)
+    quick = m["mode"] == "quick"
     if checks:
+        lines += [""]
+        if quick:  # small sizes, few repeats: the targets are read off the full mode's rows only
+            lines += ["Quick mode: small sizes and few repeats; its targets do not count (the full mode's do).", ""]
         lines += [
-            "",
             "| target | measured | | the most a simulator at the bare product's cost would show |",
             "|---|---:|---|---:|",
         ]
+        verdict = (lambda c: "(quick)") if quick else (lambda c: "pass" if c["pass"] else "**fail**")
         lines += [
-            f"| {c['target']} | {c['measured']:.3g}x | {'pass' if c['pass'] else '**fail**'} | "
+            f"| {c['target']} | {c['measured']:.3g}x | {verdict(c)} | "
             f"{'' if c.get('limit') is None else format(c['limit'], '.3g') + 'x'} |"
             for c in checks
         ]
@@ -990,7 +994,10 @@ def main(
     checks = targets if checks is None else checks
     parser = argparse.ArgumentParser(prog=prog, description=description or __doc__.split("\n\n")[0])
     parser.add_argument(
-        "--quick", action="store_true", help="small sizes and few repeats (about a minute); for tests, not for numbers"
+        "--quick",
+        action="store_true",
+        help="small sizes and few repeats, for tests, not for numbers (its targets do not count; a few minutes on 2 "
+        "cores, most of it compiling)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a markdown table")
     parser.add_argument("--out", metavar="FILE", help="also write the JSON result to FILE")
