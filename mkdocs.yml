@@ -1,0 +1,43 @@
+site_name: vehjax
+site_description: A JAX, differentiable, batched simulator of vehicle rigid-body ride dynamics
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Model files: model-files.md
+  - Analysis: analysis.md
+  - Simulation: simulation.md
+  - The CabRide environments: environments.md
+  - Training and evaluation: training.md
+  - System identification: sysid.md
+  - Performance: performance.md
+  - Results: results.md
+  - Equations of motion: eom.md
+  - Paper notes: paper-notes.md
+  - API reference: api.md
+markdown_extensions:
+  - tables
+  - admonition
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+extra_javascript:
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            show_source: false
+            docstring_style: sphinx
+            show_root_heading: true
+            heading_level: 2
