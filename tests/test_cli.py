@@ -83,6 +83,7 @@ ENTRY_POINTS = [
     "train.fit_gain",
     "train.tune_baselines",
     "train.bench",
+    "train.curves",
 ]
 
 

@@ -42,6 +42,16 @@ def test_progress_is_plain_lines_off_a_terminal(trained):
     assert all("steps/s" in line for line in lines)
 
 
+def test_validation_is_logged_for_the_curves(trained):
+    """PPO scores its policy on the validation roads as train.shac does (validation.csv): from the
+    start, then as the steps pass, each cost finite and positive."""
+    rows = (trained / "validation.csv").read_text().splitlines()
+    assert rows[0] == "env_steps,wall_s,val_cost"
+    steps, wall, cost = (np.array(c, float) for c in zip(*(r.split(",") for r in rows[1:])))
+    assert steps[0] == 0 and steps[-1] == 512 and np.all(np.diff(steps) > 0) and np.all(np.diff(wall) >= 0)
+    assert np.all(np.isfinite(cost) & (cost > 0))
+
+
 def test_training_writes_everything(trained):
     for name in (
         "policy.zip",
@@ -331,3 +341,15 @@ def test_evaluate_plots_are_written(trained, tmp_path):
     assert code == 0
     for name in ("psd.png", "bump.png", "training.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_curves_plot_a_run_and_name_a_bad_one(trained, tmp_path, capsys):
+    from train.curves import main as curves_main
+    from train.curves import read_curve
+
+    curve = read_curve(trained)
+    assert curve.label.startswith("ppo (") and curve.steps[0] == 0 and len(curve.cost) >= 2
+    assert curves_main([str(trained), "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert curves_main([str(tmp_path)]) == 2
+    assert "no validation curve" in capsys.readouterr().err

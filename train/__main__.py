@@ -40,6 +40,39 @@ from .common import PlainProgress
 from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
 
 
+class Validation:
+    """``validation.csv`` (``env_steps, wall_s, val_cost``): the deterministic policy's mean
+    training objective on the validation roads (:func:`train.common.validation_cost`, the roads
+    and count of ``train.shac``'s profile), every ``timesteps / VALIDATIONS`` steps; ``wall_s``
+    counts from the run's start (a resumed run continues the file's clock)."""
+
+    VALIDATIONS = 20
+
+    def __init__(self, path: Path, config, profile: dict, resume: bool):
+        from envs import core
+
+        from .common import VALIDATION_SEEDS, roads_by_seed
+        from .shac import PROFILES as SHAC_PROFILES
+
+        self.path, self.every = path, max(1, int(profile["timesteps"]) // self.VALIDATIONS)
+        _, self.spec, self.params = core.make_cached(config)
+        self.roads = roads_by_seed(config, VALIDATION_SEEDS[: SHAC_PROFILES["quick"]["eval_roads"]])
+        rows = path.read_text().splitlines()[1:] if resume and path.exists() else []
+        self.offset = float(rows[-1].split(",")[1]) if rows else 0.0
+        if not rows:
+            path.write_text("env_steps,wall_s,val_cost\n")
+        self.t0 = time.perf_counter()
+
+    def __call__(self, algo, env, steps: int) -> None:
+        from .common import validation_cost
+        from .sb3_policy import from_sb3
+
+        policy, params = from_sb3(algo, env)
+        cost = validation_cost(self.spec, self.params, policy, params, self.roads)
+        with open(self.path, "a") as f:
+            f.write(f"{steps},{self.offset + time.perf_counter() - self.t0:.2f},{cost:.6g}\n")
+
+
 def init_from(algo, env, run: Path) -> None:
     """Copy a run's policy (``run/policy.zip``: networks, log std) and observation statistics
     (``run/vecnormalize.pkl``) into ``algo`` and ``env``; ValueError where they do not fit."""
@@ -315,6 +348,24 @@ def main(argv=None) -> int:
 
     bar = not args.no_progress and sys.stderr.isatty()
     lines = PlainProgress(args.algo, profile["timesteps"], "steps")
+    validation = Validation(out / "validation.csv", env.get_attr("config")[0], profile, resume=args.resume)
+
+    class Validate(BaseCallback):  # the validation roads' cost, as train.shac logs it, for the curves
+        def __init__(self):
+            super().__init__()
+            self.next = (algo.num_timesteps // validation.every + 1) * validation.every
+
+        def _on_training_start(self) -> None:
+            if algo.num_timesteps == 0:
+                validation(algo, env, 0)
+
+        def _on_rollout_end(self) -> None:
+            if self.num_timesteps >= self.next:
+                validation(algo, env, self.num_timesteps)
+                self.next += validation.every
+
+        def _on_step(self) -> bool:
+            return True
 
     class Lines(BaseCallback):  # progress for a log file, where SB3's bar shows nothing until the end
         def _on_step(self) -> bool:
@@ -326,7 +377,7 @@ def main(argv=None) -> int:
     try:
         algo.learn(
             total_timesteps=remaining,
-            callback=[Checkpoints()] if bar else [Checkpoints(), Lines()],
+            callback=[Checkpoints(), Validate()] + ([] if bar else [Lines()]),
             progress_bar=bar,
             reset_num_timesteps=not args.resume,
         )

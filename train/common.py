@@ -225,3 +225,11 @@ def episodes(
 
 # spec and policy static, everything else traced: params passed, not compiled in as constants
 run_episodes = jax.jit(episodes, static_argnums=(0, 2), static_argnames=("per_road", "keep_states"))
+
+
+def validation_cost(spec, params, policy, policy_params, roads: Roads) -> float:
+    """The mean training objective (:func:`envs.core.episode_cost`) of a deterministic policy on
+    ``roads`` (the validation set's, :data:`VALIDATION_SEEDS`): what both trainers choose their best
+    policy by and log as ``val_cost``."""
+    out = run_episodes(spec, params, policy, policy_params, (), roads.keys, roads.gd0, roads.speed, trucks=roads.trucks)
+    return float(jnp.mean(core.episode_cost(out.rewards, out.state.road, spec.config.dt)))

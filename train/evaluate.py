@@ -498,7 +498,7 @@ PSD_COLOURS = {"passive_tuned": "C0", "skyhook_tuned": "C1", "lqg_fitted": "C2",
 
 
 def plots(result, runs, ctx, out: Path, policy_path) -> None:
-    """PSD per controller with |Wk|², time trace over a bump, training curve."""
+    """PSD per controller with |Wk|², time trace over a bump, the policy run's validation curve."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from scipy.signal import welch
@@ -561,49 +561,13 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
     fig.savefig(out / "bump.png", dpi=110)
-    progress = Path(policy_path).with_name("progress.csv") if policy_path is not None else None
-    if progress is not None and progress.exists():
-        import csv
+    if policy_path is not None:  # the policy's run: its validation curve (train.curves), if it logged one
+        from .curves import figure, read_curve
 
-        rows = list(csv.DictReader(progress.open()))
-        val = [(float(r["env_steps"]), float(r["wall_s"]), float(r["val_cost"])) for r in rows if r.get("val_cost")]
-        if val:  # python -m train --algo shac: the validation roads' cost against steps and wall time
-            fig = Figure(figsize=(9, 3.5), layout="constrained")
-            FigureCanvasAgg(fig)
-            steps, wall, cost = (np.asarray(v) for v in zip(*val))
-            for ax, x, label in zip(fig.subplots(1, 2, sharey=True), (steps / 1e6, wall / 60), ("M steps", "min")):
-                ax.plot(x, cost, lw=1.5, marker=".")
-                ax.set_xlabel(f"environment steps [{label}]" if label == "M steps" else "wall time [min]")
-                ax.grid(True, alpha=0.3)
-            fig.axes[0].set_ylabel("validation cost (training objective)")
-            fig.suptitle("training curve: the 32 validation roads, the policy every eval_every iterations")
-            fig.savefig(out / "training.png", dpi=110)
-        pts = [
-            (float(r["time/total_timesteps"]), float(r["rollout/ep_rew_mean"]))
-            for r in rows
-            if r.get("rollout/ep_rew_mean")
-        ]
-        if pts:
-            fig = Figure(figsize=(6, 3.5), layout="constrained")
-            FigureCanvasAgg(fig)
-            ax = fig.add_subplot()
-            steps, ret = (np.asarray(v) for v in zip(*pts))
-            ax.plot(steps, ret, lw=0.8, alpha=0.35, label="mean of the last episodes (random roads)")
-            w = min(
-                25, len(ret)
-            )  # the returns swing with the roads' classes and speeds: a running mean shows the trend
-            ax.plot(
-                steps[w - 1 :],
-                np.convolve(ret, np.ones(w) / w, mode="valid"),
-                lw=2,
-                label=f"running mean over {w} logs",
-            )
-            ax.legend(fontsize=8, loc="lower right")
-            ax.set_xlabel("environment steps")
-            ax.set_ylabel("episode return (environment reward)")
-            ax.set_title("training curve")
-            ax.grid(True, alpha=0.3)
-            fig.savefig(out / "training.png", dpi=110)
+        try:
+            figure([read_curve(Path(policy_path).parent)], out / "training.png")
+        except (OSError, ValueError):
+            pass
 
 
 def main(argv=None) -> int:

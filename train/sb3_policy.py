@@ -15,6 +15,8 @@ Only the deterministic action: evaluation's. Raises ``ValueError`` for a network
 
 from __future__ import annotations
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -83,6 +85,13 @@ def from_sb3(algo, vecnormalize=None):
         "low": f32(low),
         "high": f32(high),
     }
+    return _policy(act, squash), params
+
+
+@functools.cache
+def _policy(act: str, squash: bool):
+    """The policy function of an activation and squashing: one object per kind, so a jitted rollout
+    that takes it as a static argument compiles once for every set of weights."""
     activation = ACTIVATIONS[act]
 
     def policy(p, obs, state, key):
@@ -94,4 +103,4 @@ def from_sb3(algo, vecnormalize=None):
             a = p["low"] + 0.5 * (jnp.tanh(a) + 1.0) * (p["high"] - p["low"])
         return jnp.clip(a, p["low"], p["high"]), state
 
-    return policy, params
+    return policy

@@ -68,7 +68,15 @@ from vehjax import compile_cache
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
-from .common import VALIDATION_SEEDS, PlainProgress, fitted_weights, roads_by_seed, run_episodes, variant, variant_files
+from .common import (
+    VALIDATION_SEEDS,
+    PlainProgress,
+    fitted_weights,
+    roads_by_seed,
+    validation_cost,
+    variant,
+    variant_files,
+)
 from .ppo import atomic_save
 
 PROFILES = {
@@ -360,9 +368,7 @@ class Trainer:
 
     def validate(self, actor, stats: ObsStats) -> float:
         """Mean training objective (:func:`envs.core.episode_cost`) on the validation roads."""
-        r = self.validation_roads
-        out = run_episodes(self.spec, self.params, act, (stats, actor), (), r.keys, r.gd0, r.speed, trucks=r.trucks)
-        return float(jnp.mean(core.episode_cost(out.rewards, out.state.road, self.config.dt)))
+        return validation_cost(self.spec, self.params, act, (stats, actor), self.validation_roads)
 
     def step(self, ts: TrainState, stats: ObsStats) -> tuple[TrainState, Metrics]:
         """One iteration, first resetting the environments where the last window ended an episode."""

@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -426,6 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     compile_cache.enable()
     try:
+        for name in ("out", "plot"):  # an output's folder is made (runs/sysid/fit.png)
+            if getattr(args, name, None):
+                Path(getattr(args, name)).parent.mkdir(parents=True, exist_ok=True)
         return args.run(args)
     except BrokenPipeError:  # the reader closed the pipe (`vehjax modes truck48 | head`): end quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the exit's flush would fail again)
