@@ -1,6 +1,12 @@
 """Shared fixtures: float64 for analysis tests, model builders, loaded presets."""
 
-import jax
+import os
+
+# the suite compiles afresh (no persistent compilation cache: its workers would write one entry at
+# once; tests/test_cli.py and the bench's start rows turn it on where it is the subject)
+os.environ.setdefault("VEHJAX_COMPILE_CACHE", "0")
+
+import jax  # noqa: E402
 import numpy as np
 import pytest
 import tomli_w

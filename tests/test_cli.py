@@ -120,7 +120,7 @@ def test_compile_cache_directory_and_switch(tmp_path):
     import os
 
     cache = tmp_path / "cache"
-    env = {**os.environ, "VEHJAX_CACHE_DIR": str(cache)}
+    env = {**os.environ, "VEHJAX_CACHE_DIR": str(cache), "VEHJAX_COMPILE_CACHE": "1"}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     cmd = ["vehjax", "simulate", "truck48", "--road", "C", "--speed", "60", "--duration", "1"]
     off = subprocess.run(cmd, env={**env, "VEHJAX_COMPILE_CACHE": "0"}, capture_output=True, text=True, timeout=300)

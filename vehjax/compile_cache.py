@@ -7,8 +7,10 @@ The entry points call :func:`enable` (the ``vehjax`` command, the CabRide enviro
 is ``$VEHJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/vehjax/jax``, else ``~/.cache/vehjax/jax``;
 ``VEHJAX_COMPILE_CACHE=0`` turns it off, and a cache directory already configured
 (``jax_compilation_cache_dir``, or ``JAX_COMPILATION_CACHE_DIR``) is kept as it is. Entries are
-keyed by the computation, the JAX version and the device: a stale entry is never used. Delete
-the directory to reclaim its space (tens of MB after the test suite).
+keyed by the computation, the JAX version and the device: a stale entry is never used. JAX
+writes an entry in place, so a process reading one that another is still writing warns and
+compiles afresh (the test suite runs with the cache off). Delete the directory to reclaim its
+space.
 """
 
 from __future__ import annotations
