@@ -87,6 +87,7 @@ def test_quick_ratios_are_consistent(quick):
     rows_md, _, targets_md = md.partition("\n\n| target")
     assert rows_md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in rows_md
     assert targets_md.count("\n|") + 1 == len(quick["targets"]) + 2
+    assert "its targets do not count" in md and "**fail**" not in md and "| pass |" not in md  # quick mode
 
 
 def test_numpy_assembly_matches_jax():
