@@ -130,3 +130,13 @@ def test_compile_cache_directory_and_switch(tmp_path):
     assert on.returncode == 0, on.stderr
     assert on.stdout == off.stdout
     assert len(list(cache.iterdir())) > 0
+
+
+@pytest.mark.parametrize(
+    ("module", "default"),
+    [("train.fit_gain", "runs/lqg_fitted.json"), ("train.tune_baselines", "runs/tuned_baselines.json")],
+)
+def test_tools_write_under_runs_by_default(module, default):
+    """By default the tools write beside the runs, never over the files the repository ships."""
+    proc = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    assert f"default {default}" in " ".join(proc.stdout.split()), proc.stdout
