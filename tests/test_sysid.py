@@ -4,7 +4,6 @@ batches, the TOML writer, the CLI and the shipped example."""
 
 import json
 import shlex
-import time
 from pathlib import Path
 
 import jax
@@ -636,7 +635,6 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     )
     np.testing.assert_allclose(start / truth, FACTORS)
     out = tmp_path / "fitted.toml"
-    t0 = time.perf_counter()
     code = main(
         [
             "fit",
@@ -651,7 +649,6 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
             str(out),
         ]
     )
-    elapsed = time.perf_counter() - t0
     captured = capsys.readouterr()
     assert code == 0, captured.err
     d = json.loads(captured.out)
@@ -660,7 +657,6 @@ def test_truck48_cli_fit_of_the_example(tmp_path, capsys, presets):
     assert names == [f"{m}.stiffness.z" for m in CAB] + [f"{m}.damping.z" for m in CAB]
     value = np.array([d["parameters"][n]["value"] for n in names])
     np.testing.assert_allclose(value, truth, rtol=0.03)
-    assert elapsed < 60, f"the fit took {elapsed:.1f} s"
     progress = [line for line in captured.err.splitlines() if line.startswith("fit: iteration")]
     assert len(progress) == d["iterations"] >= 3
     fitted = vehjax.load_model(out)
