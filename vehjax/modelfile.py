@@ -1,7 +1,7 @@
 """Model files (TOML, schema v1): the reader (validation, one-line errors) and the writer.
 
 The schema, its coordinates (vehicle axes, x forward, y left, z up; SI units) and the parameter
-pytree a file becomes are described in :mod:`vehjax.model`; the README lists every field.
+pytree a file becomes are described in :mod:`vehjax.model`; docs/model-files.md lists every field.
 
 Reading: :func:`load_model` (a path or a preset name) and :func:`parse_model` (text) validate the
 whole document, then check that the mounts carry the weight where ``gravity = true``
@@ -566,7 +566,8 @@ def write_model(path: str | Path, model: Model, comment: str | None = None, mark
     the same parameters. A model read from a file (``model.text``) keeps that file's comments and
     layout: only the values that differ are rewritten (:func:`edit_model_text`), ``marks``
     (``{(table, index, field): note}``, e.g. ``{("mount", 0, "stiffness"): "fitted"}``) appended
-    to their lines' comments; ``comment`` becomes the file's header comment either way."""
+    to their lines' comments; ``comment`` becomes the file's header comment either way. A model
+    with no file behind it is written afresh (:func:`dumps_model`; no marks)."""
     if model.text is not None:
         text = edit_model_text(model.text, model.document, comment, marks)
     else:
