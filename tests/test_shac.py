@@ -108,6 +108,15 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, tmp_path):
     np.testing.assert_allclose(fresh.predict(env.normalize_obs(obs), deterministic=True)[0], mine, atol=2e-6)
     with pytest.raises(ValueError, match="networks differ"):
         init_from(PPO("MlpPolicy", env, policy_kwargs=dict(net_arch=[8]), device="cpu"), env, tmp_path)
+    # the README's SB3 code, on this run (its run.json as python -m train --algo shac writes it)
+    from test_readme import ROOT, blocks
+
+    (tmp_path / "run.json").write_text(json.dumps({"settings_env": CONFIG}))
+    (snippet,) = [b["code"] for b in blocks(ROOT / "README.md") if "PPO.load(" in b["code"]]
+    scope = {}
+    exec(snippet.replace('"runs/shac/', f'"{tmp_path}/'), scope)
+    raw = jnp.asarray(scope["env"].get_original_obs()[0])  # the reset's observation, before normalising
+    np.testing.assert_allclose(scope["action"][0], np.asarray(shac.act((stats, actor), raw, (), None)[0]), atol=2e-6)
 
 
 def _leaves(path):
