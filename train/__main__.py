@@ -36,8 +36,8 @@ import numpy as np
 
 from vehjax import compile_cache
 
-from .common import PlainProgress
-from .ppo import CHECKPOINT_EVERY, PROFILES, atomic_save, imitate, make_algo, make_env
+from .common import PlainProgress, atomic_save
+from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 
 class Validation:
@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     compile_cache.enable()
-    from .common import teacher_lqg_weights, variant_files
+    from .common import fitted_weights, teacher_lqg_weights, variant_files
 
     profile = dict(PROFILES[args.profile])
     if args.timesteps is not None:
@@ -271,14 +271,9 @@ def main(argv=None) -> int:
     elif profile["env"].get("action") == "lqg_residual" and "lqg_weights" not in profile["env"]:
         gain = profile["env"].get("lqg_gain")
         try:  # the weights the gain file's fit started from (its filter's design), else the teacher's
-            profile["env"]["lqg_weights"] = (
-                json.loads(Path(gain).read_text())["lqg_weights"] if gain else teacher_lqg_weights()
-            )
-        except (OSError, ValueError, KeyError) as err:
-            print(
-                f"train: error: --lqg-gain {gain}: not a train.fit_gain file ({type(err).__name__}: {err})",
-                file=sys.stderr,
-            )
+            profile["env"]["lqg_weights"] = fitted_weights(gain) if gain else teacher_lqg_weights()
+        except (ValueError, KeyError) as err:  # (KeyError: a tuned file without the teacher's gains)
+            print(f"train: error: --lqg-gain {err}", file=sys.stderr)
             return 2
 
     import torch

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -76,6 +77,16 @@ class PlainProgress:
         )
         line += f", {left:.1f} min left" if done < self.total else f", {elapsed / 60:.1f} min"
         print(line + (f"; {note}" if note else ""), file=self.stream or sys.stderr, flush=True)
+
+
+def atomic_save(save, path: Path) -> None:
+    """``save(tmp)`` then rename over ``path`` (its folder made): a crash never leaves a
+    half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    save(tmp)
+    os.replace(tmp, path)
 
 
 def seeds_in(seeds, named: range, what: str) -> list[int]:

@@ -37,7 +37,7 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import compile_cache
 
-from .common import FITTING_SEEDS, LQG_FITTED, Roads, episodes, roads_by_seed, teacher_lqg_weights, variant
+from .common import FITTING_SEEDS, LQG_FITTED, Roads, atomic_save, episodes, roads_by_seed, teacher_lqg_weights, variant
 from .optim import adam_keep_best
 
 
@@ -135,10 +135,7 @@ def main(argv=None) -> int:
         "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr", "env")},
         "minutes": (time.perf_counter() - t0) / 60,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(result) + "\n")
-    tmp.replace(args.out)
+    atomic_save(lambda tmp: tmp.write_text(json.dumps(result) + "\n"), args.out)
     print(f"fitted K: J {costs[0]:.4f} -> {min(costs):.4f} in {result['minutes']:.1f} min; {args.out}")
     return 0
 

@@ -4,7 +4,6 @@ algorithm and the imitation warm start; :mod:`train.__main__` runs them."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -34,13 +33,6 @@ PROFILES["full"] = {  # the quick one at 7.5 times the steps, four times the env
     **dict(timesteps=30_000_000, num_envs=256, batch_size=4096, net=(128, 128)),
 }
 CHECKPOINT_EVERY = 500_000  # environment steps
-
-
-def atomic_save(save, path: Path) -> None:
-    """``save(tmp)`` then rename over ``path``: a crash never leaves a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    save(tmp)
-    os.replace(tmp, path)
 
 
 def _road_scaled_reward_class():

@@ -71,13 +71,13 @@ from vehjax import road as road_mod
 from .common import (
     VALIDATION_SEEDS,
     PlainProgress,
+    atomic_save,
     fitted_weights,
     roads_by_seed,
     validation_cost,
     variant,
     variant_files,
 )
-from .ppo import atomic_save
 
 PROFILES = {
     # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores

@@ -32,7 +32,7 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import compile_cache
 
-from .common import ENV_OPTIONS, TUNED_BASELINES, TUNING_SEEDS, Roads, episodes, roads_spread, variant
+from .common import ENV_OPTIONS, TUNED_BASELINES, TUNING_SEEDS, Roads, atomic_save, episodes, roads_spread, variant
 
 
 def episode_scores(spec, params, policy, policy_params, policy_state, roads: Roads):
@@ -171,10 +171,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as err:
         print(f"tune_baselines: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(args.out)
+    atomic_save(lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"), args.out)
     print(f"wrote {args.out} (python -m train.evaluate --baselines {args.out})")
     return 0
 
