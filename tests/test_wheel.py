@@ -3,6 +3,7 @@ reads beside its modules, and the README's console examples run from that instal
 virtual environment that sees this one's dependencies but not its checkout)."""
 
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -14,17 +15,28 @@ from test_readme import ROOT, examples, run_console
 PACKAGES = ("vehjax", "envs", "train")
 
 
+def tracked() -> list[str]:
+    """The repository's tracked files (paths relative to its root)."""
+    out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return out.splitlines()
+
+
 def tracked_data_files() -> list[str]:
-    """The repository's files under the packages that are not Python modules."""
-    out = subprocess.run(["git", "ls-files", *PACKAGES], cwd=ROOT, capture_output=True, text=True, check=True).stdout
-    return [f for f in out.split() if not f.endswith(".py")]
+    """The tracked files under the packages that are not Python modules."""
+    return [f for f in tracked() if f.split("/")[0] in PACKAGES and not f.endswith(".py")]
 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
-    dist = tmp_path_factory.mktemp("dist")
+    """The wheel of the work tree's tracked files, built in a copy of them (an in-tree build would
+    reuse the checkout's ``build/``, whose stale modules would go into the wheel)."""
+    source, dist = tmp_path_factory.mktemp("source"), tmp_path_factory.mktemp("dist")
+    for name in tracked():
+        if (ROOT / name).is_file():
+            (source / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, source / name)
     subprocess.run(
-        [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(dist), str(ROOT)],
+        [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(dist), str(source)],
         check=True,
         capture_output=True,
         timeout=600,
