@@ -706,8 +706,8 @@ def _contact_forces(stop, sig_0, sig_h, h0):
 def _contact_forces_jvp(primals, tangents):
     stop, sig_0, sig_h, h0 = primals
     h1 = _contact_forces(stop, sig_0, sig_h, h0)
-    J = _contact_residual(stop, sig_0, sig_h, h1)[1]
-    _, dr = jax.jvp(lambda *a: _contact_residual(*a, h1)[0], (stop, sig_0, sig_h), tangents[:3])
+    # r's tangent with h held at h1, and J there, from one evaluation (J's own tangent is unused)
+    (_, J), (dr, _) = jax.jvp(lambda *a: _contact_residual(*a, h1), (stop, sig_0, sig_h), tangents[:3])
     dh = jax.lax.custom_linear_solve(
         lambda v: _thin_product(v, J.T),
         dr,
