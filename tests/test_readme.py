@@ -131,3 +131,11 @@ def test_python_example_runs(block, output):
 def test_console_example_prints_what_it_shows(block, output):
     assert block["info"] == "console" and console_commands(block["code"])
     run_console(block["code"])
+
+
+def test_readme_is_a_front_page():
+    """At most about 12 000 characters, and no session's run folders (runs/s13/…) or history in it:
+    those belong in docs/results.md."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(text) <= 12_000, len(text)
+    assert not re.search(r"runs/s\d", text) and "session" not in text.lower()
