@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -11,13 +12,70 @@ from train import mpc
 from train.common import LQG_FITTED, roads_by_seed, run_episodes
 
 
-def test_predicted_road_holds_the_present_height():
-    config = make_config(duration=0.2)
+def _ramp(spec, slope, n, speed):
+    """Channels (n + 1, n_road) of a road rising ``slope`` per metre, each tyre meeting it at its own x."""
+    x = np.asarray(spec.x_tyre)
+    s = speed * spec.config.dt * np.arange(n + 1)[:, None] + (x - x.max())[None, :]  # m past the front's start
+    return slope * s
+
+
+def test_predicted_road_knows_what_the_front_tyres_drove_over_then_holds():
+    config = make_config(duration=1.0)
     _, spec, params = core.make_cached(config)
-    road = jnp.arange(21.0)[:, None] * jnp.ones((1, spec.n_road))
-    _, state = core.reset_with_road(spec, params, road, 10.0)
-    got = mpc.predicted_road(spec, state._replace(k=jnp.asarray(5)))
-    np.testing.assert_array_equal(got[:, 0], [0, 1, 2, 3, 4, 5] + [5] * 15)
+    speed, k = 10.0, 30
+    road = _ramp(spec, 0.01, spec.road_steps, speed)
+    _, state = core.reset_with_road(spec, params, road, speed)
+    got = np.asarray(mpc.predicted_road(spec, state._replace(k=jnp.asarray(k))))
+    wheelbase = max(spec.x_tyre) - min(spec.x_tyre)
+    known = k + int(np.floor(wheelbase / (speed * config.dt) + 1e-6))  # the rear tyres' known steps
+    front, rear = list(spec.front), [i for i in range(spec.n_road) if i not in spec.front]
+    assert rear and 20 < known - k < 60
+    np.testing.assert_allclose(got[: k + 1], road[: k + 1], atol=1e-6)  # the past
+    np.testing.assert_allclose(
+        got[k + 1 :, front], np.broadcast_to(road[k, front], got[k + 1 :, front].shape), atol=1e-6
+    )
+    np.testing.assert_allclose(got[: known + 1, rear], road[: known + 1, rear], atol=1e-6)  # a wheelbase ahead
+    # beyond it, the height under the front tyre on the same track now (y's sign: left, right)
+    for i in rear:
+        lead = next(j for j in front if np.sign(spec.y_tyre[j]) == np.sign(spec.y_tyre[i]))
+        np.testing.assert_allclose(got[known + 1 :, i], road[k, lead], atol=1e-6)
+
+
+def test_predicted_road_reads_the_preview():
+    points = (0.5, 1.0, 2.0, 4.0)
+    config = make_config(duration=1.0, preview=points, speed_range=(30.0, 60.0))
+    _, spec, params = core.make_cached(config)
+    speed, k = 10.0, 30
+    road = _ramp(spec, 0.01, spec.road_steps, speed)  # linear: the preview's interpolation is exact on it
+    _, state = core.reset_with_road(spec, params, road, speed)
+    got = np.asarray(mpc.predicted_road(spec, state._replace(k=jnp.asarray(k))))
+    wheelbase = max(spec.x_tyre) - min(spec.x_tyre)
+    step = speed * config.dt
+    seen = k + int(np.floor((wheelbase + max(points)) / step + 1e-6))  # the rear tyres reach the farthest point
+    rear = [i for i in range(spec.n_road) if i not in spec.front]
+    front_seen = k + int(np.floor(max(points) / step + 1e-6))
+    np.testing.assert_allclose(
+        got[: front_seen + 1, list(spec.front)], road[: front_seen + 1, list(spec.front)], atol=1e-5
+    )
+    np.testing.assert_allclose(got[: seen + 1, rear], road[: seen + 1, rear], atol=1e-5)
+    far = road[k, list(spec.front)] + 0.01 * max(points)  # held at the farthest previewed height
+    np.testing.assert_allclose(
+        got[front_seen + 1 :, list(spec.front)],
+        np.broadcast_to(far, got[front_seen + 1 :, list(spec.front)].shape),
+        atol=1e-5,
+    )
+    assert np.all(np.abs(got[seen + 1 :, rear] - 0.01 * (k * step + max(points))) < 1e-5)
+
+
+def test_the_plan_does_not_know_the_sensors_future_noise():
+    config = make_config(duration=0.5, accel_noise=1e-3, stroke_noise=1e-4)
+    _, spec, params = core.make_cached(config)
+    road = _ramp(spec, 0.01, spec.road_steps, 10.0)
+    _, state = core.reset_with_road(spec, params, road, 10.0, jax.random.PRNGKey(3))
+    other = state._replace(noise=state.noise._replace(key=jax.random.PRNGKey(4)))  # another future, the same present
+    a, b = (mpc.predicting(spec, s) for s in (state, other))
+    np.testing.assert_array_equal(a.noise.key, b.noise.key)
+    assert not np.array_equal(np.asarray(a.noise.key), np.asarray(state.noise.key))
 
 
 def test_mpc_is_never_worse_than_the_lqg_it_starts_from():

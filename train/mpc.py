@@ -3,20 +3,25 @@ r"""The causal reference: receding-horizon optimisation through the simulator (M
 Certainty-equivalent model-predictive control of the damper commands, a residual on a base
 controller (the environment's ``action="lqg_residual"``: the LQG with its Kalman filter, so a zero
 plan is that controller). Every ``every`` steps, from the simulator's true state at t_k, a plan of
-``horizon`` residuals :math:`\delta_{k..k+H-1}` is optimised by Adam (``iters`` steps of size
-``lr``, the gradient through the simulator, the filter and the clips) on the predicted cost
+``horizon`` residuals :math:`\delta_{k..k+H-1}` is optimised by Adam (optax; ``iters`` steps of
+size ``lr``, the gradient through the simulator, the filter and the clips) on the predicted cost
 
 .. math:: J_k(\delta) = -\frac{1}{H+T}\sum_{j=0}^{H+T-1} r_{k+j}(\delta),
 
 over the plan and ``tail`` = T steps of the base controller after it (the cost the plan leaves
-behind: without it a short plan is myopic), on the road as the controller can know it: the road
-already driven over, then held at its present height (the expectation of a road whose height is a
-random walk; the rear tyres' road a wheelbase behind the front's is not used, nor any preview). The
-plan starts from the last plan shifted by ``every`` steps (zeros appended), and the best of its
-iterates and of the zero plan (the base controller) is kept, so the plan is never predicted worse
-than the base controller; its first ``every`` residuals are applied to the true truck on the true
-road, and the rest warm-starts the next plan. The true state, unknown road: what a causal controller
-with a perfect observer could do, against the bound's full knowledge of the road.
+behind: without it a short plan is myopic), on the road as the controller can know it at t_k
+(:func:`predicted_road`): the road the truck has driven over, which for a rear tyre reaches a
+wheelbase ahead of it (the front tyre on its wheel track has been there), then what the variant's
+preview shows of the road ahead of the front tyres (as observed, with its noise; linear between
+its points), then held at the last height known (the expectation of a road whose height is a
+random walk). The plan starts from the last plan shifted by ``every`` steps (zeros appended), and
+the best of its iterates and of the zero plan (the base controller) is kept, so the plan is never
+predicted worse than the base controller; its first ``every`` residuals are applied to the true
+truck on the true road, and the rest warm-starts the next plan. The true state (with noisy
+sensors, their present errors too; the white noise to come is drawn independently, see
+:func:`predicting`), the road ahead known only as far as the truck's own wheels and preview have
+seen it: what a causal controller with a perfect observer and that information could do, against
+the bound's full knowledge of the road.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import optax
 
 from envs import core
 
@@ -38,13 +45,50 @@ class MpcSettings(NamedTuple):
 
 
 DEFAULT = MpcSettings()
+PREDICTION_SEED = 8608  # of the sensors' predicted white noise (independent of the episode's)
+
+
+def _leads(spec: core.EnvSpec):
+    """Per road channel: the foremost channel on its wheel track (y > 0 left, y < 0 right, y = 0
+    the mean of the two, as :mod:`vehjax.road` assigns them) and how far ahead of it that one is (m)."""
+    x, track = np.asarray(spec.x_tyre, float), np.sign(np.asarray(spec.y_tyre, float))
+    lead = np.array([max(np.flatnonzero(track == t), key=lambda i: x[i]) for t in track], dtype=int)
+    return lead, x[lead] - x
 
 
 def predicted_road(spec: core.EnvSpec, state: core.EnvState):
-    """The episode's road as known at step k: the samples up to k, then held at the k-th."""
-    road = state.road
-    known = jnp.arange(road.shape[0]) <= state.k
-    return jnp.where(known[:, None], road, road[state.k][None, :])
+    """The episode's road (road_steps + 1, n_road) as known at step k (``state.k``). At step j a
+    tyre is ``(j - k) v dt`` ahead of where it is now. As far as its track's foremost tyre has
+    already been (the past, and for a rear tyre a wheelbase ahead), the true road; beyond, at e m
+    ahead of that foremost tyre, the variant's preview (:func:`envs.core.preview`, as observed:
+    linear from the height under the tyre now through the previewed points, held beyond the
+    farthest), or without a preview the height under it now, held."""
+    road, k = state.road, state.k
+    lead, gap = _leads(spec)
+    ahead = (jnp.arange(road.shape[0]) - k)[:, None] * (state.speed * spec.config.dt)  # (T, 1) m
+    now = road[k, lead]  # (n_road,) the height under each channel's foremost tyre now
+    points = np.asarray(spec.config.preview, float)
+    seen = points > 0  # the height 0 m ahead is known exactly: the road under the tyre
+    previewed = np.isin(lead, spec.front)
+    if not (seen.any() and previewed.any()):
+        return jnp.where(ahead <= gap, road, now)
+    rows = np.array([spec.front.index(i) if i in spec.front else 0 for i in lead])
+    rise = jnp.where(previewed[:, None], core.preview(spec, state)[rows][:, seen], 0.0)  # (n_road, n_seen)
+    xp = jnp.asarray(np.concatenate([[0.0], points[seen]]), road.dtype)
+    fp = now[:, None] + jnp.concatenate([jnp.zeros_like(now)[:, None], rise], axis=1)
+    beyond = jax.vmap(jnp.interp, in_axes=(1, None, 0), out_axes=1)(ahead - gap, xp, fp)
+    return jnp.where(ahead <= gap, road, beyond)
+
+
+def predicting(spec: core.EnvSpec, state: core.EnvState) -> core.EnvState:
+    """The state a plan is predicted from: the road of :func:`predicted_road` and, with noisy
+    sensors, their future errors drawn from a key of the step alone (the present errors and the
+    episode's biases are the true state's; the white noise to come is not known)."""
+    state = state._replace(road=predicted_road(spec, state))
+    if not spec.noisy:
+        return state
+    key = jax.random.fold_in(jax.random.PRNGKey(PREDICTION_SEED), state.k)
+    return state._replace(noise=state.noise._replace(key=key))
 
 
 def _steps(spec, params, obs, state, plan):
@@ -60,7 +104,7 @@ def plan_cost(spec, params, obs, state, plan, tail: int):
     """J_k of the module docstring: the mean cost per step on the predicted road of the plan
     followed by ``tail`` steps of the base controller (a zero residual)."""
     plan = jnp.concatenate([plan, jnp.zeros((tail, plan.shape[1]), plan.dtype)])
-    _, (r, _) = _steps(spec, params, obs, state._replace(road=predicted_road(spec, state)), plan)
+    _, (r, _) = _steps(spec, params, obs, predicting(spec, state), plan)
     return -jnp.mean(r)
 
 
@@ -70,22 +114,19 @@ def replan(spec, params, obs, state, start, settings: MpcSettings):
     value_grad = jax.value_and_grad(cost)
     zero = jnp.zeros_like(start)
 
-    def adam(carry, i):
-        p, m, v, best_p, best_c = carry
+    optimiser = optax.adam(settings.lr)
+
+    def adam(carry, _):
+        p, opt_state, best_p, best_c = carry
         c, g = value_grad(p)
         better = c < best_c
         best_p, best_c = jnp.where(better, p, best_p), jnp.where(better, c, best_c)
-        m = 0.9 * m + 0.1 * g
-        v = 0.999 * v + 0.001 * g * g
-        t = i + 1.0
-        p = p - settings.lr * (m / (1 - 0.9**t)) / (jnp.sqrt(v / (1 - 0.999**t)) + 1e-8)
-        return (p, m, v, best_p, best_c), None
+        updates, opt_state = optimiser.update(g, opt_state)
+        return (optax.apply_updates(p, updates), opt_state, best_p, best_c), None
 
-    c0 = cost(zero)
-    carry = (start, zero, zero, zero, c0)
-    (p, _, _, best_p, best_c), _ = jax.lax.scan(adam, carry, jnp.arange(settings.iters, dtype=jnp.float32))
-    c_last = cost(p)
-    return jnp.where(c_last < best_c, p, best_p)
+    carry = (start, optimiser.init(start), zero, cost(zero))
+    (p, _, best_p, best_c), _ = jax.lax.scan(adam, carry, None, length=settings.iters)
+    return jnp.where(cost(p) < best_c, p, best_p)
 
 
 def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: MpcSettings = DEFAULT):
