@@ -39,5 +39,7 @@ plugins:
           options:
             show_source: false
             docstring_style: sphinx
+            extensions:
+              - docs/griffe_rest.py:RestToMarkdown  # the docstrings' reST roles and math as Markdown
             show_root_heading: true
             heading_level: 2

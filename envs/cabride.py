@@ -183,6 +183,16 @@ def _info_dict(info: core.StepInfo, state: core.EnvState, dt: float) -> dict:
     }
 
 
+def _build(env, kwargs: dict) -> None:
+    """The two shells' common part: ``config``, ``model``, ``core_spec``, ``params``,
+    ``truck_params`` and the fleet's trucks, with JAX's compilation cache on."""
+    env.config = make_config(**kwargs)
+    compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
+    env.model, env.core_spec, env.params = core.make_cached(env.config)
+    env.truck_params = env.params
+    env._trucks = Trucks(env.core_spec, env.params, env.model) if env.config.fleet else None
+
+
 class CabRideEnv(gym.Env):
     """CabRide-v0: semi-active cab-mount damping of a truck over random ISO 8608 roads.
 
@@ -194,11 +204,7 @@ class CabRideEnv(gym.Env):
     def __init__(self, render_mode: str | None = None, **kwargs):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.config = make_config(**kwargs)
-        compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
-        self.model, self.core_spec, self.params = core.make_cached(self.config)
-        self.truck_params = self.params
-        self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None
+        _build(self, kwargs)
         self.observation_space, self.action_space = spaces_of(self.core_spec)
         self.render_mode = render_mode
         self._sampler = EpisodeSampler(self.config)
@@ -272,11 +278,7 @@ class CabRideVectorEnv(VectorEnv):
             raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode}")
         self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
         self.num_envs = num_envs
-        self.config = make_config(**kwargs)
-        compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
-        self.model, self.core_spec, self.params = core.make_cached(self.config)
-        self.truck_params = self.params
-        self._trucks = Trucks(self.core_spec, self.params, self.model) if self.config.fleet else None
+        _build(self, kwargs)
         self.single_observation_space, self.single_action_space = spaces_of(self.core_spec)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)

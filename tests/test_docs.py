@@ -24,3 +24,21 @@ def test_docs_build_strictly(tmp_path):
     for name in ("load_model", "rollout", "CabRideConfig", "compile_cache"):
         assert name in api, name
     assert (tmp_path / "site" / "environments" / "index.html").exists()
+    for role in (":func:`", ":class:`", ":math:`", ".. math::"):  # the docstrings' reST, as Markdown
+        assert role not in api, role
+    assert 'class="arithmatex"' in api
+
+
+def test_rest_roles_and_math_become_markdown():
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        from griffe_rest import markdown
+    finally:
+        sys.path.remove(str(ROOT / "docs"))
+    text = (
+        "See :func:`~envs.core.preview`, :class:`envs.core.EnvState` and :math:`x^2`.\n"
+        ".. math:: a = b\n\n.. math::\n\n    c = d\n    + e\n\nafter"
+    )
+    assert markdown(text) == (
+        "See `preview`, `envs.core.EnvState` and $x^2$.\n\n$$\na = b\n$$\n\n$$\nc = d\n+ e\n$$\n\nafter"
+    )

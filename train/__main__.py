@@ -42,8 +42,8 @@ from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 class Validation:
     """``validation.csv`` (``env_steps, wall_s, val_cost``): the deterministic policy's mean
-    training objective on the validation roads (:func:`train.common.validation_cost`, the roads
-    and count of ``train.shac``'s profile), every ``timesteps / VALIDATIONS`` steps; ``wall_s``
+    training objective on the validation roads (:func:`train.common.validation_cost`, the first
+    :data:`train.common.VALIDATION_ROADS`, as SHAC's quick profile), every ``timesteps / VALIDATIONS`` steps; ``wall_s``
     counts from the run's start (a resumed run continues the file's clock)."""
 
     VALIDATIONS = 20
@@ -51,12 +51,11 @@ class Validation:
     def __init__(self, path: Path, config, profile: dict, resume: bool):
         from envs import core
 
-        from .common import VALIDATION_SEEDS, roads_by_seed
-        from .shac import PROFILES as SHAC_PROFILES
+        from .common import VALIDATION_ROADS, VALIDATION_SEEDS, roads_by_seed
 
         self.path, self.every = path, max(1, int(profile["timesteps"]) // self.VALIDATIONS)
         _, self.spec, self.params = core.make_cached(config)
-        self.roads = roads_by_seed(config, VALIDATION_SEEDS[: SHAC_PROFILES["quick"]["eval_roads"]])
+        self.roads = roads_by_seed(config, VALIDATION_SEEDS[:VALIDATION_ROADS])
         rows = path.read_text().splitlines()[1:] if resume and path.exists() else []
         self.offset = float(rows[-1].split(",")[1]) if rows else 0.0
         if not rows:

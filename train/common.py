@@ -41,6 +41,7 @@ EVALUATION_SEEDS = range(1000, 10_000)
 TUNING_SEEDS = range(10_000, 20_000)
 FITTING_SEEDS = range(20_000, 30_000)
 VALIDATION_SEEDS = range(30_000, 40_000)
+VALIDATION_ROADS = 32  # the first of VALIDATION_SEEDS that a quick run validates on (SHAC's full profile: twice)
 if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop, VALIDATION_SEEDS.stop) > RESERVED_ROAD_SEEDS:
     raise RuntimeError("train.common: a named road set reaches the seeds the environment draws at random")
 

@@ -69,6 +69,7 @@ from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
 from .common import (
+    VALIDATION_ROADS,
     VALIDATION_SEEDS,
     PlainProgress,
     atomic_save,
@@ -96,14 +97,14 @@ PROFILES = {
         target_alpha=0.2,
         net=(64, 64),
         eval_every=25,
-        eval_roads=32,
+        eval_roads=VALIDATION_ROADS,
         env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
     ),
 }
 # full: the same with 5.3 times the environment steps, a wider network and more validation roads
 PROFILES["full"] = {
     **PROFILES["quick"],
-    **dict(iterations=2000, num_envs=256, net=(128, 128), eval_every=50, eval_roads=64),
+    **dict(iterations=2000, num_envs=256, net=(128, 128), eval_every=50, eval_roads=2 * VALIDATION_ROADS),
 }
 CHECKPOINT_EVERY = 50  # iterations
 OBS_CLIP, OBS_EPS = 10.0, 1e-8  # VecNormalize's clip_obs (python -m train's) and epsilon
