@@ -39,6 +39,8 @@ def test_predicted_road_knows_what_the_front_tyres_drove_over_then_holds():
     for i in rear:
         lead = next(j for j in front if np.sign(spec.y_tyre[j]) == np.sign(spec.y_tyre[i]))
         np.testing.assert_allclose(got[known + 1 :, i], road[k, lead], atol=1e-6)
+    held = np.asarray(mpc.predicted_road(spec, state._replace(k=jnp.asarray(k)), rear_road=False))
+    np.testing.assert_allclose(held[k + 1 :], np.broadcast_to(road[k], held[k + 1 :].shape), atol=1e-6)  # each its own
 
 
 def test_predicted_road_reads_the_preview():

@@ -19,7 +19,8 @@ its gain fitted to the clipped closed loop through the differentiable simulator,
 road, and the rear tyres' road a wheelbase later, fed forward, :func:`envs.policies.lqg_preview`)
 ``mpc`` (on the first ``--mpc-roads`` roads, default 9: every class and speed of the default seeds;
 :mod:`train.mpc`: receding-horizon optimisation of a residual on ``lqg_fitted`` through the
-simulator from the true state, the road ahead unknown, a causal reference; ``mpc_roads`` in the
+simulator from the true state and the road as far as the truck's wheels and the variant's preview
+have seen it, a causal reference; ``mpc_roads`` in the
 JSON gives every row's mean over those same roads) and ``bound``: the per-step
 damping commands optimised for that road, known in advance, by gradient descent through the
 differentiable simulator (warm-started from the best controller on the road, so it is at least as
@@ -406,13 +407,14 @@ def _first(roads: Roads, n: int) -> Roads:
     return Roads(roads.keys[:n], roads.gd0[:n], roads.speed[:n], roads.infos[:n], trucks)
 
 
-def mpc_episodes(config, roads: Roads, fitted_path) -> dict:
+def mpc_episodes(config, roads: Roads, fitted_path, settings: mpc.MpcSettings = mpc.DEFAULT) -> dict:
     """The ``mpc`` row's episodes (:mod:`train.mpc`): a residual on the fitted LQG (``lqg_fitted``:
-    the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes."""
+    the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes, under
+    ``settings`` (:class:`train.mpc.MpcSettings`)."""
     weights = fitted_weights(fitted_path)
     options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
     _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
-    r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, mpc.DEFAULT, roads.trucks)
+    r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, settings, roads.trucks)
     return _arrays(r)
 
 

@@ -42,6 +42,7 @@ class MpcSettings(NamedTuple):
     every: int = 5  # steps between plans (divides the episode's)
     iters: int = 8  # Adam steps per plan
     lr: float = 0.1  # Adam step (residual action units)
+    rear_road: bool = True  # a rear tyre's road ahead known from its front tyre's (False: held, as a front's)
 
 
 DEFAULT = MpcSettings()
@@ -56,15 +57,17 @@ def _leads(spec: core.EnvSpec):
     return lead, x[lead] - x
 
 
-def predicted_road(spec: core.EnvSpec, state: core.EnvState):
+def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True):
     """The episode's road (road_steps + 1, n_road) as known at step k (``state.k``). At step j a
     tyre is ``(j - k) v dt`` ahead of where it is now. As far as its track's foremost tyre has
     already been (the past, and for a rear tyre a wheelbase ahead), the true road; beyond, at e m
     ahead of that foremost tyre, the variant's preview (:func:`envs.core.preview`, as observed:
     linear from the height under the tyre now through the previewed points, held beyond the
-    farthest), or without a preview the height under it now, held."""
+    farthest), or without a preview the height under it now, held. ``rear_road=False``: every
+    tyre its own foremost (a rear tyre's road ahead held at its height now, the front's
+    knowledge and preview not carried back a wheelbase)."""
     road, k = state.road, state.k
-    lead, gap = _leads(spec)
+    lead, gap = _leads(spec) if rear_road else (np.arange(spec.n_road), np.zeros(spec.n_road))
     ahead = (jnp.arange(road.shape[0]) - k)[:, None] * (state.speed * spec.config.dt)  # (T, 1) m
     now = road[k, lead]  # (n_road,) the height under each channel's foremost tyre now
     points = np.asarray(spec.config.preview, float)
@@ -80,11 +83,11 @@ def predicted_road(spec: core.EnvSpec, state: core.EnvState):
     return jnp.where(ahead <= gap, road, beyond)
 
 
-def predicting(spec: core.EnvSpec, state: core.EnvState) -> core.EnvState:
+def predicting(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True) -> core.EnvState:
     """The state a plan is predicted from: the road of :func:`predicted_road` and, with noisy
     sensors, their future errors drawn from a key of the step alone (the present errors and the
     episode's biases are the true state's; the white noise to come is not known)."""
-    state = state._replace(road=predicted_road(spec, state))
+    state = state._replace(road=predicted_road(spec, state, rear_road))
     if not spec.noisy:
         return state
     key = jax.random.fold_in(jax.random.PRNGKey(PREDICTION_SEED), state.k)
@@ -100,17 +103,17 @@ def _steps(spec, params, obs, state, plan):
     return jax.lax.scan(body, (obs, state), plan)
 
 
-def plan_cost(spec, params, obs, state, plan, tail: int):
+def plan_cost(spec, params, obs, state, plan, tail: int, rear_road: bool = True):
     """J_k of the module docstring: the mean cost per step on the predicted road of the plan
     followed by ``tail`` steps of the base controller (a zero residual)."""
     plan = jnp.concatenate([plan, jnp.zeros((tail, plan.shape[1]), plan.dtype)])
-    _, (r, _) = _steps(spec, params, obs, predicting(spec, state), plan)
+    _, (r, _) = _steps(spec, params, obs, predicting(spec, state, rear_road), plan)
     return -jnp.mean(r)
 
 
 def replan(spec, params, obs, state, start, settings: MpcSettings):
     """The best plan (horizon, n_dampers) of the Adam iterates from ``start`` and the zero plan."""
-    cost = lambda p: plan_cost(spec, params, obs, state, p, settings.tail)  # noqa: E731
+    cost = lambda p: plan_cost(spec, params, obs, state, p, settings.tail, settings.rear_road)  # noqa: E731
     value_grad = jax.value_and_grad(cost)
     zero = jnp.zeros_like(start)
 
