@@ -8,7 +8,7 @@ from conftest import body, model_from, mount
 
 import vehjax
 from vehjax.assembly import as_jax, assemble
-from vehjax.modes import natural_frequencies
+from vehjax.modes import canonical_basis, natural_frequencies
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +40,25 @@ def test_truck48_zero_modes_are_exactly_wheel_spin_and_rolling_forward(presets, 
     rigid = truck.mode_shapes[:, :5] / np.linalg.norm(truck.mode_shapes[:, :5], axis=0)
     np.testing.assert_allclose(np.linalg.norm(Q.T @ rigid, axis=0), 1.0, atol=1e-6)
     assert np.all(np.isfinite(truck.damping_ratio)) and np.all(truck.damping_ratio[:5] == 0)
+
+
+def test_a_degenerate_space_gets_one_basis_whatever_the_solver_returned(presets, truck):
+    """The five zero modes come out the same from any basis of their space (the eigensolver's is
+    arbitrary): a random rotation of it gives the same shapes, still eigenvectors, mass-normalised;
+    each wheel spin its own mode, the translation first (its pivot the first DOF, cab.x)."""
+    M, _, K = assemble(presets["truck48"])
+    w2 = (2 * np.pi * truck.natural_frequency_hz) ** 2
+    Q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(5, 5)))
+    rotated = truck.mode_shapes.copy()
+    rotated[:, :5] = rotated[:, :5] @ Q
+    again = canonical_basis(M, rotated, w2)
+    np.testing.assert_allclose(again, truck.mode_shapes, atol=1e-9)
+    np.testing.assert_allclose(again.T @ M @ again, np.eye(48), atol=1e-9)
+    np.testing.assert_allclose(K @ again[:, :5], 0.0, atol=1e-6)
+    assert [truck.describe(j, 1).split(" % ")[1] for j in range(1, 5)] == [
+        f"wheel_{w}.pitch" for w in ("FL", "FR", "RL", "RR")
+    ]
+    assert truck.describe(1) == "100 % wheel_FL.pitch"  # shares under 0.5 % left out
 
 
 def dominant_frequency(result, dof):

@@ -19,9 +19,10 @@ the best of its iterates and of the zero plan (the base controller) is kept, so 
 predicted worse than the base controller; its first ``every`` residuals are applied to the true
 truck on the true road, and the rest warm-starts the next plan. The true state (with noisy
 sensors, their present errors too; the white noise to come is drawn independently, see
-:func:`predicting`), the road ahead known only as far as the truck's own wheels and preview have
-seen it: what a causal controller with a perfect observer and that information could do, against
-the bound's full knowledge of the road.
+:func:`predicting`) of the episode's own truck (on a fleet its payload and mounts, which the
+LQG's design and the policies do not know), the road ahead known only as far as the truck's own
+wheels and preview have seen it: what a causal controller with a perfect observer, a perfect
+model and that information could do, against the bound's full knowledge of the road.
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ def _leads(spec: core.EnvSpec):
 def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True):
     """The episode's road (road_steps + 1, n_road) as known at step k (``state.k``). At step j a
     tyre is ``(j - k) v dt`` ahead of where it is now. As far as its track's foremost tyre has
-    already been (the past, and for a rear tyre a wheelbase ahead), the true road; beyond, at e m
-    ahead of that foremost tyre, the variant's preview (:func:`envs.core.preview`, as observed:
+    already been (the past, and for a rear tyre a wheelbase ahead), the true road; beyond, a point
+    e m ahead of that foremost tyre as the variant previews it (:func:`envs.core.preview`, as observed:
     linear from the height under the tyre now through the previewed points, held beyond the
     farthest), or without a preview the height under it now, held. ``rear_road=False``: every
     tyre its own foremost (a rear tyre's road ahead held at its height now, the front's

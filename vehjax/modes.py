@@ -30,6 +30,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 from scipy.optimize import linear_sum_assignment
 
 from .assembly import assemble, matrices
@@ -82,8 +83,10 @@ class ModalResult:
         return self.energy.reshape(len(self.natural_frequency_hz), -1, 6).sum(axis=-1)
 
     def describe(self, j: int, top: int = 2) -> str:
-        """``"71 % cab.pitch, 20 % cab.x"``: the DOFs holding most kinetic energy in mode j."""
-        order = np.argsort(-self.energy[j])[:top]
+        """``"71 % cab.pitch, 20 % cab.x"``: the (at most ``top``) DOFs holding most kinetic energy in
+        mode j, those under 0.5 % left out after the first."""
+        order = np.argsort(-self.energy[j], kind="stable")[:top]
+        order = [i for n, i in enumerate(order) if n == 0 or self.energy[j, i] >= 0.005]
         return ", ".join(f"{100 * self.energy[j, i]:.0f} % {self.dofs[i]}" for i in order)
 
     def to_dict(self) -> dict:
@@ -105,6 +108,7 @@ def modes(model: Model) -> ModalResult:
         omega2, Phi = (np.asarray(a) for a in _normal_modes_jit(M, K))
     rigid = omega2 <= RIGID_TOL * max(omega2[-1], 0.0)
     omega2 = np.where(rigid, 0.0, omega2)
+    Phi = canonical_basis(M, Phi, omega2)
     MPhi = M @ Phi
     energy = (Phi * MPhi).T  # (n, n_dof); columns of Phi are mass-normalised, so rows sum to 1
     fd, zeta = _damped(M, C, K, Phi, rigid)
@@ -118,6 +122,33 @@ def modes(model: Model) -> ModalResult:
         damping_ratio=zeta,
         energy=energy,
     )
+
+
+def canonical_basis(M, Phi, omega2, tol: float = RIGID_TOL):
+    """``Phi`` with each cluster of equal eigenvalues (the rigid modes, or repeated frequencies:
+    ``|omega2_i - omega2_j| <= tol * max(omega2)``) given one basis of its eigenspace, whatever
+    basis the eigensolver returned. The DOFs the space moves most independently (column-pivoted
+    QR of its rows, whose norms do not depend on the basis; of equal rows the first DOF) pick it:
+    the basis is 1 at its own pivot DOF and 0 at the others', then mass-orthonormalised in the
+    order of the pivot DOFs. Without
+    it a degenerate space's shapes (which wheel spins in "rigid mode 2") differ between machines."""
+    Phi = np.array(Phi, dtype=float)
+    scale = tol * max(float(np.max(np.abs(omega2))), np.finfo(float).tiny)
+    start = 0
+    for end in range(1, len(omega2) + 1):
+        if end < len(omega2) and omega2[end] - omega2[start] <= scale:
+            continue
+        if end - start > 1:
+            R = Phi[:, start:end]
+            ties = 1 + 1e-6 * np.arange(len(R), 0, -1) / len(R)  # equal rows (one translation): the first DOF
+            _, _, pivots = scipy.linalg.qr((R * ties[:, None]).T, pivoting=True, mode="economic")
+            pivots = np.sort(pivots[: end - start])
+            B = R @ np.linalg.inv(R[pivots])  # 1 at its own pivot DOF, 0 at the others'
+            for j in range(B.shape[1]):  # mass-orthonormal, in the pivots' order
+                b = B[:, j] - Phi[:, start : start + j] @ (Phi[:, start : start + j].T @ (M @ B[:, j]))
+                Phi[:, start + j] = b / np.sqrt(b @ M @ b)
+        start = end
+    return Phi
 
 
 def _damped(M, C, K, Phi, rigid):
