@@ -43,8 +43,9 @@ from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 class Validation:
     """``validation.csv`` (``env_steps, wall_s, val_cost``): the deterministic policy's mean
     training objective on the validation roads (:func:`train.common.validation_cost`, the first
-    :data:`train.common.VALIDATION_ROADS`, as SHAC's quick profile), every ``timesteps / VALIDATIONS`` steps; ``wall_s``
-    counts from the run's start (a resumed run continues the file's clock)."""
+    :data:`train.common.VALIDATION_ROADS`, as SHAC's quick profile), every ``timesteps /
+    VALIDATIONS`` steps; ``wall_s`` counts from the run's start (a resumed run continues the
+    file's clock)."""
 
     VALIDATIONS = 20
 
