@@ -26,8 +26,7 @@ def test_predicted_road_knows_what_the_front_tyres_drove_over_then_holds():
     road = _ramp(spec, 0.01, spec.road_steps, speed)
     _, state = core.reset_with_road(spec, params, road, speed)
     got = np.asarray(mpc.predicted_road(spec, state._replace(k=jnp.asarray(k))))
-    wheelbase = max(spec.x_tyre) - min(spec.x_tyre)
-    known = k + int(np.floor(wheelbase / (speed * config.dt) + 1e-6))  # the rear tyres' known steps
+    known = k + int(np.floor(spec.wheelbase / (speed * config.dt) + 1e-6))  # the rear tyres' known steps
     front, rear = list(spec.front), [i for i in range(spec.n_road) if i not in spec.front]
     assert rear and 20 < known - k < 60
     np.testing.assert_allclose(got[: k + 1], road[: k + 1], atol=1e-6)  # the past
@@ -51,9 +50,8 @@ def test_predicted_road_reads_the_preview():
     road = _ramp(spec, 0.01, spec.road_steps, speed)  # linear: the preview's interpolation is exact on it
     _, state = core.reset_with_road(spec, params, road, speed)
     got = np.asarray(mpc.predicted_road(spec, state._replace(k=jnp.asarray(k))))
-    wheelbase = max(spec.x_tyre) - min(spec.x_tyre)
     step = speed * config.dt
-    seen = k + int(np.floor((wheelbase + max(points)) / step + 1e-6))  # the rear tyres reach the farthest point
+    seen = k + int(np.floor((spec.wheelbase + max(points)) / step + 1e-6))  # the rear tyres reach the farthest point
     rear = [i for i in range(spec.n_road) if i not in spec.front]
     front_seen = k + int(np.floor(max(points) / step + 1e-6))
     np.testing.assert_allclose(

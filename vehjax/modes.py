@@ -130,8 +130,8 @@ def canonical_basis(M, Phi, omega2, tol: float = RIGID_TOL):
     basis the eigensolver returned. The DOFs the space moves most independently (column-pivoted
     QR of its rows, whose norms do not depend on the basis; of equal rows the first DOF) pick it:
     the basis is 1 at its own pivot DOF and 0 at the others', then mass-orthonormalised in the
-    order of the pivot DOFs. Without
-    it a degenerate space's shapes (which wheel spins in "rigid mode 2") differ between machines."""
+    order of the pivot DOFs. Without it a degenerate space's shapes (which wheel spins in "rigid
+    mode 2") differ between machines."""
     Phi = np.array(Phi, dtype=float)
     scale = tol * max(float(np.max(np.abs(omega2))), np.finfo(float).tiny)
     start = 0

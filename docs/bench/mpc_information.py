@@ -1,7 +1,7 @@
 """What the causal reference gains from the road it knows ahead of the rear tyres: ``train.mpc``
 on the first evaluation roads of a variant, with the rear tyres' road ahead known from their front
 tyres' (the default, the ``mpc`` row) and without (each tyre's road held at its height now, a
-front tyre's preview not carried back a wheelbase), with the fitted LQG it plans on beside them.
+front tyre's preview not carried back a wheelbase).
 
     python docs/bench/mpc_information.py [--env CabRidePreview-v0] [--roads 9]   (docs/results.md)
 """
