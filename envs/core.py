@@ -262,6 +262,15 @@ class EnvSpec:
         return tuple(i for i, x in enumerate(self.x_tyre) if x == max(self.x_tyre))
 
     @property
+    def leads(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per road channel: the foremost channel on its wheel track (y > 0 left, y < 0 right,
+        y = 0 the mean of the two, as :mod:`vehjax.road` assigns them), whose road it drives over
+        later, and how far ahead of it that one is (m, 0 for the foremost itself)."""
+        x, track = np.asarray(self.x_tyre, float), np.sign(np.asarray(self.y_tyre, float))
+        lead = np.array([max(np.flatnonzero(track == t), key=lambda i: x[i]) for t in track], dtype=int)
+        return lead, x[lead] - x
+
+    @property
     def preview_size(self) -> int:
         return len(self.front) * len(self.config.preview)
 

@@ -123,9 +123,10 @@ def preview_slopes(spec: core.EnvSpec, obs, past):
     r"""The road slopes (horizon, n_road) m/s of the coming ``spec.preview_horizon`` steps as a
     preview controller knows them from observation ``obs`` (with ``preview``): the front tyres'
     from the previewed heights (linear between the points, the tyre's own now at 0; 0 beyond the
-    farthest point: unknown, its mean), every other tyre's the same-side front tyre's a
-    wheelbase / v later (from the preview ahead, from ``past``, the front slopes already passed
-    (memory, n_front) newest first, behind). Returns ``(slopes, front slope of this step)``."""
+    farthest point: unknown, its mean), every other tyre's the front tyre's on its wheel track
+    (:attr:`envs.core.EnvSpec.leads`) its distance behind / v later (from the preview ahead, from
+    ``past``, the front slopes already passed (memory, n_front) newest first, behind; a track
+    without a front tyre: 0). Returns ``(slopes, front slope of this step)``."""
     c = spec.config
     front = np.asarray(spec.front)
     n_front, H, dt = len(front), spec.preview_horizon, c.dt
@@ -140,10 +141,12 @@ def preview_slopes(spec: core.EnvSpec, obs, past):
     series = jnp.concatenate([past[::-1].T, ahead], axis=1)  # (n_front, memory + H): steps -memory … H - 1
     known = points[-1] / (v * dt)  # steps the preview reaches
     cols = []
-    for x, y in zip(spec.x_tyre, spec.y_tyre):
-        f = int(np.argmin([abs(np.sign(spec.y_tyre[i]) - np.sign(y)) for i in front]))  # the same side's
-        delay = (spec.x_tyre[front[f]] - x) / (v * dt)
-        t = jnp.arange(H) - delay
+    for lead, gap in zip(*spec.leads):
+        if lead not in spec.front:  # a wheel track the preview does not show: its road to come unknown
+            cols.append(jnp.zeros(H, heights.dtype))
+            continue
+        f = spec.front.index(lead)
+        t = jnp.arange(H) - float(gap) / (v * dt)
         w = jnp.interp(t + memory, jnp.arange(memory + H, dtype=heights.dtype), series[f])
         cols.append(jnp.where(t < known - 1, w, 0.0))
     return jnp.stack(cols, axis=1), ahead[:, 0]

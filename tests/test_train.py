@@ -42,6 +42,21 @@ def test_progress_is_plain_lines_off_a_terminal(trained):
     assert all("steps/s" in line for line in lines)
 
 
+def test_progress_rate_of_slow_work_is_not_rounded_to_zero(monkeypatch):
+    """An iteration every 2.5 s reads 0.4 iterations/s, not 0; fast work keeps whole numbers."""
+    import train.common as common
+
+    clock = iter([0.0, 0.0, 25.0, 0.0, 0.0, 1.0])  # (construction, start, report) twice
+    monkeypatch.setattr(common.time, "perf_counter", lambda: next(clock))
+    slow, fast = io.StringIO(), io.StringIO()
+    progress = common.PlainProgress("shac", 100, "iterations", every=0.1, stream=slow)
+    progress(0), progress(10)
+    progress = common.PlainProgress("ppo", 100_000, "steps", every=0.5, stream=fast)
+    progress(0), progress(50_000)
+    assert slow.getvalue() == "shac: 10/100 iterations (10 %), 0.4 iterations/s, 3.8 min left\n"
+    assert fast.getvalue() == "ppo: 50000/100000 steps (50 %), 50,000 steps/s, 0.0 min left\n"
+
+
 def test_validation_is_logged_for_the_curves(trained):
     """PPO scores its policy on the validation roads as train.shac does (validation.csv): from the
     start, then as the steps pass, each cost finite and positive."""

@@ -50,14 +50,6 @@ DEFAULT = MpcSettings()
 PREDICTION_SEED = 8608  # of the sensors' predicted white noise (independent of the episode's)
 
 
-def _leads(spec: core.EnvSpec):
-    """Per road channel: the foremost channel on its wheel track (y > 0 left, y < 0 right, y = 0
-    the mean of the two, as :mod:`vehjax.road` assigns them) and how far ahead of it that one is (m)."""
-    x, track = np.asarray(spec.x_tyre, float), np.sign(np.asarray(spec.y_tyre, float))
-    lead = np.array([max(np.flatnonzero(track == t), key=lambda i: x[i]) for t in track], dtype=int)
-    return lead, x[lead] - x
-
-
 def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True):
     """The episode's road (road_steps + 1, n_road) as known at step k (``state.k``). At step j a
     tyre is ``(j - k) v dt`` ahead of where it is now. As far as its track's foremost tyre has
@@ -68,7 +60,7 @@ def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = T
     tyre its own foremost (a rear tyre's road ahead held at its height now, the front's
     knowledge and preview not carried back a wheelbase)."""
     road, k = state.road, state.k
-    lead, gap = _leads(spec) if rear_road else (np.arange(spec.n_road), np.zeros(spec.n_road))
+    lead, gap = spec.leads if rear_road else (np.arange(spec.n_road), np.zeros(spec.n_road))
     ahead = (jnp.arange(road.shape[0]) - k)[:, None] * (state.speed * spec.config.dt)  # (T, 1) m
     now = road[k, lead]  # (n_road,) the height under each channel's foremost tyre now
     points = np.asarray(spec.config.preview, float)

@@ -4,15 +4,17 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import optax
 
 
 def adam_keep_best(value_and_grad, x, iters: int, lr, eps: float, log=None):
-    """``iters`` Adam steps (β = 0.9, 0.999) of size ``lr`` from ``x`` on ``value_and_grad(x) ->
-    (cost, grad)``, then one more evaluation. Returns ``(best_x, costs)``: the best iterate seen,
-    the final one included (per entry of a vector cost: ``cost`` of shape (B,) scores ``x[b]``), and
-    each evaluation's cost (``iters + 1`` of them). ``log(i, cost, best)`` after evaluation i of the
-    ``iters``, if given."""
-    m, v = jnp.zeros_like(x), jnp.zeros_like(x)
+    """``iters`` steps of ``optax.adam`` (β = 0.9, 0.999) of size ``lr`` from ``x`` on
+    ``value_and_grad(x) -> (cost, grad)``, then one more evaluation. Returns ``(best_x, costs)``:
+    the best iterate seen, the final one included (per entry of a vector cost: ``cost`` of shape
+    (B,) scores ``x[b]``), and each evaluation's cost (``iters + 1`` of them). ``log(i, cost,
+    best)`` after evaluation i of the ``iters``, if given."""
+    adam = optax.adam(lr, b1=0.9, b2=0.999, eps=eps)
+    state = adam.init(x)
     best_x, best, costs = x, None, []
     for i in range(1, iters + 2):
         cost, g = value_and_grad(x)
@@ -24,7 +26,6 @@ def adam_keep_best(value_and_grad, x, iters: int, lr, eps: float, log=None):
             break
         if log is not None:
             log(i, cost, best)
-        m = 0.9 * m + 0.1 * g
-        v = 0.999 * v + 0.001 * g * g
-        x = x - lr * (m / (1 - 0.9**i)) / (jnp.sqrt(v / (1 - 0.999**i)) + eps)
+        step, state = adam.update(g, state)
+        x = optax.apply_updates(x, step)
     return best_x, costs
