@@ -86,3 +86,18 @@ def test_preview_slopes_are_the_roads_coming_slopes():
     np.testing.assert_allclose(slopes[:70, 2:], slope[k : k + 70, 2:], atol=1e-3)  # the rear: 21 steps more
     assert np.all(slopes[50:, :2] == 0) and np.all(slopes[71:, 2:] == 0)
     assert np.abs(slope[k : k + 70]).max() > 0.05  # a road that moves
+
+
+def test_each_road_channel_leads_to_the_foremost_tyre_on_its_wheel_track():
+    """``EnvSpec.leads`` on a three-axle layout with a centre channel behind: a tyre's road is the
+    one its own track's foremost tyre drove over (x_lead - x) m earlier; the centre track, with no
+    tyre ahead on it, leads to itself (the left and right tracks' fronts are not its road)."""
+    from types import SimpleNamespace
+
+    layout = SimpleNamespace(
+        x_tyre=(4.0, 4.0, 0.0, 0.0, -1.4, -1.4, -3.0),
+        y_tyre=(1.0, -1.0, 1.0, -1.0, 0.9, -0.9, 0.0),
+    )
+    lead, gap = core.EnvSpec.leads.fget(layout)
+    np.testing.assert_array_equal(lead, [0, 1, 0, 1, 0, 1, 6])
+    np.testing.assert_allclose(gap, [0.0, 0.0, 4.0, 4.0, 5.4, 5.4, 0.0])
