@@ -578,7 +578,7 @@ def main(argv=None) -> int:
             saved = json.loads((out / "run.json").read_text())
             settings, env = saved["settings"], saved["settings_env"]
             settings["net"] = tuple(settings["net"])
-            args.profile, args.seed = saved["profile"], saved["seed"]  # the run's, not the command line's
+            args.profile, args.seed = saved.get("profile", args.profile), saved.get("seed", args.seed)  # the run's
         trainer = Trainer(make_config(**env), settings)
     except (ValueError, TypeError) as err:
         print(f"train: error: {err}", file=sys.stderr)
