@@ -73,10 +73,8 @@ class PlainProgress:
         elapsed = time.perf_counter() - self.t0
         rate = (done - self.start) / elapsed if elapsed > 0 else float("nan")
         left = (self.total - done) / rate / 60 if rate > 0 else float("nan")
-        line = (
-            f"{self.name}: {done}/{self.total} {self.unit} ({100 * done / self.total:.0f} %), "
-            f"{f'{rate:,.0f}' if rate >= 100 else f'{rate:.3g}'} {self.unit}/s"
-        )
+        speed = f"{rate:,.0f}" if rate >= 100 else f"{rate:.3g}"  # (slow work: 0.4, not 0)
+        line = f"{self.name}: {done}/{self.total} {self.unit} ({100 * done / self.total:.0f} %), {speed} {self.unit}/s"
         line += f", {left:.1f} min left" if done < self.total else f", {elapsed / 60:.1f} min"
         print(line + (f"; {note}" if note else ""), file=self.stream or sys.stderr, flush=True)
 
