@@ -152,6 +152,37 @@ def test_resume_continues_bit_for_bit(trainer, tmp_path):
     assert (straight / "policy.zip").exists() and (interrupted / "vecnormalize.pkl").exists()
 
 
+def test_privileged_critic_reads_the_true_state(tmp_path):
+    from stable_baselines3 import PPO
+
+    settings = dict(SETTINGS, critic_obs="privileged", iterations=2)
+    trainer = shac.Trainer(make_config(**CONFIG), settings)
+    ts, stats = trainer.init(0)
+    ts, _ = trainer.step(ts, stats)
+    seen = trainer.critic_input(trainer.params, ts.trucks, ts.env, ts.obs)
+    n, dof = 6 * trainer.spec.n_dampers, trainer.spec.n_dof
+    q = np.clip(np.asarray(ts.env.sim.x[:, :dof]) / 0.05, -100, 100)  # the true displacements, scaled
+    np.testing.assert_allclose(seen[:, n : n + dof], q, rtol=1e-6, atol=1e-9)
+    assert np.abs(np.asarray(ts.obs[:, n : n + dof]) - q).max() > 1e-3  # where the policy sees the estimate
+    np.testing.assert_array_equal(seen[:, :n], ts.obs[:, :n])  # the same sensor blocks
+    np.testing.assert_array_equal(seen[:, -trainer.spec.n_dampers - 1 :], ts.obs[:, -trainer.spec.n_dampers - 1 :])
+    # its statistics are of its own inputs, and the saved PPO keeps SB3's value net (its input is the observation)
+    assert not np.allclose(ts.critic_stats.mean, stats.mean)
+    shac.train(trainer, tmp_path, 0, False, lambda *a: None)
+    algo = PPO.load(str(tmp_path / "policy.zip"), device="cpu")
+    assert algo.observation_space.shape == (trainer.spec.obs_size,)
+    with pytest.raises(ValueError, match="critic_obs"):
+        shac.Trainer(make_config(**CONFIG), dict(SETTINGS, critic_obs="true"))
+    # a checkpoint of another version's state (one array fewer, as before the critic's statistics)
+    # is named, not read into the wrong arrays
+    with np.load(tmp_path / "checkpoint.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    del arrays[max((k for k in arrays if k.startswith("leaf")), key=lambda k: int(k[4:]))]
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(ValueError, match="old.npz: .* arrays where this trainer's state has"):
+        shac.load_checkpoint(tmp_path / "old.npz", trainer, jax.eval_shape(lambda: trainer.init(0)))
+
+
 def test_cli_help_and_bad_horizon(capsys):
     from train.__main__ import main
 

@@ -21,8 +21,13 @@ then the critic: ``critic_iters`` passes of minibatch Adam on
 .. math:: G^\lambda_{h-1} = r_{h-1} + \gamma V_{\bar\phi}(s_h),\qquad
           G^\lambda_t = r_t + \gamma\big[(1-\lambda)V_{\bar\phi}(s_{t+1}) + \lambda G^\lambda_{t+1}\big],
 
-then :math:`\bar\phi \leftarrow \alpha\bar\phi + (1-\alpha)\phi`. Windows tile the episodes
-(``h`` divides the episode's steps): at an episode's end every environment is reset on a new
+then :math:`\bar\phi \leftarrow \alpha\bar\phi + (1-\alpha)\phi`. The critic reads the
+policy's observation or, with ``critic_obs="privileged"``, the privileged observation of the
+true state (:mod:`envs.core`: the true q, q̇, road under the tyres and seat-filter state where
+the policy reads the Kalman filter's estimates; the preview alike): an asymmetric critic (Pinto
+et al., RSS 2018), used in training only (the saved PPO then keeps SB3's initial value net, its
+input being the observation). Windows tile the episodes (``h`` divides the episode's steps): at
+an episode's end every environment is reset on a new
 random road (class and speed drawn as the environment draws them, road seeds ≥
 :data:`envs.cabride.RESERVED_ROAD_SEEDS`) and, on a fleet, a new random truck, the reset inside
 the jitted trainer. The episode's end is a truncation: the last window bootstraps from the critic.
@@ -95,6 +100,7 @@ PROFILES = {
         critic_iters=16,
         critic_minibatches=4,
         target_alpha=0.2,
+        critic_obs="observation",  # the critic's input: the policy's observation, or "privileged" (the true state)
         net=(64, 64),
         eval_every=25,
         eval_roads=VALIDATION_ROADS,
@@ -191,6 +197,7 @@ class TrainState(NamedTuple):
     trucks: dict | None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
     key: jnp.ndarray
     iteration: jnp.ndarray  # () int32, iterations done
+    critic_stats: ObsStats  # the critic's input statistics (the observation's, unless the critic is privileged)
 
 
 class Metrics(NamedTuple):
@@ -231,6 +238,11 @@ class Trainer:
         self._trucks = jax.jit(self.build_trucks)
         self._window = jax.jit(self.window, static_argnums=4)
         self.validation_roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
+        kind = settings.get("critic_obs", "observation")
+        if kind not in ("observation", "privileged"):
+            raise ValueError(f"critic_obs must be 'observation' or 'privileged', got {kind!r}")
+        privileged = dataclasses.replace(self.spec.config, observation="privileged")
+        self.critic_spec = dataclasses.replace(self.spec, config=privileged) if kind == "privileged" else None
 
     # the environments ---------------------------------------------------------------------------
 
@@ -264,29 +276,45 @@ class Trainer:
         scale = core.road_scale(env.road[:, : cfg.n_steps + 1], cfg.dt)
         return ts._replace(obs=obs, env=env, scale=scale, truck_seeds=truck_seeds, trucks=trucks)
 
+    def critic_input(self, params: core.EnvParams, trucks, env: core.EnvState, obs):
+        """The critic's input of every environment (N, …): its observation ``obs``, or with
+        ``critic_obs="privileged"`` the privileged observation of its true state (the critic is
+        used in training only, so it may read what the policy cannot: an asymmetric critic)."""
+        if self.critic_spec is None:
+            return obs
+        encode = jax.vmap(core.observation, in_axes=(None, self._axes(trucks), 0))
+        return encode(self.critic_spec, self._params(params, trucks), env)
+
     def window(self, params: core.EnvParams, actor, stats, ts: TrainState, n_steps: int):
         """``n_steps`` steps of every environment under the actor: (last obs, last env state, scaled
-        rewards (T, N), observations after each step (T, N, obs_size))."""
+        rewards (T, N), observations after each step (T, N, obs_size), the critic's inputs after
+        each step (T, N, …): the observations again unless the critic is privileged)."""
         step = jax.vmap(core.step, in_axes=(None, self._axes(ts.trucks), 0, 0))
         policy = jax.vmap(lambda o: act((stats, actor), o, (), None)[0])
         gamma = self.settings["gamma"]
-        params = self._params(params, ts.trucks)
+        env_params = self._params(params, ts.trucks)
 
         def body(carry, _):
             obs, env = carry
-            obs, env, r, _, _ = step(self.spec, params, env, policy(obs))
-            return (obs, env), (r * (1.0 - gamma) / ts.scale, obs)
+            obs, env, r, _, _ = step(self.spec, env_params, env, policy(obs))
+            out = (r * (1.0 - gamma) / ts.scale, obs)
+            return (obs, env), out if self.critic_spec is None else (
+                *out,
+                self.critic_input(params, ts.trucks, env, obs),
+            )
 
-        (obs, env), (rewards, seen) = jax.lax.scan(body, (ts.obs, ts.env), None, length=n_steps)
-        return obs, env, rewards, seen
+        (obs, env), out = jax.lax.scan(body, (ts.obs, ts.env), None, length=n_steps)
+        return (obs, env, *out) if self.critic_spec is not None else (obs, env, *out, out[1])
 
     def actor_loss(self, actor, params: core.EnvParams, stats, ts: TrainState):
         """The module docstring's L(θ) and what the critic's update needs."""
         h, gamma = self.horizon, self.settings["gamma"]
-        obs, env, rewards, seen = self.window(params, actor, stats, ts, h)
+        obs, env, rewards, seen, critic_seen = self.window(params, actor, stats, ts, h)
         discount = gamma ** jnp.arange(h, dtype=jnp.float32)
-        ret = jnp.sum(discount[:, None] * rewards, axis=0) + gamma**h * value(ts.target, stats, obs)
-        return -jnp.mean(ret) / h, (obs, env, rewards, seen)
+        ret = jnp.sum(discount[:, None] * rewards, axis=0) + gamma**h * value(
+            ts.target, ts.critic_stats, critic_seen[-1]
+        )
+        return -jnp.mean(ret) / h, (obs, env, rewards, critic_seen)
 
     def iteration(self, params: core.EnvParams, ts: TrainState, stats: ObsStats) -> tuple[TrainState, Metrics]:
         """One window: the actor's step, the critic's TD(λ) regression, the target's update."""
@@ -296,9 +324,11 @@ class Trainer:
         )
         updates, actor_opt = self.actor_optimiser.update(grad, ts.actor_opt, ts.actor)
         actor = optax.apply_updates(ts.actor, updates)
-        rewards, seen = jax.lax.stop_gradient((rewards, seen))
-        targets = td_lambda(rewards, value(ts.target, stats, seen), s["gamma"], s["lam"])
-        states = jnp.concatenate([ts.obs[None], seen[:-1]]).reshape(-1, ts.obs.shape[-1])
+        rewards, seen = jax.lax.stop_gradient((rewards, seen))  # seen: the critic's inputs s_1 … s_h
+        cstats = ts.critic_stats
+        targets = td_lambda(rewards, value(ts.target, cstats, seen), s["gamma"], s["lam"])
+        start = self.critic_input(params, ts.trucks, ts.env, ts.obs)
+        states = jnp.concatenate([start[None], seen[:-1]]).reshape(-1, seen.shape[-1])
         targets = targets.reshape(-1)
         key, k_critic = jax.random.split(ts.key)
         m = int(s["critic_minibatches"])
@@ -310,7 +340,7 @@ class Trainer:
 
             def minibatch(carry, idx):
                 critic, opt = carry
-                loss_fn = lambda c: jnp.mean((value(c, stats, states[idx]) - targets[idx]) ** 2)  # noqa: E731
+                loss_fn = lambda c: jnp.mean((value(c, cstats, states[idx]) - targets[idx]) ** 2)  # noqa: E731
                 closs, g = jax.value_and_grad(loss_fn)(critic)
                 u, opt = self.critic_optimiser.update(g, opt, critic)
                 return (optax.apply_updates(critic, u), opt), closs
@@ -344,8 +374,9 @@ class Trainer:
         s = self.settings
         k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 4)
         n_obs, n_act = self.spec.obs_size, self.spec.n_dampers
+        n_critic = n_obs if self.critic_spec is None else self.critic_spec.obs_size
         actor = mlp_init(k_actor, (n_obs, *s["net"], n_act), last_scale=0.0)
-        critic = mlp_init(k_critic, (n_obs, *s["net"], 1))
+        critic = mlp_init(k_critic, (n_critic, *s["net"], 1))
         empty = jnp.zeros((), jnp.int32)
         ts = TrainState(
             actor,
@@ -360,12 +391,14 @@ class Trainer:
             None,
             k_run,
             empty,
+            None,
         )
         ts = self._reset(self.params, ts, k_env)
         one = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))
-        _, _, _, seen = self._window(self.params, actor, one, ts, self.config.n_steps)
+        _, _, _, seen, critic_seen = self._window(self.params, actor, one, ts, self.config.n_steps)
         stats = ObsStats(jnp.mean(seen, axis=(0, 1)), jnp.var(seen, axis=(0, 1)))
-        return ts, stats
+        critic_stats = ObsStats(jnp.mean(critic_seen, axis=(0, 1)), jnp.var(critic_seen, axis=(0, 1)))
+        return ts._replace(critic_stats=critic_stats), stats
 
     def validate(self, actor, stats: ObsStats) -> float:
         """Mean training objective (:func:`envs.core.episode_cost`) on the validation roads."""
@@ -400,6 +433,11 @@ def load_checkpoint(path: Path, trainer: Trainer, like: tuple[TrainState, ObsSta
     ts, stats = like
     treedef = jax.tree_util.tree_structure((ts._replace(trucks=None), stats, ts.actor))
     with np.load(path) as data:
+        stored = sum(k.startswith("leaf") for k in data.files)
+        if stored != treedef.num_leaves:
+            raise ValueError(
+                f"{path}: {stored} arrays where this trainer's state has {treedef.num_leaves} (another version's)"
+            )
         leaves = [jnp.asarray(data[f"leaf{i}"]) for i in range(treedef.num_leaves)]
         extra = json.loads(str(data["extra"]))
     ts, stats, best = jax.tree_util.tree_unflatten(treedef, leaves)
@@ -408,7 +446,9 @@ def load_checkpoint(path: Path, trainer: Trainer, like: tuple[TrainState, ObsSta
 
 def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamma: float, net, count: int) -> None:
     """``policy.zip`` (an SB3 ``PPO`` ``MlpPolicy`` with these networks: the actor as its policy
-    net and action net, the critic as its value net) and ``vecnormalize.pkl`` (``stats``)."""
+    net and action net, the critic as its value net; ``critic=None``, for a privileged critic
+    whose input is not the observation, leaves SB3's initial value net) and ``vecnormalize.pkl``
+    (``stats``)."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -438,7 +478,8 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
     linear = lambda seq: [m for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
     with torch.no_grad():
         copy([*linear(pol.mlp_extractor.policy_net), pol.action_net], actor)
-        copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
+        if critic is not None:
+            copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
     atomic_save(lambda p: algo.save(str(p)), out / "policy.zip")
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=OBS_CLIP, gamma=gamma, epsilon=OBS_EPS)
     norm.obs_rms.mean = np.asarray(stats.mean, np.float64)
@@ -510,7 +551,8 @@ def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkp
         checkpoint()
         raise
     checkpoint()
-    save_sb3(out, trainer.spec, best, ts.critic, stats, s["gamma"], s["net"], trainer.n * trainer.config.n_steps)
+    critic = ts.critic if trainer.critic_spec is None else None  # a privileged critic cannot be PPO's value net
+    save_sb3(out, trainer.spec, best, critic, stats, s["gamma"], s["net"], trainer.n * trainer.config.n_steps)
     return {**extra, "minutes": (time.perf_counter() - t0) / 60}
 
 
@@ -528,6 +570,12 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--timesteps", type=int, default=None, help="total environment steps (iterations × N × h)")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--horizon", type=int, default=None, help="the window's steps (divides the episode's)")
+    parser.add_argument(
+        "--critic-obs",
+        choices=("observation", "privileged"),
+        default=None,
+        help="the critic's input (default the profile's: the policy's observation); privileged: the true state",
+    )
     parser.add_argument(
         "--lqg-gain",
         default=None,
@@ -550,6 +598,8 @@ def settings_from(args) -> tuple[dict, dict]:
             if given < 1:
                 raise ValueError(f"--{key.replace('_', '-')} must be at least 1, got {given}")
             s[key] = given
+    if args.critic_obs is not None:
+        s["critic_obs"] = args.critic_obs
     if args.timesteps is not None:
         s["iterations"] = max(1, args.timesteps // (s["num_envs"] * s["horizon"]))
     if args.lqg_gain is not None:
@@ -580,6 +630,8 @@ def main(argv=None) -> int:
             settings["net"] = tuple(settings["net"])
             args.profile, args.seed = saved.get("profile", args.profile), saved.get("seed", args.seed)  # the run's
         trainer = Trainer(make_config(**env), settings)
+        if args.resume:  # a checkpoint of another version fails here, before run.json is rewritten
+            load_checkpoint(out / "checkpoint.npz", trainer, jax.eval_shape(lambda: trainer.init(args.seed)))
     except (ValueError, TypeError) as err:
         print(f"train: error: {err}", file=sys.stderr)
         return 2
