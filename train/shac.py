@@ -297,14 +297,11 @@ class Trainer:
         def body(carry, _):
             obs, env = carry
             obs, env, r, _, _ = step(self.spec, env_params, env, policy(obs))
-            out = (r * (1.0 - gamma) / ts.scale, obs)
-            return (obs, env), out if self.critic_spec is None else (
-                *out,
-                self.critic_input(params, ts.trucks, env, obs),
-            )
+            critic = () if self.critic_spec is None else (self.critic_input(params, ts.trucks, env, obs),)
+            return (obs, env), (r * (1.0 - gamma) / ts.scale, obs, *critic)
 
-        (obs, env), out = jax.lax.scan(body, (ts.obs, ts.env), None, length=n_steps)
-        return (obs, env, *out) if self.critic_spec is not None else (obs, env, *out, out[1])
+        (obs, env), (rewards, seen, *critic) = jax.lax.scan(body, (ts.obs, ts.env), None, length=n_steps)
+        return obs, env, rewards, seen, critic[0] if critic else seen
 
     def actor_loss(self, actor, params: core.EnvParams, stats, ts: TrainState):
         """The module docstring's L(θ) and what the critic's update needs."""
