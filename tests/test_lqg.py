@@ -25,16 +25,19 @@ def truck():
     return model, sys, disc, np.asarray(sys.P[seat, 2])
 
 
+_observe, _step = jax.jit(observe, static_argnums=1), jax.jit(step, static_argnums=2)  # compiled once per dtype
+
+
 def _run(sys, disc, c, road, dc_lag=0.0):
-    """A float64 run at fixed coefficients c: states, sensors at t_k-, seat q̈ at t_k-."""
+    """A float64 run at fixed coefficients c, stepped in a Python loop: states, sensors at t_k-."""
     config = SimConfig(dt=DT, damper_lag=dc_lag, velocity_tau=0.0)
     with jax.enable_x64(True):
         state = initial_state(sys, c)
         states, sensors = [state], []
         for k in range(road.shape[0] - 1):
-            o = observe(sys, config, state, road[k])
+            o = _observe(sys, config, state, road[k])
             sensors.append(np.concatenate([o.a_body, o.a_to, o.d_rel, o.v_rel]))
-            state = step(sys, disc, config, state, road[k], road[k + 1], c)
+            state = _step(sys, disc, config, state, road[k], road[k + 1], c)
             states.append(state)
     return states, np.array(sensors)
 

@@ -78,6 +78,76 @@ def test_the_plan_does_not_know_the_sensors_future_noise():
     assert not np.array_equal(np.asarray(a.noise.key), np.asarray(state.noise.key))
 
 
+def _exact_estimate(spec, state):
+    """The state with its Kalman estimate replaced by the truth: [x, u, u̇, z] and the coefficients."""
+    X, _ = state.estimate
+    truth = jnp.concatenate([state.sim.x, state.road[state.k], state.sim.udot, state.filt[0].reshape(-1)])
+    assert truth.shape == X.shape
+    return state._replace(estimate=(truth.astype(X.dtype), state.sim.c))
+
+
+def test_a_plan_from_an_exact_estimate_starts_from_the_true_state():
+    config = make_config(
+        duration=1.0,
+        observation="estimated",
+        action="lqg_residual",
+        accel_noise=1e-3,
+        accel_bias=0.02,
+        stroke_noise=1e-4,
+    )
+    _, spec, params = core.make_cached(config)
+    roads = roads_by_seed(config, [1005])
+    obs, state = core.reset(spec, params, roads.keys[0], roads.gd0[0], roads.speed[0])
+    step = jax.jit(lambda s, a: core.step(spec, params, s, a)[:2])
+    for _ in range(37):
+        obs, state = step(state, jnp.zeros(spec.n_dampers))
+    exact = _exact_estimate(spec, state)
+    got = mpc.estimated_state(spec, params, exact).sim
+    for field in ("x", "c", "udot"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(state.sim, field))
+    # the rows the simulator carries, recomputed from x, u, u̇, c (float32: the tyres' stiff terms round)
+    for field in ("qdd", "vx", "a_end"):
+        want = np.asarray(getattr(state.sim, field))
+        np.testing.assert_allclose(getattr(got, field), want, rtol=0, atol=1e-3 * np.max(np.abs(want)))
+    planned = mpc.estimated_state(spec, params, exact)
+    read, known = core.sensors(spec, params, state), core.sensors(spec, params, planned)
+    # the velocities as the sensors read them now; the errors to come from zero (biases unknown)
+    np.testing.assert_allclose(np.stack([known.v_body, known.v_to]), np.stack([read.v_body, read.v_to]), atol=1e-7)
+    assert np.any(np.asarray(state.noise.bias) != 0)
+    assert all(np.all(np.asarray(leaf) == 0) for leaf in jax.tree_util.tree_leaves(planned.noise._replace(key=0)))
+    # an estimate off the truth: the plan starts from it, its road held at the estimated road now
+    X = exact.estimate[0].at[0].add(0.01).at[2 * spec.n_dof].add(0.01)
+    off = mpc.predicting(spec, exact._replace(estimate=(X, exact.estimate[1])), params=params)
+    np.testing.assert_allclose(off.sim.x, state.sim.x.at[0].add(0.01), atol=1e-7)
+    road = np.asarray(off.road)
+    want = np.asarray(state.road[state.k]).copy()
+    want[0] += 0.01
+    np.testing.assert_allclose(road, np.broadcast_to(want, road.shape), atol=1e-7)
+
+
+def test_a_plan_from_the_estimate_reads_the_preview_from_the_estimated_road():
+    points = (0.5, 1.0, 2.0, 4.0)
+    config = make_config(duration=1.0, preview=points, observation="estimated", action="lqg_residual")
+    _, spec, params = core.make_cached(config)
+    speed, k = 10.0, 30
+    road = _ramp(spec, 0.01, spec.road_steps, speed)
+    _, state = core.reset_with_road(spec, params, road, speed)
+    state = _exact_estimate(spec, state._replace(k=jnp.asarray(k)))
+    lift = 0.02  # the estimate's road under the tyres, off the truth by 2 cm
+    state = state._replace(
+        estimate=(state.estimate[0].at[2 * spec.n_dof : 2 * spec.n_dof + spec.n_road].add(lift),) + state.estimate[1:]
+    )
+    got = np.asarray(mpc.predicting(spec, state, params=params).road)
+    front = list(spec.front)
+    rear = [i for i in range(spec.n_road) if i not in front]
+    front_seen = k + int(np.floor(max(points) / (speed * config.dt) + 1e-6))
+    np.testing.assert_allclose(got[k : front_seen + 1, front], road[k : front_seen + 1, front] + lift, atol=1e-5)
+    np.testing.assert_allclose(
+        got[: k + 1, front], np.broadcast_to(road[k, front] + lift, (k + 1, len(front))), atol=1e-5
+    )
+    np.testing.assert_allclose(got[:, rear], np.broadcast_to(road[k, rear] + lift, got[:, rear].shape), atol=1e-5)
+
+
 def test_mpc_is_never_worse_than_the_lqg_it_starts_from():
     weights = tuple(json.loads(LQG_FITTED.read_text())["lqg_weights"])
     config = make_config(

@@ -123,8 +123,9 @@ def test_latency_delays_every_reading_by_one_step():
         spec, params = core.make(dataclasses.replace(base, latency=latency))
         obs, state = core.reset(spec, params, jax.random.PRNGKey(8), 2.56e-4, 20.0)
         seen, rewards = [np.asarray(obs)], []
+        step = jax.jit(lambda st, a: core.step(spec, params, st, a))  # noqa: B023 (used in this iteration only)
         for a in actions:
-            obs, state, r, _, _ = core.step(spec, params, state, a)
+            obs, state, r, _, _ = step(state, a)
             seen.append(np.asarray(obs))
             rewards.append(float(r))
         out[latency] = np.array(seen)[:, : 6 * spec.n_dampers], np.array(rewards)

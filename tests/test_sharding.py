@@ -28,7 +28,9 @@ COMMON = textwrap.dedent(
     from vehjax import control, road, sharding
     from vehjax.simulate import SimConfig, discretize, linear_system, rollout
 
-    model = vehjax.load_model("truck48")
+    # truck48 without its stops: the sharding is the subject, and the stop-free step compiles in a
+    # third of the time (the stops batched: tests/test_bumpstop_sim.py)
+    model = vehjax.without_bump_stops(vehjax.load_model("truck48"))
     topo = model.topology
 
     def variants(n):
@@ -180,7 +182,7 @@ def test_one_device_is_a_plain_vmap(x64):
     tree = {"a": np.arange(3.0)}
     placed, n = sharding.shard_batch(tree)
     assert placed is tree and n == 3
-    model = vehjax.load_model("truck48")
+    model = vehjax.without_bump_stops(vehjax.load_model("truck48"))  # as COMMON's
     x, y = model.road_channel_positions()
     rd = np.asarray(road.iso8608_channels_batch(jax.random.split(jax.random.PRNGKey(2), 3), "C", 16.0, 0.01, 50, x, y))
     traj = sharding.simulate_batch(model.topology, model.params, rd)

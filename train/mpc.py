@@ -23,6 +23,12 @@ sensors, their present errors too; the white noise to come is drawn independentl
 LQG's design and the policies do not know), the road ahead known only as far as the truck's own
 wheels and preview have seen it: what a causal controller with a perfect observer, a perfect
 model and that information could do, against the bound's full knowledge of the road.
+
+Two settings take that knowledge away, to measure what it is worth (``docs/bench/mpc_information.py``):
+``estimated`` plans from the Kalman filter's estimate (:func:`estimated_state`) where the default
+plans from the true state, and ``nominal`` predicts with the nominal truck where the default
+predicts with the episode's own (the same on a single truck). With both the plan knows what a
+policy of the observation knows: the estimate, the preview, the nominal model.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ import numpy as np
 import optax
 
 from envs import core
+from vehjax import simulate
 
 
 class MpcSettings(NamedTuple):
@@ -44,13 +51,15 @@ class MpcSettings(NamedTuple):
     iters: int = 8  # Adam steps per plan
     lr: float = 0.1  # Adam step (residual action units)
     rear_road: bool = True  # a rear tyre's road ahead known from its front tyre's (False: held, as a front's)
+    estimated: bool = False  # plan from the Kalman filter's estimate (estimated_state), not the true state
+    nominal: bool = False  # predict with the nominal truck, not the episode's own (a fleet's)
 
 
 DEFAULT = MpcSettings()
 PREDICTION_SEED = 8608  # of the sensors' predicted white noise (independent of the episode's)
 
 
-def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True):
+def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True, now=None):
     """The episode's road (road_steps + 1, n_road) as known at step k (``state.k``). At step j a
     tyre is ``(j - k) v dt`` ahead of where it is now. As far as its track's foremost tyre has
     already been (the past, and for a rear tyre a wheelbase ahead), the true road; beyond, a point
@@ -58,8 +67,13 @@ def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = T
     linear from the height under the tyre now through the previewed points, held beyond the
     farthest), or without a preview the height under it now, held. ``rear_road=False``: every
     tyre its own foremost (a rear tyre's road ahead held at its height now, the front's
-    knowledge and preview not carried back a wheelbase)."""
+    knowledge and preview not carried back a wheelbase). ``now`` (n_road,): the height under
+    each tyre as the controller estimates it, the road known no further (the past held at it,
+    ``rear_road`` False); the preview, relative to it, as observed."""
     road, k = state.road, state.k
+    observed = core.preview(spec, state) if spec.config.preview else None  # (n_front, n_points) m
+    if now is not None:
+        road, rear_road = jnp.broadcast_to(now, road.shape), False
     lead, gap = spec.leads if rear_road else (np.arange(spec.n_road), np.zeros(spec.n_road))
     ahead = (jnp.arange(road.shape[0]) - k)[:, None] * (state.speed * spec.config.dt)  # (T, 1) m
     now = road[k, lead]  # (n_road,) the height under each channel's foremost tyre now
@@ -69,18 +83,53 @@ def predicted_road(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = T
     if not (seen.any() and previewed.any()):
         return jnp.where(ahead <= gap, road, now)
     rows = np.array([spec.front.index(i) if i in spec.front else 0 for i in lead])
-    rise = jnp.where(previewed[:, None], core.preview(spec, state)[rows][:, seen], 0.0)  # (n_road, n_seen)
+    rise = jnp.where(previewed[:, None], observed[rows][:, seen], 0.0)  # (n_road, n_seen)
     xp = jnp.asarray(np.concatenate([[0.0], points[seen]]), road.dtype)
     fp = now[:, None] + jnp.concatenate([jnp.zeros_like(now)[:, None], rise], axis=1)
     beyond = jax.vmap(jnp.interp, in_axes=(1, None, 0), out_axes=1)(ahead - gap, xp, fp)
     return jnp.where(ahead <= gap, road, beyond)
 
 
-def predicting(spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True) -> core.EnvState:
+def estimated_state(spec: core.EnvSpec, params: core.EnvParams, state: core.EnvState) -> core.EnvState:
+    r"""The state as the controller's Kalman filter knows it at t_k⁻ (``spec`` an estimating
+    environment): its estimate :math:`X_k = [x, u, \dot u, z]` taken for the simulator's state x
+    and the road slope under the tyres (u, their road, is :func:`predicted_road`'s ``now``); the
+    damper coefficients the filter expects; the accelerations and damper-end rows those give
+    (:func:`vehjax.simulate.accelerations` on ``params``' truck); the velocity estimates as the
+    sensors read them now; the sensors' errors zero (their expectation: the biases unknown). The
+    road and the cost's filter states (functions of the seat's past motion, not of the truck's
+    state) are the true state's."""
+    X, c = state.estimate
+    n, nr, sys = spec.n_dof, spec.n_road, params.sys
+    x, u, udot = X[: 2 * n], X[2 * n : 2 * n + nr], X[2 * n + nr : 2 * n + 2 * nr]
+    qdd = simulate.accelerations(sys, x, u, udot, c)
+    if spec.config.velocity_tau > 0:
+        read = core.sensors(spec, params, state)
+        v_est = jnp.stack([read.v_body, read.v_to])
+    else:
+        v_est = state.sim.v_est
+    sim = simulate.SimState(x, c, qdd, v_est, udot, params.disc.V @ x, simulate.damper_end_accelerations(sys, qdd))
+    state = state._replace(sim=sim)
+    if spec.noisy:
+        state = state._replace(noise=jax.tree_util.tree_map(jnp.zeros_like, state.noise))
+    return state
+
+
+def predicting(
+    spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True, params: core.EnvParams | None = None
+) -> core.EnvState:
     """The state a plan is predicted from: the road of :func:`predicted_road` and, with noisy
     sensors, their future errors drawn from a key of the step alone (the present errors and the
-    episode's biases are the true state's; the white noise to come is not known)."""
-    state = state._replace(road=predicted_road(spec, state, rear_road))
+    episode's biases are the true state's; the white noise to come is not known). With
+    ``params`` (the model the plan predicts with), from :func:`estimated_state` instead of the
+    true state: the road ahead from the estimated road under the tyres and the preview, a rear
+    tyre's held at it."""
+    if params is None:
+        state = state._replace(road=predicted_road(spec, state, rear_road))
+    else:
+        n, nr = spec.n_dof, spec.n_road
+        road = predicted_road(spec, state, False, state.estimate[0][2 * n : 2 * n + nr])
+        state = estimated_state(spec, params, state)._replace(road=road)
     if not spec.noisy:
         return state
     key = jax.random.fold_in(jax.random.PRNGKey(PREDICTION_SEED), state.k)
@@ -96,17 +145,20 @@ def _steps(spec, params, obs, state, plan):
     return jax.lax.scan(body, (obs, state), plan)
 
 
-def plan_cost(spec, params, obs, state, plan, tail: int, rear_road: bool = True):
+def plan_cost(spec, params, obs, state, plan, tail: int, rear_road: bool = True, estimated: bool = False):
     """J_k of the module docstring: the mean cost per step on the predicted road of the plan
-    followed by ``tail`` steps of the base controller (a zero residual)."""
+    followed by ``tail`` steps of the base controller (a zero residual), predicted with truck
+    ``params`` from the true ``state`` or (``estimated``) its Kalman estimate."""
     plan = jnp.concatenate([plan, jnp.zeros((tail, plan.shape[1]), plan.dtype)])
-    _, (r, _) = _steps(spec, params, obs, predicting(spec, state, rear_road), plan)
+    start = predicting(spec, state, rear_road, params if estimated else None)
+    _, (r, _) = _steps(spec, params, obs, start, plan)
     return -jnp.mean(r)
 
 
-def replan(spec, params, obs, state, start, settings: MpcSettings):
-    """The best plan (horizon, n_dampers) of the Adam iterates from ``start`` and the zero plan."""
-    cost = lambda p: plan_cost(spec, params, obs, state, p, settings.tail, settings.rear_road)  # noqa: E731
+def replan(spec, model, obs, state, start, settings: MpcSettings):
+    """The best plan (horizon, n_dampers) of the Adam iterates from ``start`` and the zero plan,
+    predicted with truck ``model``."""
+    cost = lambda p: plan_cost(spec, model, obs, state, p, settings.tail, settings.rear_road, settings.estimated)  # noqa: E731
     value_grad = jax.value_and_grad(cost)
     zero = jnp.zeros_like(start)
 
@@ -125,8 +177,9 @@ def replan(spec, params, obs, state, start, settings: MpcSettings):
     return jnp.where(cost(p) < best_c, p, best_p)
 
 
-def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: MpcSettings = DEFAULT):
-    """Pure: one episode from a reset's ``(obs, state)`` under the MPC; ``spec`` an
+def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: MpcSettings = DEFAULT, model=None):
+    """Pure: one episode from a reset's ``(obs, state)`` under the MPC on truck ``params``, its
+    plans predicted with truck ``model`` (default ``params``); ``spec`` an
     ``action="lqg_residual"`` environment. Returns a :class:`envs.core.Rollout` (no policy state)."""
     n, h, every = spec.config.n_steps, settings.horizon, settings.every
     if spec.config.action != "lqg_residual":
@@ -136,7 +189,7 @@ def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: Mp
 
     def segment(carry, _):
         obs, state, plan = carry
-        plan = replan(spec, params, obs, state, plan, settings)
+        plan = replan(spec, params if model is None else model, obs, state, plan, settings)
         (obs, state), (r, info) = _steps(spec, params, obs, state, plan[:every])
         shifted = jnp.concatenate([plan[every:], jnp.zeros_like(plan[:every])])
         return (obs, state, shifted), (r, info)
@@ -148,12 +201,13 @@ def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: Mp
 
 
 def episodes(spec, params, keys, gd0, speed, settings: MpcSettings = DEFAULT, trucks=None):
-    """Pure: :func:`episode` on each road (vmapped; ``trucks`` as :func:`train.common.episodes`)."""
+    """Pure: :func:`episode` on each road (vmapped; ``trucks`` as :func:`train.common.episodes`;
+    ``settings.nominal``: the plans predicted with ``params``' truck)."""
 
     def one(key, g, s, truck):
         p = params if truck is None else params._replace(**truck)
         obs, state = core.reset(spec, p, key, g, s)
-        return episode(spec, p, obs, state, settings)
+        return episode(spec, p, obs, state, settings, params if settings.nominal else None)
 
     return jax.vmap(one, in_axes=(0, 0, 0, None if trucks is None else 0))(keys, gd0, speed, trucks)
 
