@@ -230,7 +230,9 @@ def test_ppo_learns_on_the_adapter_with_warnings_as_errors():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         venv = CabRideVecEnv(num_envs=16)
-        PPO("MlpPolicy", venv, device="cpu").learn(1024)  # the issue's command (on the CPU, as SB3 advises)
+        # SB3's defaults but for the rollout's length and the epochs: two rollouts of 16 x 64 steps and
+        # their updates (the defaults' 2048-step rollout is 5120 minibatch steps of torch, minutes here)
+        PPO("MlpPolicy", venv, n_steps=64, n_epochs=2, device="cpu").learn(2048)  # on the CPU, as SB3 advises
         obs = venv.reset()
         assert obs.flags.writeable
         obs2, reward, done, infos = venv.step(np.zeros((16, 4), np.float32))

@@ -52,7 +52,7 @@ def test_window_gradient_matches_finite_differences(trainer):
     actor = shac.mlp_init(k1, (n_obs, 16, 16, n_act), last_scale=0.3)
     ts = ts._replace(target=shac.mlp_init(k2, (n_obs, 16, 16, 1)))
     loss = jax.jit(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0])
-    grad = jax.grad(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0])(actor)
+    grad = jax.jit(jax.grad(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0]))(actor)
     leaves, tree = jax.tree_util.tree_flatten(actor)
     direction = jax.tree_util.tree_unflatten(
         tree, [jax.random.normal(k, x.shape) for k, x in zip(jax.random.split(k3, len(leaves)), leaves)]

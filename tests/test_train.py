@@ -185,7 +185,10 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     run = json.loads((out / "run.json").read_text())
     assert run["env"]["observation"] == "privileged"
     assert (
-        evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--duration", "1"])
+        evaluate_main(
+            [str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--mpc-roads", "0"]
+            + ["--duration", "1"]
+        )
         == 0
     )
     result = json.loads(capsys.readouterr().out)
@@ -241,6 +244,8 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
                 "--json",
                 "--bound-iters",
                 "0",
+                "--mpc-roads",
+                "0",
                 "--duration",
                 "1",
                 "--plots",
@@ -251,7 +256,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     )
     assert np.isfinite(json.loads(capsys.readouterr().out)["controllers"]["policy"]["weighted_rms"])
     assert (plots / "bump.png").stat().st_size > 0  # the bump trace drives the policy in its own environment
-    _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=0.5)
+    _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=1.0)
     policy_spec = ctx[-1]["policy"].spec
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
     assert env["lqg_gain"] == str(FITTED)
@@ -351,7 +356,8 @@ def test_evaluate_plots_are_written(trained, tmp_path):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
     out = tmp_path / "plots"
     code = evaluate_main(
-        [str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1", "--plots", str(out)]
+        [str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--mpc-roads", "0", "--duration", "1"]
+        + ["--plots", str(out)]
     )
     assert code == 0
     for name in ("psd.png", "bump.png", "training.png"):
