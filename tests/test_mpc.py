@@ -102,14 +102,14 @@ def test_a_plan_from_an_exact_estimate_starts_from_the_true_state():
     for _ in range(37):
         obs, state = step(state, jnp.zeros(spec.n_dampers))
     exact = _exact_estimate(spec, state)
-    got = mpc.estimated_state(spec, params, exact).sim
+    planned = mpc.estimated_state(spec, params, exact)
+    got = planned.sim
     for field in ("x", "c", "udot"):
         np.testing.assert_array_equal(getattr(got, field), getattr(state.sim, field))
     # the rows the simulator carries, recomputed from x, u, u̇, c (float32: the tyres' stiff terms round)
     for field in ("qdd", "vx", "a_end"):
         want = np.asarray(getattr(state.sim, field))
         np.testing.assert_allclose(getattr(got, field), want, rtol=0, atol=1e-3 * np.max(np.abs(want)))
-    planned = mpc.estimated_state(spec, params, exact)
     read, known = core.sensors(spec, params, state), core.sensors(spec, params, planned)
     # the velocities as the sensors read them now; the errors to come from zero (biases unknown)
     np.testing.assert_allclose(np.stack([known.v_body, known.v_to]), np.stack([read.v_body, read.v_to]), atol=1e-7)
