@@ -117,7 +117,7 @@ def test_a_plan_from_an_exact_estimate_starts_from_the_true_state():
     assert all(np.all(np.asarray(leaf) == 0) for leaf in jax.tree_util.tree_leaves(planned.noise._replace(key=0)))
     # an estimate off the truth: the plan starts from it, its road held at the estimated road now
     X = exact.estimate[0].at[0].add(0.01).at[2 * spec.n_dof].add(0.01)
-    off = mpc.predicting(spec, exact._replace(estimate=(X, exact.estimate[1])), params=params)
+    off = mpc.predicting(spec, exact._replace(estimate=(X, exact.estimate[1])), estimated_with=params)
     np.testing.assert_allclose(off.sim.x, state.sim.x.at[0].add(0.01), atol=1e-7)
     road = np.asarray(off.road)
     want = np.asarray(state.road[state.k]).copy()
@@ -137,7 +137,7 @@ def test_a_plan_from_the_estimate_reads_the_preview_from_the_estimated_road():
     state = state._replace(
         estimate=(state.estimate[0].at[2 * spec.n_dof : 2 * spec.n_dof + spec.n_road].add(lift),) + state.estimate[1:]
     )
-    got = np.asarray(mpc.predicting(spec, state, params=params).road)
+    got = np.asarray(mpc.predicting(spec, state, estimated_with=params).road)
     front = list(spec.front)
     rear = [i for i in range(spec.n_road) if i not in front]
     front_seen = k + int(np.floor(max(points) / (speed * config.dt) + 1e-6))

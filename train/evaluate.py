@@ -258,6 +258,12 @@ class LearnedPolicy:
         # what its action means: a damping command, or a residual on the LQG of these weights
         self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain") if k in env}
 
+    def controller(self, config) -> Controller:
+        """The policy in its own environment: ``config``'s dynamics, roads and reward, its
+        action's meaning (``lqg_residual``: a residual on the LQG it was trained with)."""
+        _, spec, params = core.make_cached(make_config(**{**dataclasses.asdict(config), **self.action_options}))
+        return Controller(spec, params, self.policy, self.policy_params)
+
     def check(self, spec) -> None:
         """A clear error when the policy's observation does not match the environment's."""
         shape = tuple(self.algo.observation_space.shape)
@@ -334,8 +340,7 @@ def evaluate(
     acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path)
     if learned is not None:
         # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
-        _, pspec, pparams = core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))
-        acts = {"policy": Controller(pspec, pparams, learned.policy, learned.policy_params), **acts}
+        acts = {"policy": learned.controller(config), **acts}
     runs = {}
     for name, controller in acts.items():
         t0 = time.perf_counter()

@@ -116,20 +116,20 @@ def estimated_state(spec: core.EnvSpec, params: core.EnvParams, state: core.EnvS
 
 
 def predicting(
-    spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True, params: core.EnvParams | None = None
+    spec: core.EnvSpec, state: core.EnvState, rear_road: bool = True, estimated_with: core.EnvParams | None = None
 ) -> core.EnvState:
     """The state a plan is predicted from: the road of :func:`predicted_road` and, with noisy
     sensors, their future errors drawn from a key of the step alone (the present errors and the
     episode's biases are the true state's; the white noise to come is not known). With
-    ``params`` (the model the plan predicts with), from :func:`estimated_state` instead of the
-    true state: the road ahead from the estimated road under the tyres and the preview, a rear
-    tyre's held at it."""
-    if params is None:
+    ``estimated_with`` (the truck the plan predicts with), from :func:`estimated_state` instead
+    of the true state: the road ahead from the estimated road under the tyres and the preview, a
+    rear tyre's held at it."""
+    if estimated_with is None:
         state = state._replace(road=predicted_road(spec, state, rear_road))
     else:
         n, nr = spec.n_dof, spec.n_road
         road = predicted_road(spec, state, False, state.estimate[0][2 * n : 2 * n + nr])
-        state = estimated_state(spec, params, state)._replace(road=road)
+        state = estimated_state(spec, estimated_with, state)._replace(road=road)
     if not spec.noisy:
         return state
     key = jax.random.fold_in(jax.random.PRNGKey(PREDICTION_SEED), state.k)

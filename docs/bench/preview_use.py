@@ -6,16 +6,14 @@ the rest of the observation untouched: the truck still meets the real road).
 """
 
 import argparse
-import dataclasses
 import json
 import time
 
 import numpy as np
 
-from envs import core
 from envs.cabride import make_config
 from train.common import EVALUATION_SEEDS, roads_by_seed
-from train.evaluate import Controller, LearnedPolicy, run
+from train.evaluate import LearnedPolicy, run
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("policy")
@@ -25,9 +23,9 @@ learned = LearnedPolicy(args.policy)
 config = make_config(**learned.env_options)
 if not config.preview:
     raise SystemExit(f"preview_use: error: {args.policy} was trained without a preview")
-_, spec, params = core.make_cached(make_config(**{**dataclasses.asdict(config), **learned.action_options}))
+seeing = learned.controller(config)
 roads = roads_by_seed(config, list(EVALUATION_SEEDS[: args.roads]))
-n = spec.preview_size  # the observation's last block (envs.core.observation)
+n = seeing.spec.preview_size  # the observation's last block (envs.core.observation)
 
 
 def blind(policy_params, obs, state, key):
@@ -37,7 +35,7 @@ def blind(policy_params, obs, state, key):
 out = {}
 for name, policy in {"as_observed": learned.policy, "preview_zeroed": blind}.items():
     t0 = time.perf_counter()
-    aw = run(Controller(spec, params, policy, learned.policy_params), roads)["aw"]
+    aw = run(seeing._replace(policy=policy), roads)["aw"]
     out[name] = float(np.mean(np.sqrt(np.mean(np.asarray(aw, np.float64) ** 2, axis=1))))
     print(f"{name}: {out[name]:.4f} m/s² in {time.perf_counter() - t0:.0f} s", flush=True)
 print(json.dumps({"policy": args.policy, "roads": args.roads, **out}))
