@@ -133,6 +133,7 @@ def _simulate(model, road, dt, command):
     return sys, traj
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(MODELS))
 def test_stops_against_solve_ivp_with_events(name, x64):
     """At the control step dt = 0.01 s: strokes and body displacements within 1 % relative r.m.s.,
@@ -230,6 +231,7 @@ def _contact_loss():
     return loss
 
 
+@pytest.mark.slow
 def test_gradient_through_contacts_matches_finite_differences(x64):
     """The gradient (reverse mode) and the Jacobian (forward mode) against central differences."""
     loss = _contact_loss()
@@ -244,6 +246,7 @@ def test_gradient_through_contacts_matches_finite_differences(x64):
         assert float(g[i]) == pytest.approx(fd, rel=2e-3), i
 
 
+@pytest.mark.slow
 def test_implicit_contact_derivative_equals_differentiating_newton(x64, monkeypatch):
     """The stops' forces differentiated implicitly at the root (``_contact_forces``' rule) give the
     gradient that differentiating through its Newton iterations gives, where Newton converges."""
@@ -334,6 +337,7 @@ def test_cli_reports_stop_contacts_from_its_own_outputs(tmp_path, capsys):
     assert "free-stroke" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cabride_on_a_truck_with_stops(tmp_path):
     """CabRide on truck48 with asymmetric stops on its cab mounts: the stroke limits are the stops'
     clearances, the stops push back (strokes stay near them on a rough road where the stopless

@@ -114,6 +114,7 @@ def test_a_closed_pipe_ends_quietly():
     assert proc.returncode == 141 and err == b"", err
 
 
+@pytest.mark.slow
 def test_compile_cache_directory_and_switch(tmp_path):
     """``vehjax`` commands cache their compilations in $VEHJAX_CACHE_DIR; VEHJAX_COMPILE_CACHE=0
     turns that off (vehjax.compile_cache; the start-up time it saves is a benchmark row)."""

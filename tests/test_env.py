@@ -286,6 +286,7 @@ def test_vector_env_equals_single_envs():
         ended = trv
 
 
+@pytest.mark.slow
 def test_sb3_adapter_runs_ppo_under_monitor_and_normalize(tmp_path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize

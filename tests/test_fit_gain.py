@@ -75,6 +75,7 @@ def test_zero_residual_cost_is_the_lqg_episode(problem):
     assert float(cost(params.lqg["K"])) == pytest.approx(expected, rel=2e-3)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_cost_and_the_cli_writes_the_gain(tmp_path, capsys):
     K, K0, costs = fit(CONFIG, roads=2, iters=5, log=None)
     assert K.shape == K0.shape and min(costs) < costs[0] and not np.allclose(K, K0)

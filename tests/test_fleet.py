@@ -115,6 +115,7 @@ def fleet_vec():
     env.close()
 
 
+@pytest.mark.slow
 def test_vector_fleet_equals_single_envs_from_each_trucks_file(fleet_vec, fleet, truck48, tmp_path):
     """N fleet trucks in one vector env against N single environments, each built (make(), float64)
     from its truck's model file as the model writer wrote it and loaded it back: info["vehicle"]
@@ -241,6 +242,7 @@ def test_bad_fleets_are_named(truck48, doc, match):
         fleet_mod.resolve(doc, truck48, "my_fleet.toml")
 
 
+@pytest.mark.slow
 def test_named_road_sets_carry_their_trucks():
     """On a fleet a named road's truck has the road's seed (so evaluation, tuning and fitting
     trucks are as disjoint as their roads, and apart from the random draws at or above

@@ -142,6 +142,7 @@ def test_kalman_estimate_tracks_the_true_state():
         assert np.all(rel < 0.10), rel
 
 
+@pytest.mark.slow
 def test_tuned_lqg_rides_better_than_tuned_skyhook_and_the_library_rollout_agrees():
     """On held-out roads the tuned LQG beats tuned skyhook in the seat's Wk r.m.s.; and
     vehjax.simulate.rollout with control.lqg() (float64) gives the environment's LQG ride."""

@@ -5,6 +5,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from envs import core, policies
 from envs.cabride import make_config
@@ -148,6 +149,7 @@ def test_a_plan_from_the_estimate_reads_the_preview_from_the_estimated_road():
     np.testing.assert_allclose(got[:, rear], np.broadcast_to(road[k, rear] + lift, got[:, rear].shape), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_mpc_is_never_worse_than_the_lqg_it_starts_from():
     weights = tuple(json.loads(LQG_FITTED.read_text())["lqg_weights"])
     config = make_config(

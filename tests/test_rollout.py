@@ -36,6 +36,7 @@ def short():
     return spec, params, roads_by_seed(SHORT, [1000, 1001, 1002])
 
 
+@pytest.mark.slow
 def test_rollout_equals_the_python_step_loop(short):
     spec, params, roads = short
     gains = policies.gains_array(spec, {"c_sky": 5000.0})
@@ -129,6 +130,7 @@ def test_evaluate_and_the_bound_give_the_figures_before(linear_truck):
         _close(res["max_stroke_at_max_damping"][cls], value, cls)
 
 
+@pytest.mark.slow
 def test_tuning_gives_the_figures_before(linear_truck):
     from train import tune_baselines
 
@@ -143,6 +145,7 @@ def test_tuning_gives_the_figures_before(linear_truck):
             np.testing.assert_allclose(np.asarray(values), ref[key], rtol=2e-5, err_msg=f"{name}.{key}")
 
 
+@pytest.mark.slow
 def test_fit_gain_cost_and_gradient_are_the_figures_before(linear_truck):
     from train import fit_gain
 

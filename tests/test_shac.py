@@ -25,13 +25,20 @@ SETTINGS = dict(
     critic_minibatches=2,
 )
 SETTINGS.pop("env")
-# two-tenths of a second of the profiles' environment (the LQG at its design, not the fitted gain)
+# two-tenths of a second of the profiles' environment (the LQG at its design, not the fitted gain),
+# on truck48 without its stops: the trainer is the subject, and the stop-free step traces and
+# compiles faster (the gradient through the stops is checked in test_bumpstop_sim)
 CONFIG = dict(duration=0.2, observation="estimated", action="lqg_residual")
 
 
 @pytest.fixture(scope="module")
-def trainer():
-    return shac.Trainer(make_config(**CONFIG), SETTINGS)
+def config(linear_truck48):
+    return dict(CONFIG, model=linear_truck48)
+
+
+@pytest.fixture(scope="module")
+def trainer(config):
+    return shac.Trainer(make_config(**config), SETTINGS)
 
 
 def test_td_lambda_by_hand():
@@ -67,7 +74,7 @@ def test_window_gradient_matches_finite_differences(trainer):
         assert numeric == pytest.approx(analytic, rel=5e-3)
 
 
-def test_saved_policy_acts_as_the_jax_policy(trainer, tmp_path):
+def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     from stable_baselines3 import PPO
 
     from train.sb3_policy import from_sb3
@@ -111,7 +118,7 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, tmp_path):
     # the README's SB3 code, on this run (its run.json as python -m train --algo shac writes it)
     from test_readme import ROOT, blocks
 
-    (tmp_path / "run.json").write_text(json.dumps({"settings_env": CONFIG}))
+    (tmp_path / "run.json").write_text(json.dumps({"settings_env": config}))
     (snippet,) = [b["code"] for b in blocks(ROOT / "README.md") if "PPO.load(" in b["code"]]
     scope = {}
     exec(snippet.replace('"runs/shac/', f'"{tmp_path}/'), scope)
@@ -152,11 +159,11 @@ def test_resume_continues_bit_for_bit(trainer, tmp_path):
     assert (straight / "policy.zip").exists() and (interrupted / "vecnormalize.pkl").exists()
 
 
-def test_privileged_critic_reads_the_true_state(tmp_path):
+def test_privileged_critic_reads_the_true_state(config, tmp_path):
     from stable_baselines3 import PPO
 
     settings = dict(SETTINGS, critic_obs="privileged", iterations=2)
-    trainer = shac.Trainer(make_config(**CONFIG), settings)
+    trainer = shac.Trainer(make_config(**config), settings)
     ts, stats = trainer.init(0)
     ts, _ = trainer.step(ts, stats)
     seen = trainer.critic_input(trainer.params, ts.trucks, ts.env, ts.obs)
@@ -172,7 +179,7 @@ def test_privileged_critic_reads_the_true_state(tmp_path):
     algo = PPO.load(str(tmp_path / "policy.zip"), device="cpu")
     assert algo.observation_space.shape == (trainer.spec.obs_size,)
     with pytest.raises(ValueError, match="critic_obs"):
-        shac.Trainer(make_config(**CONFIG), dict(SETTINGS, critic_obs="true"))
+        shac.Trainer(make_config(**config), dict(SETTINGS, critic_obs="true"))
     # a checkpoint of another version's state (one array fewer, as before the critic's statistics)
     # is named, not read into the wrong arrays
     with np.load(tmp_path / "checkpoint.npz") as data:

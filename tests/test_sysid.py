@@ -240,6 +240,7 @@ def test_prediction_follows_a_changed_semi_active_damping(mini):
 # Exact Jacobians
 
 
+@pytest.mark.slow
 def test_jacobian_matches_finite_differences(mini):
     data = make_time_data(mini, 2, duration=2.0)
     free = [
@@ -313,6 +314,7 @@ def test_mini_fit_recovers_and_reports(mini):
     assert sysid.predict(res.model, data).shape == data.values.shape
 
 
+@pytest.mark.slow
 def test_sandwich_covariance_weights_a_noisier_channel(mini):
     """With one channel five times noisier (relative to its r.m.s.) than the others, pooled
     s² (JᵀJ)⁻¹ would be wrong; the sandwich gives standard errors that match the scatter of the
@@ -332,6 +334,7 @@ def test_sandwich_covariance_weights_a_noisier_channel(mini):
     assert np.all((0.5 < ratio) & (ratio < 1.8)), ratio
 
 
+@pytest.mark.slow
 def test_unidentifiable_parameter_gets_its_warning(mini):
     # the same road under every tyre at once: bounce and pitch only, nothing moves sideways, and a
     # change of the cab's mass keeps it so: no channel responds to the lateral dampings at all
@@ -357,6 +360,7 @@ def test_unidentifiable_parameter_gets_its_warning(mini):
     assert not any(w.startswith("not identifiable") for w in res.warnings) and res.stderr[4] < 0.5 * res.value[4]
 
 
+@pytest.mark.slow
 def test_parameters_acting_only_together_are_flagged(tmp_path):
     """Two mounts at the same point along the same axes: only their sum is identifiable."""
     doc = mini_doc()

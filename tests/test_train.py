@@ -125,6 +125,7 @@ def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     assert DEFAULT_OUT.exists()  # the tuned baselines ship with the repo
     code = evaluate_main(
@@ -176,6 +177,7 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
 
+@pytest.mark.slow
 def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     """``--observation privileged`` (the diagnostic) trains (the LQG teacher reads its sensor
     blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
@@ -200,6 +202,7 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
     assert err.startswith("evaluate: error:") and "observation='full'" in err and "\n" not in err
 
 
+@pytest.mark.slow
 def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, capsys):
     """``--action lqg_residual`` (the profiles' default) trains a residual on the LQG with the gain
     fitted by train.fit_gain (its file and its design weights, ``teacher_gains``, recorded in
@@ -352,6 +355,7 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     assert len({tuple(s) for s in severities}) == 3  # the episodes had different roads
 
 
+@pytest.mark.slow
 def test_evaluate_plots_are_written(trained, tmp_path):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
     out = tmp_path / "plots"
