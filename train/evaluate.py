@@ -197,11 +197,16 @@ def _tanh_schedule(z, obs, k, key):
     return jnp.tanh(z[k]), k + 1
 
 
+def weighted_rms(aw):
+    """Per-road r.m.s. (m/s²) of the seat's weighted accelerations ``aw`` (roads, steps)."""
+    return np.sqrt(np.mean(aw**2, axis=1))
+
+
 def summarise(run, limits, dt):
     """Per-road metrics of one controller's episodes; ``limits`` (2, n_dampers) the strokes'
     [compression, rebound] limits (m, ``EnvParams.stroke_limits``)."""
     aw, stroke, reward = run["aw"], run["stroke"], run["reward"]
-    rms = np.sqrt(np.mean(aw**2, axis=1))
+    rms = weighted_rms(aw)
     s = np.abs(stroke)
     return {
         "weighted_rms": rms,

@@ -37,6 +37,6 @@ out = {}
 for name in args.only:
     t0 = time.perf_counter()
     aw = evaluate.mpc_episodes(config, roads, fitted, SETTINGS[name])["aw"]
-    out[name] = float(np.mean(np.sqrt(np.mean(aw**2, axis=1))))
+    out[name] = float(np.mean(evaluate.weighted_rms(aw)))
     print(f"mpc ({name}): {out[name]:.4f} m/s² in {time.perf_counter() - t0:.0f} s", flush=True)
 print(json.dumps({"env": args.env, "roads": args.roads, **out}))

@@ -13,7 +13,7 @@ import numpy as np
 
 from envs.cabride import make_config
 from train.common import EVALUATION_SEEDS, roads_by_seed
-from train.evaluate import LearnedPolicy, run
+from train.evaluate import LearnedPolicy, run, weighted_rms
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("policy")
@@ -36,6 +36,6 @@ out = {}
 for name, policy in {"as_observed": learned.policy, "preview_zeroed": blind}.items():
     t0 = time.perf_counter()
     aw = run(seeing._replace(policy=policy), roads)["aw"]
-    out[name] = float(np.mean(np.sqrt(np.mean(np.asarray(aw, np.float64) ** 2, axis=1))))
+    out[name] = float(np.mean(weighted_rms(np.asarray(aw, np.float64))))
     print(f"{name}: {out[name]:.4f} m/s² in {time.perf_counter() - t0:.0f} s", flush=True)
 print(json.dumps({"policy": args.policy, "roads": args.roads, **out}))
