@@ -19,7 +19,11 @@ designed with cost weights ``lqg_weights`` (stroke, force; default 0.3/0.3, not 
 ``python -m train`` passes the tuned ``teacher_gains``), or with the gain fitted to the clipped
 closed loop in the ``train.fit_gain`` file ``lqg_gain``; a zero action drives the LQG controller,
 so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
-range the residual reaches only the middle. The observation's previous-action block is the applied action.
+range the residual reaches only the middle. ``action="lqg_preview_residual"`` (with ``preview``) adds
+the residual to the preview LQ controller's command instead (:func:`envs.policies.lqg_preview`:
+the LQG's with the previewed road fed forward through preview gains ``Kw``, the design's or, with
+``lqg_gain``, those ``python -m train.fit_gain --preview`` fitted), the front slopes it has passed
+carried in ``EnvState.preview_past``. The observation's previous-action block is the applied action.
 
 Observation (``observation="sensors"``, float32), for each semi-active damper j (file order), in
 blocks of n_dampers, each scaled to order one:
@@ -201,7 +205,7 @@ class CabRideConfig:
     history: int = 0  # previous steps' signal blocks appended to the observation
     action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
-    lqg_gain: str = ""  # a train.fit_gain JSON file: its K replaces the regulator's (read once per config)
+    lqg_gain: str = ""  # a train.fit_gain JSON file: its K (and Kw, lqg_preview_residual) replace the design's
     fleet: str = ""  # "" (the model itself), "default" (the preset's fleet) or a fleet file: a truck per episode
     accel_noise: float = 0.0  # (m/s²)/√Hz, one-sided density of each accelerometer's white noise
     accel_bias: float = 0.0  # m/s², r.m.s. of each accelerometer's bias (drawn per episode)
@@ -293,6 +297,12 @@ class EnvSpec:
         return self.steps_to_cover(max(c.preview) + self.wheelbase)
 
     @property
+    def preview_memory(self) -> int:
+        """Steps of the front tyres' past slopes the rear tyres still have to meet (lowest speed):
+        what a preview controller remembers (:func:`road_ahead_slopes`' ``past``)."""
+        return self.steps_to_cover(self.wheelbase) + 2
+
+    @property
     def wheelbase(self) -> float:
         """m, from the foremost road channel to the rearmost."""
         return max(self.x_tyre) - min(self.x_tyre)
@@ -351,6 +361,7 @@ class EnvState(NamedTuple):
     peak_stop_force: jnp.ndarray  # (n_stops,) N, the largest |stop force| so far
     noise: tuple = ()  # with sensor noise: its SensorNoise, else ()
     delayed: tuple = ()  # with latency: the sensors' Observation read one step before, else ()
+    preview_past: tuple = ()  # with action="lqg_preview_residual": the front slopes passed (preview_memory, n_front)
 
 
 class SensorNoise(NamedTuple):
@@ -365,14 +376,15 @@ class SensorNoise(NamedTuple):
     preview: jnp.ndarray  # (n_front, n_points) m, the previewed heights' noise now
 
 
-def load_lqg_gain(path: str, shape: tuple) -> np.ndarray:
-    """The gain ``K`` (float64) of a ``python -m train.fit_gain`` JSON file, checked against ``shape``."""
+def load_lqg_gain(path: str, shape: tuple, name: str = "K") -> np.ndarray:
+    """The gain ``name`` (float64; ``"K"``, or a preview fit's ``"Kw"``) of a ``python -m
+    train.fit_gain`` JSON file, checked against ``shape``."""
     try:
-        K = np.asarray(json.loads(Path(path).read_text())["K"], np.float64)
+        K = np.asarray(json.loads(Path(path).read_text())[name], np.float64)
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a train.fit_gain gain file ({type(err).__name__}: {err})") from None
     if K.shape != tuple(shape) or not np.all(np.isfinite(K)):
-        raise ValueError(f"{path}: K must be finite with shape {tuple(shape)} (this model's LQG), got {K.shape}")
+        raise ValueError(f"{path}: {name} must be finite with shape {tuple(shape)} (this model's LQG), got {K.shape}")
     return K
 
 
@@ -401,9 +413,11 @@ def validate(config: CabRideConfig, model: vehjax.Model) -> None:
         raise ValueError(f"action must be one of {', '.join(map(repr, ACTIONS))}, got {config.action!r}")
     if ACTIONS[config.action].estimated and not OBSERVATIONS[config.observation].estimated:
         raise ValueError(
-            f"action='lqg_residual' adds to the LQG command, which needs observation='estimated' (its Kalman filter), "
-            f"got observation={config.observation!r}"
+            f"action={config.action!r} adds to the LQG command, which needs observation='estimated' (its Kalman "
+            f"filter), got observation={config.observation!r}"
         )
+    if config.action == "lqg_preview_residual" and not config.preview:
+        raise ValueError("action='lqg_preview_residual' feeds the previewed road forward: it needs preview (distances)")
     weights = config.lqg_weights
     if not (isinstance(weights, tuple) and len(weights) == 2 and all(_finite_nonneg(w) for w in weights)):
         raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {weights!r}")
@@ -454,9 +468,6 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         a_ref = frf.road_weighted_rms(
             model, f"{config.seat}.az", 60 * KMH, "C", dt=config.dt, f_hz=np.geomspace(0.1, 80.0, 1500)
         )
-        lqg = design_lqg(config, model, a_ref) if _estimates(config) else {}
-        if config.lqg_gain:
-            lqg["K"] = load_lqg_gain(config.lqg_gain, lqg["K"].shape)
     n = topo.n_dof
     rot = np.zeros((2, n))
     rot[0, 6 * body + 3] = rot[1, 6 * body + 4] = 1.0
@@ -473,6 +484,14 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         topology=topo,
         seat_index=seat,
     )
+    lqg = {}
+    if _estimates(config):
+        preview_gains = config.action == "lqg_preview_residual"  # the preview LQ controller's Kw too
+        with jax.enable_x64(True):
+            lqg = design_lqg(config, model, a_ref, preview_steps=spec.preview_horizon if preview_gains else 0)
+        for name in ("K", "Kw") if preview_gains else ("K",):
+            if config.lqg_gain:
+                lqg[name] = load_lqg_gain(config.lqg_gain, lqg[name].shape, name)
     params = EnvParams(
         **truck,
         rot_rows=jnp.asarray(rot, jnp.float32),
@@ -707,6 +726,38 @@ def preview(spec: EnvSpec, state: EnvState):
     return h + state.noise.preview if spec.noisy else h
 
 
+def road_ahead_slopes(spec: EnvSpec, heights, speed, past):
+    r"""The road slopes (horizon, n_road) m/s of the coming ``spec.preview_horizon`` steps as a
+    preview controller knows them from the previewed ``heights`` (n_front, n_points) m (as
+    :func:`preview` gives them) at ``speed`` m/s: the front tyres' from the previewed heights
+    (linear between the points, the tyre's own now at 0; 0 beyond the farthest point: unknown,
+    its mean), every other tyre's the front tyre's on its wheel track (:attr:`EnvSpec.leads`) its
+    distance behind / v later (from the preview ahead, from ``past``, the front slopes already
+    passed (``spec.preview_memory``, n_front) newest first, behind; a track without a front tyre:
+    0). Returns ``(slopes, front slopes of this step)``: ``past`` one step on is the second
+    prepended to ``past[:-1]``."""
+    c = spec.config
+    n_front, H, dt = len(spec.front), spec.preview_horizon, c.dt
+    points = np.concatenate([[0.0], np.asarray(c.preview, np.float64)])
+    heights = jnp.concatenate([jnp.zeros((n_front, 1), heights.dtype), heights], axis=1)
+    s = jnp.arange(H + 1) * speed * dt
+    h = jax.vmap(lambda hp: jnp.interp(s, jnp.asarray(points, heights.dtype), hp))(heights)
+    ahead = jnp.where(s[1:] <= points[-1] * (1 + 1e-6), (h[:, 1:] - h[:, :-1]) / dt, 0.0)  # (n_front, H)
+    memory = past.shape[0]
+    series = jnp.concatenate([past[::-1].T, ahead], axis=1)  # (n_front, memory + H): steps -memory … H - 1
+    known = points[-1] / (speed * dt)  # steps the preview reaches
+    cols = []
+    for lead, gap in zip(*spec.leads):
+        if lead not in spec.front:  # a wheel track the preview does not show: its road to come unknown
+            cols.append(jnp.zeros(H, heights.dtype))
+            continue
+        f = spec.front.index(lead)
+        t = jnp.arange(H) - float(gap) / (speed * dt)
+        w = jnp.interp(t + memory, jnp.arange(memory + H, dtype=heights.dtype), series[f])
+        cols.append(jnp.where(t < known - 1, w, 0.0))
+    return jnp.stack(cols, axis=1), ahead[:, 0]
+
+
 def _sensor_blocks(spec, params, state):
     o = sensors(spec, params, state)
     return [
@@ -781,9 +832,25 @@ def _lqg_residual(spec, params, state, action):
     return damping_to_action(params, command) + action
 
 
+def _preview_slopes(spec, state):
+    """The preview LQ controller's road slopes to come (:func:`road_ahead_slopes`) and this
+    step's front slopes, from the preview as observed and the front slopes passed."""
+    return road_ahead_slopes(spec, preview(spec, state), state.speed, state.preview_past)
+
+
+def _lqg_preview_residual(spec, params, state, action):
+    """The agent's action added to the preview LQ controller's command from the current estimate
+    and the road ahead as previewed (:func:`envs.policies.lqg_preview`'s law, its gains
+    ``params.lqg``'s ``K`` and ``Kw``)."""
+    slopes, _ = _preview_slopes(spec, state)
+    command = control.lqg_command(params.lqg, sensors(spec, params, state), state.estimate[0], slopes)
+    return damping_to_action(params, command) + action
+
+
 ACTIONS = {
     "damping": ActionKind(lambda spec, params, state, action: action),
     "lqg_residual": ActionKind(_lqg_residual, estimated=True),
+    "lqg_preview_residual": ActionKind(_lqg_preview_residual, estimated=True),
 }
 
 
@@ -869,6 +936,8 @@ def reset_with_road(spec: EnvSpec, params: EnvParams, road, speed, noise_key=Non
         state = state._replace(delayed=_reading(spec, params, state))
     if spec.estimates:
         state = state._replace(estimate=_estimate_init(spec, params, state))
+    if spec.config.action == "lqg_preview_residual":
+        state = state._replace(preview_past=jnp.zeros((spec.preview_memory, len(spec.front)), jnp.float32))
     return observation(spec, params, state), state
 
 
@@ -945,6 +1014,9 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     )
     if spec.estimates:
         new = new._replace(estimate=_estimate_update(spec, params, state, new, command))
+    if config.action == "lqg_preview_residual":
+        now = _preview_slopes(spec, state)[1]
+        new = new._replace(preview_past=jnp.concatenate([now[None], state.preview_past[:-1]]))
     truncated = (k + 1 >= config.n_steps) | diverged
     info = StepInfo(az, stroke, force, jnp.sqrt(sum_aw2 / (k + 1)), diverged, seat_acc, new.last_action, stop_force)
     return observation(spec, params, new), new, r.astype(jnp.float32), truncated, info

@@ -114,42 +114,11 @@ def lqg_init(spec, lqg_arrays: dict):
     return control.lqg().init(lqg_arrays, spec.n_dampers)
 
 
-def preview_memory(spec) -> int:
-    """Steps of the front tyres' past slopes the rear tyres still have to meet (lowest speed)."""
-    return spec.steps_to_cover(spec.wheelbase) + 2
-
-
 def preview_slopes(spec: core.EnvSpec, obs, past):
-    r"""The road slopes (horizon, n_road) m/s of the coming ``spec.preview_horizon`` steps as a
-    preview controller knows them from observation ``obs`` (with ``preview``): the front tyres'
-    from the previewed heights (linear between the points, the tyre's own now at 0; 0 beyond the
-    farthest point: unknown, its mean), every other tyre's the front tyre's on its wheel track
-    (:attr:`envs.core.EnvSpec.leads`) its distance behind / v later (from the preview ahead, from
-    ``past``, the front slopes already passed (memory, n_front) newest first, behind; a track
-    without a front tyre: 0). Returns ``(slopes, front slope of this step)``."""
-    c = spec.config
-    front = np.asarray(spec.front)
-    n_front, H, dt = len(front), spec.preview_horizon, c.dt
-    points = np.concatenate([[0.0], np.asarray(c.preview, np.float64)])
-    heights = obs[-spec.preview_size :].reshape(n_front, len(c.preview)) * core.ROAD_SCALE
-    heights = jnp.concatenate([jnp.zeros((n_front, 1), heights.dtype), heights], axis=1)
-    v = obs[spec.frame_size + spec.n_dampers] * core.SPEED_SCALE
-    s = jnp.arange(H + 1) * v * dt
-    h = jax.vmap(lambda hp: jnp.interp(s, jnp.asarray(points, heights.dtype), hp))(heights)
-    ahead = jnp.where(s[1:] <= points[-1] * (1 + 1e-6), (h[:, 1:] - h[:, :-1]) / dt, 0.0)  # (n_front, H)
-    memory = past.shape[0]
-    series = jnp.concatenate([past[::-1].T, ahead], axis=1)  # (n_front, memory + H): steps -memory … H - 1
-    known = points[-1] / (v * dt)  # steps the preview reaches
-    cols = []
-    for lead, gap in zip(*spec.leads):
-        if lead not in spec.front:  # a wheel track the preview does not show: its road to come unknown
-            cols.append(jnp.zeros(H, heights.dtype))
-            continue
-        f = spec.front.index(lead)
-        t = jnp.arange(H) - float(gap) / (v * dt)
-        w = jnp.interp(t + memory, jnp.arange(memory + H, dtype=heights.dtype), series[f])
-        cols.append(jnp.where(t < known - 1, w, 0.0))
-    return jnp.stack(cols, axis=1), ahead[:, 0]
+    """:func:`envs.core.road_ahead_slopes` from observation ``obs`` (with ``preview``): the
+    previewed heights and the speed it shows. Returns ``(slopes, front slopes of this step)``."""
+    heights = obs[-spec.preview_size :].reshape(len(spec.front), len(spec.config.preview)) * core.ROAD_SCALE
+    return core.road_ahead_slopes(spec, heights, obs[spec.frame_size + spec.n_dampers] * core.SPEED_SCALE, past)
 
 
 def lqg_preview(spec, params):
@@ -176,7 +145,7 @@ def lqg_preview(spec, params):
 
 def lqg_preview_init(spec, arrays: dict):
     """The preview LQ controller's state at an episode's start: its Kalman filter's, and no past slopes."""
-    return lqg_init(spec, arrays), jnp.zeros((preview_memory(spec), len(spec.front)), jnp.float32)
+    return lqg_init(spec, arrays), jnp.zeros((spec.preview_memory, len(spec.front)), jnp.float32)
 
 
 def open_loop(actions, obs, k, key):

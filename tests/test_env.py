@@ -1,8 +1,11 @@
 """CabRide-v0: checkers, determinism, vector env = single envs, SB3 adapter, errors, divergence, render."""
 
+import json
 import warnings
 
 import gymnasium as gym
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -222,6 +225,69 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
     for bad in ((0.3, -1.0), 0.3, ("a", 1.0)):
         with pytest.raises(ValueError, match="lqg_weights"):
             gym.make("CabRide-v0", observation="estimated", lqg_weights=bad)
+
+
+def test_lqg_preview_residual_adds_to_the_preview_lq_command(tmp_path):
+    """``action="lqg_preview_residual"``: a zero residual applies the preview LQ controller's law
+    (``envs.policies.lqg_preview``: its command from the environment's estimate, the slopes of
+    the preview as observed and the front slopes passed), noisy sensors and preview included;
+    the episode is the one that controller, running its own filter and past slopes on the
+    observations, drives (its rewards; the actions step by step agree but where a damper's
+    relative velocity is near zero, the clipped-optimal law's 1/v amplifies the two filters'
+    rounding); a residual adds to the command, the sum clipped; the gains of an ``lqg_gain``
+    file (K and Kw) replace the design's; without a preview, or with a file without Kw, a clear
+    error."""
+    from envs.policies import decode, lqg_params, lqg_preview, lqg_preview_init, preview_slopes
+    from vehjax import control
+
+    weights = (0.42, 0.22)
+    options = dict(observation="estimated", action="lqg_preview_residual", lqg_weights=weights, fleet="", **SHORT)
+    env = gym.make("CabRidePreview-v0", **options)  # (the nominal truck: the law's damper ranges are the episode's)
+    spec, params = env.unwrapped.core_spec, env.unwrapped.params
+    arrays = lqg_params(spec, params, {"stroke_weight": weights[0], "force_weight": weights[1]}, preview=True)
+    np.testing.assert_allclose(np.asarray(params.lqg["Kw"]), np.asarray(arrays["Kw"]), rtol=1e-4, atol=1e-6)
+
+    @jax.jit
+    def law(obs, st):  # the preview LQ controller's command from the environment's estimate
+        slopes, _ = preview_slopes(spec, obs, st.preview_past)
+        command = control.lqg_command(params.lqg, decode(spec, params, obs), st.estimate[0], slopes)
+        return core.damping_to_action(params, command)
+
+    policy = jax.jit(lambda o, st: lqg_preview(spec, params)(arrays, o, st, None))
+    state = lqg_preview_init(spec, arrays)
+    obs, _ = env.reset(seed=7)
+    plain = gym.make("CabRidePreview-v0", observation="estimated", fleet="", **SHORT)
+    obs_plain, _ = plain.reset(seed=7)
+    rewards, rewards_plain = [], []
+    for _ in range(spec.config.n_steps):
+        expected = np.clip(np.asarray(law(jnp.asarray(obs), env.unwrapped.state)), -1, 1)
+        obs, r, *_ = env.step(np.zeros(spec.n_dampers, np.float32))
+        np.testing.assert_allclose(obs[spec.frame_size : spec.frame_size + spec.n_dampers], expected, atol=2e-4)
+        action, state = policy(jnp.asarray(obs_plain), state)
+        obs_plain, r_plain, *_ = plain.step(np.asarray(action))
+        rewards.append(r)
+        rewards_plain.append(r_plain)
+    np.testing.assert_allclose(np.asarray(state[1]), np.asarray(env.unwrapped.state.preview_past), atol=1e-6)
+    assert np.max(np.abs(np.asarray(state[1]))) > 0  # the past slopes were carried
+    assert np.mean(rewards) == pytest.approx(np.mean(rewards_plain), rel=2e-3)
+    base = core.ACTIONS["lqg_preview_residual"].apply
+    st = env.unwrapped.state
+    residual = np.array([0.9, -0.9, 0.3, -0.3], np.float32)[: spec.n_dampers]
+    expected = np.clip(np.asarray(base(spec, params, st, jnp.asarray(residual))), -1, 1)
+    obs, *_ = env.step(residual)
+    np.testing.assert_allclose(obs[spec.frame_size : spec.frame_size + spec.n_dampers], expected, atol=1e-6)
+    gains = tmp_path / "gains.json"
+    K, Kw = 1.5 * np.asarray(arrays["K"]), 0.5 * np.asarray(arrays["Kw"])
+    gains.write_text(json.dumps({"K": K.tolist(), "Kw": Kw.tolist(), "lqg_weights": list(weights)}))
+    fitted = gym.make("CabRidePreview-v0", lqg_gain=str(gains), **options).unwrapped.params
+    np.testing.assert_allclose(np.asarray(fitted.lqg["K"]), K, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(fitted.lqg["Kw"]), Kw, rtol=1e-6)
+    with pytest.raises(ValueError, match="lqg_preview_residual' feeds the previewed road forward: it needs preview"):
+        gym.make("CabRide-v0", **options)
+    k_only = tmp_path / "k_only.json"  # (another path: environments are built once per config)
+    k_only.write_text(json.dumps({"K": K.tolist(), "lqg_weights": list(weights)}))
+    with pytest.raises(ValueError, match="k_only.json: not a train.fit_gain gain file .KeyError: 'Kw'"):
+        gym.make("CabRidePreview-v0", lqg_gain=str(k_only), **options)
 
 
 def test_lqg_gain_file_replaces_the_regulator_gain(tmp_path):

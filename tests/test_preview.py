@@ -77,7 +77,7 @@ def test_preview_slopes_are_the_roads_coming_slopes():
     state = state._replace(k=jnp.asarray(k, jnp.int32))
     obs = core.observation(spec, params, state)
     slope = np.diff(road, axis=0) / 0.01  # slope[i]: over step i
-    memory = policies.preview_memory(spec)
+    memory = spec.preview_memory
     past = jnp.asarray(slope[k - 1 : k - 1 - memory : -1, :2], jnp.float32)  # newest first
     slopes, now = policies.preview_slopes(spec, obs, past)
     slopes = np.asarray(slopes)

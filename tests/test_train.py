@@ -133,7 +133,9 @@ def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
     )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out["controllers"]) == set(CONTROLLERS) - {"lqg_preview"} and len(out["roads"]) == 3  # no preview
+    assert (
+        set(out["controllers"]) == set(CONTROLLERS) - {"lqg_preview", "lqg_preview_fitted"} and len(out["roads"]) == 3
+    )  # no preview
     for c in out["controllers"].values():
         keys = ("weighted_rms", "change_vs_nominal", "change_vs_tuned", "vdv", "max_stroke", "time_over_limit")
         for key in (*keys, "per_road"):

@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     compile_cache.enable()
-    from .common import fitted_weights, teacher_lqg_weights, variant_files
+    from .common import fitted_gain_file, fitted_weights, teacher_lqg_weights
 
     profile = dict(PROFILES[args.profile])
     if args.timesteps is not None:
@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
     if profile["env"].get("lqg_gain") == "fitted":  # the variant's (on a fleet: fitted across its trucks)
-        profile["env"]["lqg_gain"] = str(variant_files(bool(profile["env"].get("fleet")))[1])
+        profile["env"]["lqg_gain"] = str(fitted_gain_file(profile["env"]))
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)

@@ -36,6 +36,7 @@ TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baseline
 LQG_FITTED = HERE / "lqg_fitted.json"  # python -m train.fit_gain
 FLEET_BASELINES = HERE / "tuned_baselines_fleet.json"  # python -m train.tune_baselines --env CabRideFleet-v0
 LQG_FITTED_FLEET = HERE / "lqg_fitted_fleet.json"  # python -m train.fit_gain --env CabRideFleet-v0
+LQG_PREVIEW_FITTED = HERE / "lqg_preview_fitted.json"  # python -m train.fit_gain --env CabRidePreview-v0 --preview
 
 EVALUATION_SEEDS = range(1000, 10_000)
 TUNING_SEEDS = range(10_000, 20_000)
@@ -118,6 +119,15 @@ def variant_files(fleet: bool) -> tuple[Path, Path]:
     """``(tuned baselines, fitted LQG gain)`` files for an environment with or without a fleet:
     the default fleet's (tuned and fitted over its trucks) on any fleet, else CabRide-v0's."""
     return (FLEET_BASELINES, LQG_FITTED_FLEET) if fleet else (TUNED_BASELINES, LQG_FITTED)
+
+
+def fitted_gain_file(env: dict) -> Path:
+    """The shipped ``python -m train.fit_gain`` file a residual on the environment ``env`` (CabRide
+    kwargs) adds to: with ``action="lqg_preview_residual"`` the preview LQ controller's gains,
+    else the LQG's fitted on the variant (across the fleet's trucks on a fleet)."""
+    if env.get("action") == "lqg_preview_residual":
+        return LQG_PREVIEW_FITTED
+    return variant_files(bool(env.get("fleet")))[1]
 
 
 def fitted_weights(path) -> tuple[float, float]:

@@ -16,7 +16,10 @@ reward: what ``python -m train`` imitates, or adds its residual to), ``lqg_fitte
 its gain fitted to the clipped closed loop through the differentiable simulator,
 ``python -m train.fit_gain``, when ``train/lqg_fitted.json`` exists), on an environment with
 ``preview`` ``lqg_preview`` (the preview LQ controller: ``lqg_tuned``'s design with the previewed
-road, and the rear tyres' road a wheelbase later, fed forward, :func:`envs.policies.lqg_preview`)
+road, and the rear tyres' road a wheelbase later, fed forward, :func:`envs.policies.lqg_preview`),
+``lqg_preview_fitted`` (that controller from ``lqg_fitted``'s design, its feedback and preview gains
+fitted to the clipped closed loop, ``python -m train.fit_gain --preview``, when
+``train/lqg_preview_fitted.json`` exists),
 ``mpc`` (on the first ``--mpc-roads`` roads, default 9: every class and speed of the default seeds;
 :mod:`train.mpc`: receding-horizon optimisation of a residual on ``lqg_fitted`` through the
 simulator from the true state and the road as far as the truck's wheels and the variant's preview
@@ -69,6 +72,7 @@ from . import mpc
 from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
+    LQG_PREVIEW_FITTED,
     Roads,
     fitted_weights,
     roads_by_seed,
@@ -92,6 +96,7 @@ CONTROLLERS = (
     "lqg_teacher",
     "lqg_fitted",
     "lqg_preview",
+    "lqg_preview_fitted",
     "mpc",
     "bound",
 )
@@ -279,8 +284,8 @@ class LearnedPolicy:
             )
 
 
-def controllers(spec, params, tuned: dict, fitted_path=None) -> dict[str, Controller]:
-    """The reference controllers of the module docstring (all but ``policy`` and ``bound``)."""
+def controllers(spec, params, tuned: dict, fitted_path=None, preview_fitted_path=None) -> dict[str, Controller]:
+    """The reference controllers of the module docstring (all but ``policy``, ``mpc`` and ``bound``)."""
     reference = {name: policies.reference(spec, params, name) for name in policies.NAMES}
 
     def gains(g):
@@ -308,12 +313,24 @@ def controllers(spec, params, tuned: dict, fitted_path=None) -> dict[str, Contro
         if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
             out["lqg_teacher"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
     if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped loop
-        fitted = json.loads(Path(fitted_path).read_text())
-        weights = {"stroke_weight": fitted["lqg_weights"][0], "force_weight": fitted["lqg_weights"][1]}
-        design = policies.lqg_params(spec, params, weights)
-        K = jnp.asarray(core.load_lqg_gain(fitted_path, design["K"].shape), jnp.float32)
-        out["lqg_fitted"] = lqg_controller({**design, "K": K})
+        out["lqg_fitted"] = lqg_controller(fitted_arrays(spec, params, fitted_path))
+    if spec.config.preview and preview_fitted_path is not None and Path(preview_fitted_path).exists():
+        arrays = fitted_arrays(spec, params, preview_fitted_path, preview=True)  # fit_gain --preview: K and Kw
+        out["lqg_preview_fitted"] = Controller(
+            spec, params, policies.lqg_preview(spec, params), arrays, policies.lqg_preview_init(spec, arrays)
+        )
     return out
+
+
+def fitted_arrays(spec, params, path, preview: bool = False) -> dict:
+    """The LQG's arrays (with ``preview`` the preview LQ controller's) of the design a ``python -m
+    train.fit_gain`` file was fitted from, its fitted gains (``K``; with ``preview`` and ``Kw``) in
+    place of the design's; a ``ValueError`` naming the file if they do not fit this environment."""
+    lqg_weights = fitted_weights(path)
+    weights = {"stroke_weight": lqg_weights[0], "force_weight": lqg_weights[1]}
+    design = policies.lqg_params(spec, params, weights, preview=preview)
+    names = ("K", "Kw") if preview else ("K",)
+    return {**design, **{k: jnp.asarray(core.load_lqg_gain(path, design[k].shape, k), jnp.float32) for k in names}}
 
 
 def evaluate(
@@ -327,6 +344,7 @@ def evaluate(
     model=None,
     env_id=None,
     mpc_roads=0,
+    preview_fitted_path=None,
 ):
     learned = LearnedPolicy(policy_path) if policy_path is not None else None
     options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
@@ -339,10 +357,11 @@ def evaluate(
     defaults = variant_files(bool(config.fleet))  # (unless given: the variant's tuned and fitted files)
     baselines_path = defaults[0] if baselines_path is None else baselines_path
     fitted_path = defaults[1] if fitted_path is None else fitted_path
+    preview_fitted_path = LQG_PREVIEW_FITTED if preview_fitted_path is None else preview_fitted_path
     if learned is not None:
         learned.check(spec)  # (the action options do not change the observation)
     roads = roads_by_seed(config, seeds_in(seeds, EVALUATION_SEEDS, "evaluation"))
-    acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path)
+    acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path, preview_fitted_path)
     if learned is not None:
         # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
         acts = {"policy": learned.controller(config), **acts}
@@ -603,6 +622,12 @@ def main(argv=None) -> int:
         help="LQG gain from python -m train.fit_gain (lqg_fitted; absent: no row; default: the environment's, "
         "train/lqg_fitted.json or on a fleet train/lqg_fitted_fleet.json)",
     )
+    parser.add_argument(
+        "--preview-fitted",
+        default=None,
+        help="the preview LQ controller's gains from python -m train.fit_gain --preview (lqg_preview_fitted, on an "
+        f"environment with preview; absent: no row; default {LQG_PREVIEW_FITTED.name} in train/)",
+    )
     parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
     parser.add_argument(
         "--mpc-roads",
@@ -635,6 +660,7 @@ def main(argv=None) -> int:
             log=log,
             duration=args.duration,
             fitted_path=args.fitted,
+            preview_fitted_path=args.preview_fitted,
             env_id=args.env,
             mpc_roads=args.mpc_roads,
         )

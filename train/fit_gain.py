@@ -32,12 +32,24 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from envs import core, policies
 from envs.cabride import make_config
 from vehjax import compile_cache
 
-from .common import FITTING_SEEDS, LQG_FITTED, Roads, atomic_save, episodes, roads_by_seed, teacher_lqg_weights, variant
+from .common import (
+    FITTING_SEEDS,
+    LQG_FITTED,
+    LQG_FITTED_FLEET,
+    LQG_PREVIEW_FITTED,
+    Roads,
+    atomic_save,
+    episodes,
+    roads_by_seed,
+    teacher_lqg_weights,
+    variant,
+)
 from .optim import adam_keep_best
 
 
@@ -49,24 +61,67 @@ def closed_loop_cost(spec, params, K, roads: Roads):
     return jnp.mean(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
 
 
-def fit(config, roads=64, iters=60, lr=0.01, log=print):
-    """Fit K from the design at the config's ``lqg_weights`` (stroke, force) on ``roads`` roads of
-    the fitting set for ``config`` (an ``"estimated"``/``"lqg_residual"`` CabRideConfig). Adam steps
-    of ``lr`` times the mean |K| of the start. Returns ``(K, K0, costs)``: the best and the starting
-    gain (float32) and J per iteration."""
+def preview_loop_cost(spec, params, arrays: dict, gains: dict, roads: Roads):
+    """Pure: J of the preview LQ controller (:func:`envs.policies.lqg_preview`, its design
+    ``arrays``) with its feedback gain ``K`` and preview gains ``Kw`` replaced by ``gains``, over
+    ``roads``; ``spec`` an environment with ``preview`` and ``action="damping"``."""
+    a = {**arrays, **gains}
+    policy = policies.lqg_preview(spec, params)
+    r = episodes(
+        spec,
+        params,
+        policy,
+        a,
+        policies.lqg_preview_init(spec, a),
+        roads.keys,
+        roads.gd0,
+        roads.speed,
+        trucks=roads.trucks,
+    )
+    return jnp.mean(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
+
+
+def fit(config, roads=64, iters=60, lr=0.01, log=print, preview=False):
+    """Fit the gains from the design at the config's ``lqg_weights`` (stroke, force) on ``roads``
+    roads of the fitting set for ``config``: K of the LQG (``config`` an ``"estimated"`` /
+    ``"lqg_residual"`` CabRideConfig), or with ``preview`` K and the preview gains Kw of the
+    preview LQ controller (``config`` with ``preview``). Adam steps of ``lr`` times each gain's
+    mean |·| at the start. Returns ``(gains, start, costs)``: the best and the starting gains
+    (dicts of float32 arrays, ``"K"`` and with ``preview`` ``"Kw"``) and J per iteration."""
     _, spec, params = core.make_cached(config)
     if not 1 <= roads <= len(FITTING_SEEDS):
         raise ValueError(f"--roads must be 1 to {len(FITTING_SEEDS)} (the fitting set's seeds), got {roads}")
     train_roads = roads_by_seed(config, FITTING_SEEDS[:roads])
-    value_grad = jax.jit(jax.value_and_grad(lambda K: closed_loop_cost(spec, params, K, train_roads)))
-    K0 = params.lqg["K"]
+    if preview:
+        if not config.preview:
+            raise ValueError("--preview fits the preview LQ controller: it needs an environment with preview")
+        weights = dict(zip(("stroke_weight", "force_weight"), config.lqg_weights))
+        arrays = policies.lqg_params(spec, params, weights, preview=True)
+        start = {"K": arrays["K"], "Kw": arrays["Kw"]}
+
+        def cost(gains):
+            return preview_loop_cost(spec, params, arrays, gains, train_roads)
+    else:
+        start = {"K": params.lqg["K"]}
+
+        def cost(gains):
+            return closed_loop_cost(spec, params, gains["K"], train_roads)
+
+    scale = {k: jnp.mean(jnp.abs(v)) for k, v in start.items()}  # Adam steps each gain relative to its size
+    x0, unravel = ravel_pytree({k: v / scale[k] for k, v in start.items()})
+
+    def gains_of(x):
+        return {k: v * scale[k] for k, v in unravel(x).items()}
+
+    value_grad = jax.jit(jax.value_and_grad(lambda x: cost(gains_of(x))))
 
     def progress(i, cost, best):
         if log is not None and (i == 1 or i % 10 == 0):
             log(f"fit_gain: iteration {i}/{iters}, J {float(cost):.4f}")
 
-    best_K, costs = adam_keep_best(value_grad, K0, iters, lr * jnp.mean(jnp.abs(K0)), 1e-12, progress)
-    return np.asarray(best_K), np.asarray(K0), [float(c) for c in costs]
+    best, costs = adam_keep_best(value_grad, x0, iters, lr, 1e-12, progress)
+    as_numpy = {k: np.asarray(v) for k, v in gains_of(best).items()}
+    return as_numpy, {k: np.asarray(v) for k, v in start.items()}, [float(c) for c in costs]
 
 
 def main(argv=None) -> int:
@@ -82,16 +137,23 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
     parser.add_argument(
+        "--preview",
+        action="store_true",
+        help="fit the preview LQ controller's feedback and preview gains (K, Kw) on an environment with preview "
+        f"(the shipped one: {LQG_PREVIEW_FITTED})",
+    )
+    parser.add_argument(
         "--out",
         type=Path,
-        default=Path("runs/lqg_fitted.json"),
-        help=f"JSON file to write (default %(default)s; the shipped one, which the others read: {LQG_FITTED})",
+        default=None,
+        help="JSON file to write (default runs/lqg_fitted.json, with --preview runs/lqg_preview_fitted.json; "
+        f"the shipped ones, which the others read: {LQG_FITTED}, {LQG_FITTED_FLEET})",
     )
     parser.add_argument(
         "--env",
         default="CabRide-v0",
-        help="the CabRide variant to fit on (on a fleet: the LQG designed on the nominal truck, K fitted over the "
-        "fitting set's trucks)",
+        help="the CabRide variant to fit on (on a fleet: the LQG designed on the nominal truck, its gains fitted "
+        "over the fitting set's trucks)",
     )
     args = parser.parse_args(argv)
     compile_cache.enable()
@@ -111,32 +173,35 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"fit_gain: error: {err}", file=sys.stderr)
         return 2
-    config = make_config(
-        **env,
-        observation="estimated",
-        action="lqg_residual",
-        lqg_weights=tuple(weights),
-        duration=args.duration,
-        stroke_penalty=args.stroke_penalty,
-    )
+    out = args.out or Path("runs/lqg_preview_fitted.json" if args.preview else "runs/lqg_fitted.json")
+    options = {} if args.preview else {"observation": "estimated", "action": "lqg_residual"}
     t0 = time.perf_counter()
     try:
-        K, K0, costs = fit(
-            config, roads=args.roads, iters=args.iters, lr=args.lr, log=lambda m: print(m, file=sys.stderr)
+        config = make_config(
+            **env, **options, lqg_weights=tuple(weights), duration=args.duration, stroke_penalty=args.stroke_penalty
+        )
+        gains, _, costs = fit(
+            config,
+            roads=args.roads,
+            iters=args.iters,
+            lr=args.lr,
+            log=lambda m: print(m, file=sys.stderr),
+            preview=args.preview,
         )
     except ValueError as err:
         print(f"fit_gain: error: {err}", file=sys.stderr)
         return 2
+    settings = ("iters", "roads", "duration", "stroke_penalty", "lr", "env", "preview")
     result = {
-        "K": K.tolist(),
+        **{k: v.tolist() for k, v in gains.items()},
         "lqg_weights": weights,
         "cost_start": costs[0],
         "cost_best": min(costs),
-        "settings": {k: getattr(args, k) for k in ("iters", "roads", "duration", "stroke_penalty", "lr", "env")},
+        "settings": {k: getattr(args, k) for k in settings},
         "minutes": (time.perf_counter() - t0) / 60,
     }
-    atomic_save(lambda tmp: tmp.write_text(json.dumps(result) + "\n"), args.out)
-    print(f"fitted K: J {costs[0]:.4f} -> {min(costs):.4f} in {result['minutes']:.1f} min; {args.out}")
+    atomic_save(lambda tmp: tmp.write_text(json.dumps(result) + "\n"), out)
+    print(f"fitted {', '.join(gains)}: J {costs[0]:.4f} -> {min(costs):.4f} in {result['minutes']:.1f} min; {out}")
     return 0
 
 

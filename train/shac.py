@@ -78,11 +78,11 @@ from .common import (
     VALIDATION_SEEDS,
     PlainProgress,
     atomic_save,
+    fitted_gain_file,
     fitted_weights,
     roads_by_seed,
     validation_cost,
     variant,
-    variant_files,
 )
 
 PROFILES = {
@@ -574,10 +574,17 @@ def parse(argv=None) -> argparse.Namespace:
         help="the critic's input (default the profile's: the policy's observation); privileged: the true state",
     )
     parser.add_argument(
+        "--action",
+        choices=("lqg_residual", "lqg_preview_residual"),
+        default=None,
+        help="what the policy's action adds to (default the profile's, lqg_residual: the fitted LQG's command; "
+        "lqg_preview_residual, with preview: the fitted preview LQ controller's)",
+    )
+    parser.add_argument(
         "--lqg-gain",
         default=None,
         help="the residual's LQG gain file (default: the variant's, train/lqg_fitted.json or, on a fleet, "
-        "train/lqg_fitted_fleet.json)",
+        "train/lqg_fitted_fleet.json; with --action lqg_preview_residual train/lqg_preview_fitted.json)",
     )
     parser.add_argument("--model", default=None, help="CabRide model= (a preset or a model file)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (plain lines)")
@@ -599,12 +606,14 @@ def settings_from(args) -> tuple[dict, dict]:
         s["critic_obs"] = args.critic_obs
     if args.timesteps is not None:
         s["iterations"] = max(1, args.timesteps // (s["num_envs"] * s["horizon"]))
+    if args.action is not None:
+        env["action"] = args.action
     if args.lqg_gain is not None:
         env["lqg_gain"] = args.lqg_gain
     if args.model is not None:
         env["model"] = args.model
-    if env.get("lqg_gain") == "fitted":  # the gain fitted on the variant (across the fleet's trucks on a fleet)
-        env["lqg_gain"] = str(variant_files(bool(env.get("fleet")))[1])
+    if env.get("lqg_gain") == "fitted":  # the shipped gains fitted on the variant for the residual's controller
+        env["lqg_gain"] = str(fitted_gain_file(env))
     if env.get("lqg_gain"):
         try:
             env["lqg_weights"] = fitted_weights(env["lqg_gain"])
