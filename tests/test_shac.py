@@ -115,6 +115,13 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     np.testing.assert_allclose(fresh.predict(env.normalize_obs(obs), deterministic=True)[0], mine, atol=2e-6)
     with pytest.raises(ValueError, match="networks differ"):
         init_from(PPO("MlpPolicy", env, policy_kwargs=dict(net_arch=[8]), device="cpu"), env, tmp_path)
+    # a run whose actions mean something else (a residual on another controller) is refused by name
+    from types import SimpleNamespace
+
+    (tmp_path / "run.json").write_text(json.dumps({"env": {"action": "lqg_preview_residual"}}))
+    env.unwrapped.config = SimpleNamespace(action="lqg_residual", observation="estimated")
+    with pytest.raises(ValueError, match="trained with action='lqg_preview_residual', this environment has 'lqg_res"):
+        init_from(fresh, env, tmp_path)
     # the README's SB3 code, on this run (its run.json as python -m train --algo shac writes it)
     from test_readme import ROOT, blocks
 
@@ -198,3 +205,19 @@ def test_cli_help_and_bad_horizon(capsys):
     assert exit_.value.code == 0 and "--horizon" in capsys.readouterr().out
     assert main(["--algo", "shac", "--horizon", "7", "--out", "/nonexistent/never"]) == 2
     assert "must divide the episode's 1000 steps" in capsys.readouterr().err
+
+
+def test_the_residual_adds_to_the_variants_fitted_controller():
+    """The profiles' ``lqg_gain="fitted"``: the LQG gain fitted on the variant for ``lqg_residual``
+    (across the fleet on a fleet), the preview LQ controller's gains for ``--action
+    lqg_preview_residual``, each with the design weights its fit started from."""
+    from train.common import LQG_FITTED, LQG_FITTED_FLEET, LQG_PREVIEW_FITTED, fitted_weights
+
+    for argv, gain in (
+        ([], LQG_FITTED),
+        (["--env", "CabRideFleet-v0"], LQG_FITTED_FLEET),
+        (["--env", "CabRidePreview-v0"], LQG_FITTED_FLEET),
+        (["--env", "CabRidePreview-v0", "--action", "lqg_preview_residual"], LQG_PREVIEW_FITTED),
+    ):
+        _, env = shac.settings_from(shac.parse(argv))
+        assert env["lqg_gain"] == str(gain) and env["lqg_weights"] == fitted_weights(gain), argv

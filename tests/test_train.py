@@ -232,6 +232,16 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
         and "\n" not in err
     )
     assert not out.exists()  # nothing written
+    assert (
+        train_main(TINY[:-2] + ["--action", "lqg_preview_residual", "--observation", "estimated", "--out", str(out)])
+        == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert (
+        err.startswith("train: error: action='lqg_preview_residual' feeds the previewed road forward")
+        and "\n" not in err
+    )
+    assert not out.exists()
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
     capsys.readouterr()
     env = json.loads((out / "run.json").read_text())["env"]

@@ -17,7 +17,9 @@ Options of the training environment: ``--observation``, ``--history``, ``--actio
 ``lqg_residual``: the policy's action is added to the LQG controller's command, that LQG with the
 gain of ``--lqg-gain``, by default the one ``python -m train.fit_gain`` fitted, else its design at
 ``teacher_gains``; the imitation then fits the value function and a zero residual; ``damping``: the
-policy commands the dampers, warm started by imitating the LQG) and
+policy commands the dampers, warm started by imitating the LQG; ``lqg_preview_residual``, with a
+preview: the residual is on the preview LQ controller, its gains those ``python -m train.fit_gain
+--preview`` fitted) and
 ``--stroke-penalty`` (the bump-stop penalty of the training reward; train.evaluate scores every
 controller on the environment's own), ``--model`` (the truck: a preset or a model file; the
 evaluation runs the policy and every reference controller on it).
@@ -36,7 +38,7 @@ import numpy as np
 
 from vehjax import compile_cache
 
-from .common import PlainProgress, atomic_save
+from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save
 from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 
@@ -82,6 +84,15 @@ def init_from(algo, env, run: Path) -> None:
 
     if not (run / "policy.zip").exists():
         raise ValueError("no policy.zip there")
+    here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config)
+    if here is not None and (run / "run.json").exists():  # what its actions mean and what it sees must be these
+        saved = json.loads((run / "run.json").read_text())
+        trained = saved.get("env", saved.get("settings", {}).get("env", {}))
+        for key in ("action", "observation"):
+            if key in trained and trained[key] != getattr(here, key):
+                raise ValueError(
+                    f"it was trained with {key}={trained[key]!r}, this environment has {getattr(here, key)!r}"
+                )
     source = PPO.load(str(run / "policy.zip"), device="cpu")
     if source.observation_space.shape != env.observation_space.shape:
         raise ValueError(
@@ -138,15 +149,16 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--action",
-        choices=("damping", "lqg_residual"),
+        choices=("damping", *RESIDUAL_ACTIONS),
         default=None,
         help="CabRide action= (default: the profile's, lqg_residual: the policy's action is added to the "
-        "LQG controller's command; damping: the policy commands the dampers)",
+        "LQG controller's command; lqg_preview_residual, with preview: to the preview LQ controller's; damping: the "
+        "policy commands the dampers)",
     )
     parser.add_argument(
         "--lqg-gain",
         default=None,
-        help="with --action lqg_residual: a python -m train.fit_gain file whose fitted gain the LQG uses "
+        help="with a residual --action: a python -m train.fit_gain file whose fitted gains its controller uses "
         "(default: the profile's)",
     )
     parser.add_argument(
@@ -228,7 +240,7 @@ def main(argv=None) -> int:
     if args.env is not None:
         env_given = {**variant_env, **env_given}  # (--resume checks these against the run's, as the others)
     profile["env"] = {**profile.get("env", {}), **env_given}
-    if profile["env"].get("action", "damping") != "lqg_residual" and "lqg_gain" not in env_given:
+    if profile["env"].get("action", "damping") not in RESIDUAL_ACTIONS and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
     if profile["env"].get("lqg_gain") == "fitted":  # the variant's (on a fleet: fitted across its trucks)
         profile["env"]["lqg_gain"] = str(fitted_gain_file(profile["env"]))
@@ -268,7 +280,7 @@ def main(argv=None) -> int:
         for key, given in (("num_envs", args.num_envs), ("reward_scale", args.reward_scale), ("gamma", args.gamma)):
             if given is None and key in saved.get("settings", {}):
                 profile[key] = saved["settings"][key]
-    elif profile["env"].get("action") == "lqg_residual" and "lqg_weights" not in profile["env"]:
+    elif profile["env"].get("action") in RESIDUAL_ACTIONS and "lqg_weights" not in profile["env"]:
         gain = profile["env"].get("lqg_gain")
         try:  # the weights the gain file's fit started from (its filter's design), else the teacher's
             profile["env"]["lqg_weights"] = fitted_weights(gain) if gain else teacher_lqg_weights()

@@ -121,6 +121,9 @@ def variant_files(fleet: bool) -> tuple[Path, Path]:
     return (FLEET_BASELINES, LQG_FITTED_FLEET) if fleet else (TUNED_BASELINES, LQG_FITTED)
 
 
+RESIDUAL_ACTIONS = ("lqg_residual", "lqg_preview_residual")  # CabRide actions added to a controller's command
+
+
 def fitted_gain_file(env: dict) -> Path:
     """The shipped ``python -m train.fit_gain`` file a residual on the environment ``env`` (CabRide
     kwargs) adds to: with ``action="lqg_preview_residual"`` the preview LQ controller's gains,

@@ -130,14 +130,16 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
 
     from envs.policies import LqgPolicy, ReferencePolicy, lqg_params
 
-    from .common import tuned_controllers
+    from .common import RESIDUAL_ACTIONS, tuned_controllers
 
     tuned = tuned_controllers()[teacher]
     gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
-    residual = base.config.action == "lqg_residual"
+    residual = base.config.action in RESIDUAL_ACTIONS
     if residual and teacher != "lqg":
-        raise ValueError(f"action='lqg_residual' imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}")
+        raise ValueError(
+            f"action={base.config.action!r} imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}"
+        )
     if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
         policy = lambda obs: np.zeros((obs.shape[0], base.venv.core_spec.n_dampers), np.float32)  # noqa: E731
     elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
