@@ -203,7 +203,7 @@ class CabRideConfig:
     w_pitch: float = 0.0  # m/rad
     observation: str = "sensors"
     history: int = 0  # previous steps' signal blocks appended to the observation
-    action: str = "damping"  # or "lqg_residual": the action is added to the LQG controller's command
+    action: str = "damping"  # "lqg_residual" / "lqg_preview_residual": added to the (preview) LQG's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
     lqg_gain: str = ""  # a train.fit_gain JSON file: its K (and Kw, lqg_preview_residual) replace the design's
     fleet: str = ""  # "" (the model itself), "default" (the preset's fleet) or a fleet file: a truck per episode

@@ -299,26 +299,26 @@ def controllers(spec, params, tuned: dict, fitted_path=None, preview_fitted_path
     for name in ("passive", "skyhook", "groundhook", "hybrid"):
         out[f"{name}_tuned"] = Controller(spec, params, reference[name], gains(tuned[name]["gains"]))
     lqg = policies.lqg(spec, params)  # one policy: the three LQGs share one compiled episode
+    preview_lq = policies.lqg_preview(spec, params) if spec.config.preview else None
 
     def lqg_controller(arrays):
         return Controller(spec, params, lqg, arrays, policies.lqg_init(spec, arrays))
 
+    def preview_controller(arrays):  # (the two preview LQ controllers share one compiled episode too)
+        return Controller(spec, params, preview_lq, arrays, policies.lqg_preview_init(spec, arrays))
+
     if "lqg" in tuned:  # (absent from a baselines file written before it existed)
         out["lqg_tuned"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["gains"]))
         if spec.config.preview:  # the preview LQ controller: the tuned LQG's design, the road ahead fed forward
-            arrays = policies.lqg_params(spec, params, tuned["lqg"]["gains"], preview=True)
-            out["lqg_preview"] = Controller(
-                spec, params, policies.lqg_preview(spec, params), arrays, policies.lqg_preview_init(spec, arrays)
-            )
+            design = policies.lqg_params(spec, params, tuned["lqg"]["gains"], preview=True)
+            out["lqg_preview"] = preview_controller(design)
         if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
             out["lqg_teacher"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
     if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped loop
         out["lqg_fitted"] = lqg_controller(fitted_arrays(spec, params, fitted_path))
     if spec.config.preview and preview_fitted_path is not None and Path(preview_fitted_path).exists():
         arrays = fitted_arrays(spec, params, preview_fitted_path, preview=True)  # fit_gain --preview: K and Kw
-        out["lqg_preview_fitted"] = Controller(
-            spec, params, policies.lqg_preview(spec, params), arrays, policies.lqg_preview_init(spec, arrays)
-        )
+        out["lqg_preview_fitted"] = preview_controller(arrays)
     return out
 
 

@@ -19,6 +19,12 @@ design at the LQG's ``teacher_gains`` (``train/tuned_baselines.json``); the best
 training roads is kept. ``train.evaluate --fitted FILE`` reports the result as ``lqg_fitted``
 (by default it reads the one shipped, ``train/lqg_fitted.json``, which ``--out`` that file
 remakes; the default ``--out`` writes beside the runs, over no tracked file).
+
+``--preview`` (on an environment with preview, e.g. ``--env CabRidePreview-v0``) fits the preview LQ
+controller (:func:`envs.policies.lqg_preview`: the LQG's command with the previewed road's slopes fed
+forward, :math:`g = -K\\hat X - \\sum_j K^w_j w_j`) instead: K and the preview gains :math:`K^w` of
+the same design, together, on the same cost (``train/lqg_preview_fitted.json``, which
+``train.evaluate`` reports as ``lqg_preview_fitted`` and ``action="lqg_preview_residual"`` adds to).
 """
 
 from __future__ import annotations
@@ -135,7 +141,7 @@ def main(argv=None) -> int:
         default=25.0,
         help="bump-stop penalty of the fitted cost (the environment's is 10)",
     )
-    parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to the starting gain's mean |K|")
+    parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to each starting gain's mean |.|")
     parser.add_argument(
         "--preview",
         action="store_true",
