@@ -489,8 +489,8 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         preview_gains = config.action == "lqg_preview_residual"  # the preview LQ controller's Kw too
         with jax.enable_x64(True):
             lqg = design_lqg(config, model, a_ref, preview_steps=spec.preview_horizon if preview_gains else 0)
-        for name in ("K", "Kw") if preview_gains else ("K",):
-            if config.lqg_gain:
+        if config.lqg_gain:  # a train.fit_gain file's gains in place of the design's
+            for name in ("K", "Kw") if preview_gains else ("K",):
                 lqg[name] = load_lqg_gain(config.lqg_gain, lqg[name].shape, name)
     params = EnvParams(
         **truck,
