@@ -101,8 +101,7 @@ def fit(config, roads=64, iters=60, lr=0.01, log=print, preview=False):
     if preview:
         if not config.preview:
             raise ValueError("--preview fits the preview LQ controller: it needs an environment with preview")
-        weights = dict(zip(("stroke_weight", "force_weight"), config.lqg_weights))
-        arrays = policies.lqg_params(spec, params, weights, preview=True)
+        arrays = policies.lqg_params(spec, params, preview=True)  # (the design at the config's lqg_weights)
         start = {"K": arrays["K"], "Kw": arrays["Kw"]}
 
         def cost(gains):
