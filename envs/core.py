@@ -19,11 +19,14 @@ designed with cost weights ``lqg_weights`` (stroke, force; default 0.3/0.3, not 
 ``python -m train`` passes the tuned ``teacher_gains``), or with the gain fitted to the clipped
 closed loop in the ``train.fit_gain`` file ``lqg_gain``; a zero action drives the LQG controller,
 so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
-range the residual reaches only the middle. ``action="lqg_preview_residual"`` (with ``preview``) adds
-the residual to the preview LQ controller's command instead (:func:`envs.policies.lqg_preview`:
-the LQG's with the previewed road fed forward through preview gains ``Kw``, the design's or, with
-``lqg_gain``, those ``python -m train.fit_gain --preview`` fitted), the front slopes it has passed
-carried in ``EnvState.preview_past``. The observation's previous-action block is the applied action.
+range a residual of ±1 reaches only the middle; ``residual_scale`` (default 1) multiplies the
+residual, :math:`\mathrm{clip}(a_{LQG} + s\,a, -1, 1)`: with s = 2 a residual reaches every command
+from any LQG command, as the ``train.mpc`` plans (unbounded residuals) do.
+``action="lqg_preview_residual"`` (with ``preview``) adds the residual to the preview LQ
+controller's command instead (:func:`envs.policies.lqg_preview`: the LQG's with the previewed road
+fed forward through preview gains ``Kw``, the design's or, with ``lqg_gain``, those ``python -m
+train.fit_gain --preview`` fitted), the front slopes it has passed carried in
+``EnvState.preview_past``. The observation's previous-action block is the applied action.
 
 Observation (``observation="sensors"``, float32), for each semi-active damper j (file order), in
 blocks of n_dampers, each scaled to order one:
@@ -206,6 +209,7 @@ class CabRideConfig:
     action: str = "damping"  # "lqg_residual" / "lqg_preview_residual": added to the (preview) LQG's command
     lqg_weights: tuple[float, float] = (0.3, 0.3)  # (stroke, force) cost weights of design_lqg's regulator
     lqg_gain: str = ""  # a train.fit_gain JSON file: its K (and Kw, lqg_preview_residual) replace the design's
+    residual_scale: float = 1.0  # a residual action's gain: clip(a_base + residual_scale a, -1, 1)
     fleet: str = ""  # "" (the model itself), "default" (the preset's fleet) or a fleet file: a truck per episode
     accel_noise: float = 0.0  # (m/s²)/√Hz, one-sided density of each accelerometer's white noise
     accel_bias: float = 0.0  # m/s², r.m.s. of each accelerometer's bias (drawn per episode)
@@ -418,6 +422,10 @@ def validate(config: CabRideConfig, model: vehjax.Model) -> None:
         )
     if config.action == "lqg_preview_residual" and not config.preview:
         raise ValueError("action='lqg_preview_residual' feeds the previewed road forward: it needs preview (distances)")
+    if not (_finite_nonneg(config.residual_scale) and config.residual_scale > 0):
+        raise ValueError(
+            f"residual_scale must be finite and > 0 (a residual action's gain), got {config.residual_scale!r}"
+        )
     weights = config.lqg_weights
     if not (isinstance(weights, tuple) and len(weights) == 2 and all(_finite_nonneg(w) for w in weights)):
         raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {weights!r}")
@@ -829,7 +837,7 @@ class ActionKind(NamedTuple):
 def _lqg_residual(spec, params, state, action):
     """The agent's action added to the clipped-optimal LQG command from the current estimate."""
     command = control.lqg_command(params.lqg, sensors(spec, params, state), state.estimate[0])
-    return damping_to_action(params, command) + action
+    return damping_to_action(params, command) + spec.config.residual_scale * action
 
 
 def _preview_slopes(spec, state):
@@ -844,7 +852,7 @@ def _lqg_preview_residual(spec, params, state, action):
     ``params.lqg``'s ``K`` and ``Kw``)."""
     slopes, _ = _preview_slopes(spec, state)
     command = control.lqg_command(params.lqg, sensors(spec, params, state), state.estimate[0], slopes)
-    return damping_to_action(params, command) + action
+    return damping_to_action(params, command) + spec.config.residual_scale * action
 
 
 ACTIONS = {

@@ -182,16 +182,25 @@ def _lqg_action_from_estimate(spec, params, lqg, obs):
     return np.asarray(core.damping_to_action(params, control.lqg_command(lqg, decode(spec, params, obs), X)))
 
 
-def test_lqg_residual_action_adds_to_the_lqg_command():
+@pytest.mark.parametrize("scale", [1.0, 2.0])
+def test_lqg_residual_action_adds_to_the_lqg_command(scale):
     """``action="lqg_residual"``: the applied action (the observation's previous-action block) is the
-    LQG command at the config's ``lqg_weights`` plus the agent's action, clipped to [-1, 1]; the
+    LQG command at the config's ``lqg_weights`` plus the agent's action times ``residual_scale``,
+    clipped to [-1, 1]; the
     dynamics, estimate and reward are those of the damping environment driven with that applied
     action. Zero residual is the LQG controller (envs.policies.LqgPolicy running its own filter);
     with a residual, the command is the LQG's from the damping environment's estimate block."""
     from envs.policies import LqgPolicy, lqg_params
 
     weights = (0.8, 0.2)
-    res = gym.make("CabRide-v0", observation="estimated", action="lqg_residual", lqg_weights=weights, **SHORT)
+    res = gym.make(
+        "CabRide-v0",
+        observation="estimated",
+        action="lqg_residual",
+        lqg_weights=weights,
+        **SHORT,
+        **({} if scale == 1.0 else {"residual_scale": scale}),
+    )
     plain = gym.make("CabRide-v0", observation="estimated", **SHORT)
     spec, params = res.unwrapped.core_spec, res.unwrapped.params
     lqg = LqgPolicy(spec, params, lqg_params(spec, params, {"stroke_weight": weights[0], "force_weight": weights[1]}))
@@ -209,8 +218,8 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
         base = lqg(obs[None])[0]  # (its filter assumes its own commands: used while the residual is zero)
         if k >= 20:
             base = _lqg_action_from_estimate(spec, params, lqg.lqg, obs_plain)
-        applied = np.clip(base + residual, -1.0, 1.0)
-        clipped += int(np.any(np.abs(base + residual) > 1.0))  # the sum clipped, not the LQG's own saturation
+        applied = np.clip(base + scale * residual, -1.0, 1.0)
+        clipped += int(np.any(np.abs(base + scale * residual) > 1.0))  # the sum clipped, not the LQG's own
         obs, r, *_ = res.step(residual)
         obs_plain, r_plain, *_ = plain.step(applied)
         last = obs[spec.frame_size : spec.frame_size + spec.n_dampers]
@@ -225,6 +234,9 @@ def test_lqg_residual_action_adds_to_the_lqg_command():
     for bad in ((0.3, -1.0), 0.3, ("a", 1.0)):
         with pytest.raises(ValueError, match="lqg_weights"):
             gym.make("CabRide-v0", observation="estimated", lqg_weights=bad)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="residual_scale must be finite and > 0"):
+            gym.make("CabRide-v0", observation="estimated", action="lqg_residual", residual_scale=bad)
 
 
 def test_lqg_preview_residual_adds_to_the_preview_lq_command(tmp_path):

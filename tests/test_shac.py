@@ -221,3 +221,45 @@ def test_the_residual_adds_to_the_variants_fitted_controller():
     ):
         _, env = shac.settings_from(shac.parse(argv))
         assert env["lqg_gain"] == str(gain) and env["lqg_weights"] == fitted_weights(gain), argv
+
+
+def test_init_from_a_run_then_the_critic_warms_up_alone(trainer, config, tmp_path):
+    """``--init-from DIR``: the trainer starts from the run's actor and observation statistics (its
+    network replacing the profile's), acting as the saved SB3 policy does; with ``--critic-warmup
+    K`` the actor holds for K windows while the critic learns, then moves. A run of another
+    observation or residual scale is refused by name."""
+    import dataclasses
+
+    from train.evaluate import LearnedPolicy
+
+    cfg = make_config(**config)
+    key = jax.random.PRNGKey(7)
+    n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
+    actor = shac.mlp_init(key, (n_obs, 8, n_act), last_scale=0.5)
+    stats = shac.ObsStats(jnp.linspace(-0.1, 0.1, n_obs), jnp.linspace(0.5, 2.0, n_obs))
+    shac.save_sb3(tmp_path, trainer.spec, actor, None, stats, 0.99, (8,), 60)
+    (tmp_path / "run.json").write_text(json.dumps({"env": dataclasses.asdict(cfg)}))
+    started = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path), critic_warmup=2))
+    assert started.settings["net"] == (8,)
+    ts, got = started.init(0)
+    obs = jax.random.normal(key, (32, n_obs)) * 2.0
+    saved = LearnedPolicy(tmp_path / "policy.zip")
+    theirs = jax.vmap(lambda o: saved.policy(saved.policy_params, o, (), None)[0])(obs)
+    mine = jax.vmap(lambda o: shac.act((got, ts.actor), o, (), None)[0])(obs)
+    assert float(jnp.abs(mine).max()) > 0.1
+    np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), atol=2e-6)
+    leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]  # noqa: E731
+    first = ts
+    for i in range(3):
+        ts, _ = started.step(ts, got)
+        moved = [not np.array_equal(a, b) for a, b in zip(leaves(first.actor), leaves(ts.actor))]
+        assert any(moved) == (i == 2), i  # held through the two warm-up windows, then stepped
+        assert any(not np.array_equal(a, b) for a, b in zip(leaves(first.critic), leaves(ts.critic)))
+    for key_, value_ in (("observation", "sensors"), ("residual_scale", 2.0)):
+        (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), key_: value_}}))
+        with pytest.raises(ValueError, match=f"--init-from {tmp_path}: it was trained with {key_}="):
+            shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path)))
+    # train.evaluate runs a policy with the residual's gain it was trained with
+    assert LearnedPolicy(tmp_path / "policy.zip").controller(cfg).spec.config.residual_scale == 2.0
+    with pytest.raises(ValueError, match="no policy.zip there"):
+        shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path / "nothing")))

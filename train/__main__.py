@@ -38,7 +38,7 @@ import numpy as np
 
 from vehjax import compile_cache
 
-from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save
+from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save, check_trained_like
 from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 
@@ -85,14 +85,8 @@ def init_from(algo, env, run: Path) -> None:
     if not (run / "policy.zip").exists():
         raise ValueError("no policy.zip there")
     here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config)
-    if here is not None and (run / "run.json").exists():  # what its actions mean and what it sees must be these
-        saved = json.loads((run / "run.json").read_text())
-        trained = saved.get("env", saved.get("settings", {}).get("env", {}))
-        for key in ("action", "observation"):
-            if key in trained and trained[key] != getattr(here, key):
-                raise ValueError(
-                    f"it was trained with {key}={trained[key]!r}, this environment has {getattr(here, key)!r}"
-                )
+    if here is not None:  # what its actions mean and what it sees must be these
+        check_trained_like(run, here)
     source = PPO.load(str(run / "policy.zip"), device="cpu")
     if source.observation_space.shape != env.observation_space.shape:
         raise ValueError(
@@ -162,6 +156,13 @@ def main(argv=None) -> int:
         "(default: the profile's)",
     )
     parser.add_argument(
+        "--residual-scale",
+        type=float,
+        default=None,
+        help="with a residual --action: CabRide residual_scale= (default 1), the residual's gain; 2 lets it reach "
+        "every damper command from any base command",
+    )
+    parser.add_argument(
         "--stroke-penalty",
         type=float,
         default=None,
@@ -226,6 +227,7 @@ def main(argv=None) -> int:
             ("action", args.action),
             ("stroke_penalty", args.stroke_penalty),
             ("lqg_gain", args.lqg_gain),
+            ("residual_scale", args.residual_scale),
             ("model", args.model),
         )
         if v is not None

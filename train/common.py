@@ -133,6 +133,22 @@ def fitted_gain_file(env: dict) -> Path:
     return variant_files(bool(env.get("fleet")))[1]
 
 
+def check_trained_like(run: Path, config) -> None:
+    """ValueError where the run in directory ``run`` (its ``run.json``) was trained with another
+    ``action``, ``observation`` or ``residual_scale`` than ``config`` (a
+    :class:`envs.core.CabRideConfig`) has: a policy's actions must mean, and its observation hold,
+    the same things here."""
+    path = Path(run) / "run.json"
+    if not path.exists():
+        return
+    saved = json.loads(path.read_text())
+    trained = saved.get("env", saved.get("settings", {}).get("env", {}))
+    for key in ("action", "observation", "residual_scale"):
+        if key in trained and trained[key] != getattr(config, key):
+            here = getattr(config, key)
+            raise ValueError(f"it was trained with {key}={trained[key]!r}, this environment has {here!r}")
+
+
 def fitted_weights(path) -> tuple[float, float]:
     """The LQG design weights (stroke, force) whose filter and starting gain a ``python -m
     train.fit_gain`` file's gain was fitted from; a ``ValueError`` naming the file otherwise."""

@@ -266,7 +266,7 @@ class LearnedPolicy:
             if k in env:
                 self.env_options[k] = env[k]
         # what its action means: a damping command, or a residual on the LQG of these weights
-        self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain") if k in env}
+        self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain", "residual_scale") if k in env}
 
     def controller(self, config) -> Controller:
         """The policy in its own environment: ``config``'s dynamics, roads and reward, its

@@ -29,6 +29,11 @@ Two settings take that knowledge away, to measure what it is worth (``docs/bench
 plans from the true state, and ``nominal`` predicts with the nominal truck where the default
 predicts with the episode's own (the same on a single truck). With both the plan knows what a
 policy of the observation knows: the estimate, the preview, the nominal model.
+
+The plan's residuals are unbounded (only the applied sum is clipped, as the environment clips
+it), so from any LQG command a plan reaches every damper command, where a policy's action, in
+[-1, 1], reaches only as far as ``residual_scale`` (:mod:`envs.core`) takes it; ``bounded``
+clips the plan to [-1, 1], a policy's range.
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ class MpcSettings(NamedTuple):
     rear_road: bool = True  # a rear tyre's road ahead known from its front tyre's (False: held, as a front's)
     estimated: bool = False  # plan from the Kalman filter's estimate (estimated_state), not the true state
     nominal: bool = False  # predict with the nominal truck, not the episode's own (a fleet's)
+    bounded: bool = False  # the plan's residuals clipped to ±1, a policy's action's range (default: unbounded)
 
 
 DEFAULT = MpcSettings()
@@ -158,7 +164,8 @@ def plan_cost(spec, params, obs, state, plan, tail: int, rear_road: bool = True,
 def replan(spec, model, obs, state, start, settings: MpcSettings):
     """The best plan (horizon, n_dampers) of the Adam iterates from ``start`` and the zero plan,
     predicted with truck ``model``."""
-    cost = lambda p: plan_cost(spec, model, obs, state, p, settings.tail, settings.rear_road, settings.estimated)  # noqa: E731
+    bound = (lambda p: jnp.clip(p, -1.0, 1.0)) if settings.bounded else (lambda p: p)  # noqa: E731
+    cost = lambda p: plan_cost(spec, model, obs, state, bound(p), settings.tail, settings.rear_road, settings.estimated)  # noqa: E731
     value_grad = jax.value_and_grad(cost)
     zero = jnp.zeros_like(start)
 
@@ -174,7 +181,7 @@ def replan(spec, model, obs, state, start, settings: MpcSettings):
 
     carry = (start, optimiser.init(start), zero, cost(zero))
     (p, _, best_p, best_c), _ = jax.lax.scan(adam, carry, None, length=settings.iters)
-    return jnp.where(cost(p) < best_c, p, best_p)
+    return bound(jnp.where(cost(p) < best_c, p, best_p))
 
 
 def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: MpcSettings = DEFAULT, model=None):

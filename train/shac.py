@@ -37,10 +37,12 @@ hidden layers, linear output) on the normalised observation :math:`\bar o = \mat
 m)/\sqrt{v + 10^{-8}}, \pm 10)` (Stable-Baselines3 ``VecNormalize``'s formula; m, v measured on
 one episode of every environment under the initial policy, then fixed). The output layer starts
 at zero: with the profiles' ``action="lqg_residual"`` (the fitted LQG's command plus the policy's)
-training starts exactly at ``lqg_fitted``. Deterministic: the gradient needs no exploration noise.
-Every ``eval_every`` iterations the policy is scored on the validation roads
-(:data:`train.common.VALIDATION_SEEDS`, apart from every other set) and the best is kept: the
-saved policy.
+training starts exactly at ``lqg_fitted`` (``init_from``: from a run's actor and statistics
+instead, :func:`load_start`; ``critic_warmup`` windows with the actor's step at zero first, so the
+critic learns the start's values before the actor follows its gradient). Deterministic: the
+gradient needs no exploration noise. Every ``eval_every`` iterations the policy is scored on the
+validation roads (:data:`train.common.VALIDATION_SEEDS`, apart from every other set) and the best
+is kept: the saved policy.
 
 Saved (all in ``--out``): ``policy.zip``, a Stable-Baselines3 ``PPO`` with the same networks
 (the critic as its value net), and ``vecnormalize.pkl`` with the observation statistics, so
@@ -78,6 +80,7 @@ from .common import (
     VALIDATION_SEEDS,
     PlainProgress,
     atomic_save,
+    check_trained_like,
     fitted_gain_file,
     fitted_weights,
     roads_by_seed,
@@ -178,6 +181,45 @@ def td_lambda(rewards, next_values, gamma: float, lam: float):
     return targets
 
 
+def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
+    """The actor (:func:`mlp` layers) and observation statistics of a run's ``policy.zip`` and
+    ``vecnormalize.pkl`` (an SB3 ``PPO`` ``MlpPolicy`` of tanh layers: this trainer's, or PPO's
+    with the same observation), to start training from; ValueError where it does not fit
+    ``spec``'s environment (its action, observation or residual scale, by name; the observation's
+    size; the normalisation)."""
+    import pickle
+
+    from stable_baselines3 import PPO
+
+    from .sb3_policy import from_sb3
+
+    if not (run / "policy.zip").exists():
+        raise ValueError(f"--init-from {run}: no policy.zip there")
+    try:
+        check_trained_like(run, spec.config)
+    except ValueError as err:
+        raise ValueError(f"--init-from {run}: {err}") from None
+    algo = PPO.load(str(run / "policy.zip"), device="cpu")
+    if algo.observation_space.shape != (spec.obs_size,):
+        shape = algo.observation_space.shape
+        raise ValueError(f"--init-from {run}: it observes {shape}, this environment ({spec.obs_size},)")
+    norm = pickle.loads((run / "vecnormalize.pkl").read_bytes()) if (run / "vecnormalize.pkl").exists() else None
+    if norm is not None and (norm.clip_obs, norm.epsilon) != (OBS_CLIP, OBS_EPS):
+        raise ValueError(
+            f"--init-from {run}: its VecNormalize clips at {norm.clip_obs}, ε {norm.epsilon} "
+            f"(here {OBS_CLIP}, {OBS_EPS})"
+        )
+    import torch
+
+    if algo.policy.activation_fn is not torch.nn.Tanh:
+        raise ValueError(f"--init-from {run}: its network is not an MLP of tanh layers")
+    _, p = from_sb3(algo, norm)  # (its checks: an MlpPolicy of Linear layers, no gSDE or squashing)
+    n = spec.obs_size
+    mean, var = (norm.obs_rms.mean, norm.obs_rms.var) if norm is not None else (np.zeros(n), np.ones(n))
+    stats = ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(var, jnp.float32))
+    return [*p["hidden"], p["out"]], stats
+
+
 # --- the trainer's state and one iteration -----------------------------------------------------------
 
 
@@ -224,13 +266,18 @@ class Trainer:
         iters = int(settings["iterations"])
         end = float(settings["lr_end"])
 
-        def optimiser(lr, steps):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
+        def optimiser(lr, steps, hold=0):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
             schedule = optax.linear_schedule(lr, lr * end, steps)
+            if hold:  # the step held at zero for the first ``hold`` updates (the critic's warm-up)
+                schedule = optax.join_schedules([optax.constant_schedule(0.0), schedule], [hold])
             return optax.apply_if_finite(
                 optax.chain(optax.clip_by_global_norm(settings["max_grad_norm"]), optax.adam(schedule)), 1_000_000
             )
 
-        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters)
+        warmup = int(settings.get("critic_warmup", 0))
+        if not 0 <= warmup < iters:
+            raise ValueError(f"--critic-warmup {warmup} must be at least 0 and under the {iters} iterations")
+        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters - warmup, warmup)
         critic_steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
         self.critic_optimiser = optimiser(float(settings["critic_lr"]), critic_steps)
         self._reset = jax.jit(self.reset)
@@ -241,6 +288,10 @@ class Trainer:
         kind = settings.get("critic_obs", "observation")
         if kind not in ("observation", "privileged"):
             raise ValueError(f"critic_obs must be 'observation' or 'privileged', got {kind!r}")
+        self.start = None
+        if settings.get("init_from"):  # the actor and statistics to start from define the network
+            self.start = load_start(Path(settings["init_from"]), self.spec)
+            self.settings["net"] = tuple(int(W.shape[1]) for W, _ in self.start[0][:-1])
         privileged = dataclasses.replace(self.spec.config, observation="privileged")
         self.critic_spec = dataclasses.replace(self.spec, config=privileged) if kind == "privileged" else None
 
@@ -367,13 +418,17 @@ class Trainer:
 
     def init(self, seed: int) -> tuple[TrainState, ObsStats]:
         """The initial state (networks, optimisers, environments on their first roads) and the
-        observation statistics of one episode of every environment under the initial actor."""
+        observation statistics of one episode of every environment under the initial actor (with
+        ``init_from``, its run's actor and statistics; the critic's measured under it)."""
         s = self.settings
         k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 4)
         n_obs, n_act = self.spec.obs_size, self.spec.n_dampers
         n_critic = n_obs if self.critic_spec is None else self.critic_spec.obs_size
         actor = mlp_init(k_actor, (n_obs, *s["net"], n_act), last_scale=0.0)
         critic = mlp_init(k_critic, (n_critic, *s["net"], 1))
+        stats = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))  # (any: the zero actor's actions are zero)
+        if self.start is not None:
+            actor, stats = self.start
         empty = jnp.zeros((), jnp.int32)
         ts = TrainState(
             actor,
@@ -391,9 +446,9 @@ class Trainer:
             None,
         )
         ts = self._reset(self.params, ts, k_env)
-        one = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))
-        _, _, _, seen, critic_seen = self._window(self.params, actor, one, ts, self.config.n_steps)
-        stats = ObsStats(jnp.mean(seen, axis=(0, 1)), jnp.var(seen, axis=(0, 1)))
+        _, _, _, seen, critic_seen = self._window(self.params, actor, stats, ts, self.config.n_steps)
+        if self.start is None:
+            stats = ObsStats(jnp.mean(seen, axis=(0, 1)), jnp.var(seen, axis=(0, 1)))
         critic_stats = ObsStats(jnp.mean(critic_seen, axis=(0, 1)), jnp.var(critic_seen, axis=(0, 1)))
         return ts._replace(critic_stats=critic_stats), stats
 
@@ -587,6 +642,26 @@ def parse(argv=None) -> argparse.Namespace:
         "train/lqg_fitted_fleet.json; with --action lqg_preview_residual train/lqg_preview_fitted.json)",
     )
     parser.add_argument("--model", default=None, help="CabRide model= (a preset or a model file)")
+    parser.add_argument(
+        "--residual-scale",
+        type=float,
+        default=None,
+        help="CabRide residual_scale= (default 1): the residual's gain; 2 lets it reach every damper command "
+        "from any base command",
+    )
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="start from a run's policy.zip and vecnormalize.pkl instead of "
+        "the zero residual; its network replaces the profile's",
+    )
+    parser.add_argument(
+        "--critic-warmup",
+        type=int,
+        default=None,
+        help="windows at the start in which only the critic learns (the actor's step held at zero; default 0)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (plain lines)")
     return parser.parse_args(argv)
 
@@ -604,6 +679,10 @@ def settings_from(args) -> tuple[dict, dict]:
             s[key] = given
     if args.critic_obs is not None:
         s["critic_obs"] = args.critic_obs
+    if args.init_from is not None:
+        s["init_from"] = str(args.init_from)
+    if args.critic_warmup is not None:
+        s["critic_warmup"] = args.critic_warmup
     if args.timesteps is not None:
         s["iterations"] = max(1, args.timesteps // (s["num_envs"] * s["horizon"]))
     if args.action is not None:
@@ -612,6 +691,8 @@ def settings_from(args) -> tuple[dict, dict]:
         env["lqg_gain"] = args.lqg_gain
     if args.model is not None:
         env["model"] = args.model
+    if args.residual_scale is not None:
+        env["residual_scale"] = args.residual_scale
     if env.get("lqg_gain") == "fitted":  # the shipped gains fitted on the variant for the residual's controller
         env["lqg_gain"] = str(fitted_gain_file(env))
     if env.get("lqg_gain"):
@@ -646,7 +727,7 @@ def main(argv=None) -> int:
         "profile": args.profile,
         "algo": "shac",
         "seed": args.seed,
-        "settings": settings,
+        "settings": trainer.settings,  # (the network of --init-from's policy)
         "settings_env": env,
         "env": dataclasses.asdict(trainer.config),
     }

@@ -24,6 +24,7 @@ SETTINGS = {
     "front_only": mpc.DEFAULT._replace(rear_road=False),
     "estimated": mpc.DEFAULT._replace(estimated=True),
     "estimated_nominal": mpc.DEFAULT._replace(estimated=True, nominal=True),
+    "estimated_nominal_bounded": mpc.DEFAULT._replace(estimated=True, nominal=True, bounded=True),
 }
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--env", default="CabRidePreview-v0")
