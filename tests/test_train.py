@@ -242,6 +242,10 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
         and "\n" not in err
     )
     assert not out.exists()
+    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--residual-scale", "0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "train: error: residual_scale must be finite and > 0 (a residual action's gain), got 0.0"
+    assert not out.exists()
     assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
     capsys.readouterr()
     env = json.loads((out / "run.json").read_text())["env"]
