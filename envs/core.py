@@ -426,6 +426,8 @@ def validate(config: CabRideConfig, model: vehjax.Model) -> None:
         raise ValueError(
             f"residual_scale must be finite and > 0 (a residual action's gain), got {config.residual_scale!r}"
         )
+    if config.residual_scale != 1.0 and config.action == "damping":
+        raise ValueError("residual_scale is a residual action's gain: action='damping' has none")
     weights = config.lqg_weights
     if not (isinstance(weights, tuple) and len(weights) == 2 and all(_finite_nonneg(w) for w in weights)):
         raise ValueError(f"lqg_weights must be two finite weights >= 0 (stroke, force), got {weights!r}")

@@ -237,6 +237,8 @@ def test_lqg_residual_action_adds_to_the_lqg_command(scale):
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="residual_scale must be finite and > 0"):
             gym.make("CabRide-v0", observation="estimated", action="lqg_residual", residual_scale=bad)
+    with pytest.raises(ValueError, match="residual_scale is a residual action's gain: action='damping' has none"):
+        gym.make("CabRide-v0", residual_scale=2.0)
 
 
 def test_lqg_preview_residual_adds_to_the_preview_lq_command(tmp_path):

@@ -170,18 +170,24 @@ def test_a_bounded_plan_keeps_to_a_policys_range(linear_truck48):
     """``MpcSettings.bounded``: the plan is clipped to [-1, 1] (a policy's residual), where the
     unbounded plan from the same state goes beyond it, and it is still never predicted worse than
     the zero plan (the LQG). (Truck48 without its stops: the plan's bounds are the subject.)"""
-    config = make_config(model=linear_truck48, duration=0.5, observation="estimated", action="lqg_residual")
+    # an LQG that hardly asks for force commands nearly the softest damping, so that a plan reaching
+    # firmer dampers needs a residual beyond +1 (where the bound and the free plan part)
+    config = make_config(
+        model=linear_truck48, duration=0.5, observation="estimated", action="lqg_residual", lqg_weights=(0.3, 1e4)
+    )
     _, spec, params = core.make_cached(config)
     roads = roads_by_seed(config, [1005])  # class D
     obs, state = core.reset(spec, params, roads.keys[0], roads.gd0[0], roads.speed[0])
     step = jax.jit(lambda s, a: core.step(spec, params, s, a))
     for _ in range(20):
         obs, state, *_ = step(state, jnp.zeros(spec.n_dampers))
-    settings = mpc.MpcSettings(horizon=5, tail=5, every=5, iters=6, lr=1.0)
+    settings = mpc.MpcSettings(horizon=5, tail=5, every=5, iters=8, lr=0.4)
     start = jnp.zeros((settings.horizon, spec.n_dampers))
     replan = jax.jit(mpc.replan, static_argnums=(0, 5))
     free = np.asarray(replan(spec, params, obs, state, start, settings))
     bounded = replan(spec, params, obs, state, start, settings._replace(bounded=True))
     assert np.abs(free).max() > 1.0 and float(jnp.abs(bounded).max()) <= 1.0
+    # optimised inside the bound, not the free plan clipped afterwards
+    assert not np.allclose(np.asarray(bounded), np.clip(free, -1.0, 1.0), atol=1e-3)
     cost = jax.jit(lambda p: mpc.plan_cost(spec, params, obs, state, p, settings.tail))
     assert float(cost(bounded)) <= float(cost(start))

@@ -252,13 +252,23 @@ def test_init_from_a_run_then_the_critic_warms_up_alone(trainer, config, tmp_pat
     first = ts
     for i in range(3):
         ts, _ = started.step(ts, got)
-        moved = [not np.array_equal(a, b) for a, b in zip(leaves(first.actor), leaves(ts.actor))]
-        assert any(moved) == (i == 2), i  # held through the two warm-up windows, then stepped
+        for held in ("actor", "actor_opt"):  # held through the two warm-up windows (Adam's moments too), then stepped
+            moved = [not np.array_equal(a, b) for a, b in zip(leaves(getattr(first, held)), leaves(getattr(ts, held)))]
+            assert any(moved) == (i == 2), (held, i)
         assert any(not np.array_equal(a, b) for a, b in zip(leaves(first.critic), leaves(ts.critic)))
+    # resumed, the run's state comes from its checkpoint: the start is not read again (it may be gone)
+    resumed = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path / "gone"), net=(8,)), resume=True)
+    assert resumed.start is None and resumed.settings["net"] == (8,)
     for key_, value_ in (("observation", "sensors"), ("residual_scale", 2.0)):
         (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), key_: value_}}))
         with pytest.raises(ValueError, match=f"--init-from {tmp_path}: it was trained with {key_}="):
             shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path)))
+    # a run of before residual_scale existed was trained at 1: refused where this environment has 2
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "residual_scale"}
+    (tmp_path / "run.json").write_text(json.dumps({"env": old}))
+    with pytest.raises(ValueError, match="trained with residual_scale=1.0, this environment has 2.0"):
+        shac.Trainer(dataclasses.replace(cfg, residual_scale=2.0), dict(SETTINGS, init_from=str(tmp_path)))
+    (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), "residual_scale": 2.0}}))
     # train.evaluate runs a policy with the residual's gain it was trained with
     assert LearnedPolicy(tmp_path / "policy.zip").controller(cfg).spec.config.residual_scale == 2.0
     with pytest.raises(ValueError, match="no policy.zip there"):

@@ -143,6 +143,7 @@ def check_trained_like(run: Path, config) -> None:
         return
     saved = json.loads(path.read_text())
     trained = saved.get("env", saved.get("settings", {}).get("env", {}))
+    trained = {"residual_scale": 1.0, **trained}  # (a run of before the option: every residual at its default)
     for key in ("action", "observation", "residual_scale"):
         if key in trained and trained[key] != getattr(config, key):
             here = getattr(config, key)

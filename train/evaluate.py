@@ -8,7 +8,7 @@ mod 3. On every road each controller drives the same episode, all of them pure J
 :func:`envs.core.rollout` (one compiled scan per controller): ``policy`` (the SB3 policy with
 its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment
 with the model and the observation and action options (``model``, ``history``, ``observation``,
-``action``, ``lqg_weights``, ``lqg_gain``) of the ``run.json`` beside it), ``passive_nominal``
+``action``, ``lqg_weights``, ``lqg_gain``, ``residual_scale``) of the ``run.json`` beside it), ``passive_nominal``
 (the model file's setting), the tuned ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``,
 ``hybrid_tuned``, ``lqg_tuned`` (the clipped-optimal LQG on the same sensors, its own Kalman filter; all
 ``train/tuned_baselines.json``), ``lqg_teacher`` (that LQG with the weights tuned for the training

@@ -38,8 +38,8 @@ m)/\sqrt{v + 10^{-8}}, \pm 10)` (Stable-Baselines3 ``VecNormalize``'s formula; m
 one episode of every environment under the initial policy, then fixed). The output layer starts
 at zero: with the profiles' ``action="lqg_residual"`` (the fitted LQG's command plus the policy's)
 training starts exactly at ``lqg_fitted`` (``init_from``: from a run's actor and statistics
-instead, :func:`load_start`; ``critic_warmup`` windows with the actor's step at zero first, so the
-critic learns the start's values before the actor follows its gradient). Deterministic: the
+instead, :func:`load_start`; ``critic_warmup`` windows with the actor and its optimiser held first,
+so the critic learns the start's values before the actor follows its gradient). Deterministic: the
 gradient needs no exploration noise. Every ``eval_every`` iterations the policy is scored on the
 validation roads (:data:`train.common.VALIDATION_SEEDS`, apart from every other set) and the best
 is kept: the saved policy.
@@ -199,11 +199,15 @@ def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
         check_trained_like(run, spec.config)
     except ValueError as err:
         raise ValueError(f"--init-from {run}: {err}") from None
-    algo = PPO.load(str(run / "policy.zip"), device="cpu")
+    try:
+        algo = PPO.load(str(run / "policy.zip"), device="cpu")
+    except Exception as err:  # noqa: BLE001 - a SAC file, another format, a damaged zip
+        raise ValueError(f"--init-from {run}: policy.zip is not a PPO policy ({type(err).__name__})") from None
     if algo.observation_space.shape != (spec.obs_size,):
         shape = algo.observation_space.shape
         raise ValueError(f"--init-from {run}: it observes {shape}, this environment ({spec.obs_size},)")
     norm = pickle.loads((run / "vecnormalize.pkl").read_bytes()) if (run / "vecnormalize.pkl").exists() else None
+    norm = norm if norm is not None and norm.norm_obs else None  # (as from_sb3 reads it)
     if norm is not None and (norm.clip_obs, norm.epsilon) != (OBS_CLIP, OBS_EPS):
         raise ValueError(
             f"--init-from {run}: its VecNormalize clips at {norm.clip_obs}, ε {norm.epsilon} "
@@ -251,9 +255,10 @@ class Metrics(NamedTuple):
 
 class Trainer:
     """The SHAC trainer of one environment config and settings (a profile's dict); its jitted
-    functions are built once per instance."""
+    functions are built once per instance. ``resume``: the state will come from a checkpoint, so
+    ``init_from``'s run is not read again (its network is the settings' ``net``)."""
 
-    def __init__(self, config: core.CabRideConfig, settings: dict):
+    def __init__(self, config: core.CabRideConfig, settings: dict, resume: bool = False):
         self.config, self.settings = config, dict(settings)
         self.model, self.spec, self.params = core.make_cached(config)
         h = int(settings["horizon"])
@@ -266,18 +271,16 @@ class Trainer:
         iters = int(settings["iterations"])
         end = float(settings["lr_end"])
 
-        def optimiser(lr, steps, hold=0):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
+        def optimiser(lr, steps):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
             schedule = optax.linear_schedule(lr, lr * end, steps)
-            if hold:  # the step held at zero for the first ``hold`` updates (the critic's warm-up)
-                schedule = optax.join_schedules([optax.constant_schedule(0.0), schedule], [hold])
             return optax.apply_if_finite(
                 optax.chain(optax.clip_by_global_norm(settings["max_grad_norm"]), optax.adam(schedule)), 1_000_000
             )
 
-        warmup = int(settings.get("critic_warmup", 0))
-        if not 0 <= warmup < iters:
-            raise ValueError(f"--critic-warmup {warmup} must be at least 0 and under the {iters} iterations")
-        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters - warmup, warmup)
+        self.warmup = int(settings.get("critic_warmup", 0))
+        if not 0 <= self.warmup < iters:
+            raise ValueError(f"--critic-warmup {self.warmup} must be at least 0 and under the {iters} iterations")
+        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters - self.warmup)
         critic_steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
         self.critic_optimiser = optimiser(float(settings["critic_lr"]), critic_steps)
         self._reset = jax.jit(self.reset)
@@ -289,7 +292,7 @@ class Trainer:
         if kind not in ("observation", "privileged"):
             raise ValueError(f"critic_obs must be 'observation' or 'privileged', got {kind!r}")
         self.start = None
-        if settings.get("init_from"):  # the actor and statistics to start from define the network
+        if settings.get("init_from") and not resume:  # the start defines the network (resumed: the run's)
             self.start = load_start(Path(settings["init_from"]), self.spec)
             self.settings["net"] = tuple(int(W.shape[1]) for W, _ in self.start[0][:-1])
         privileged = dataclasses.replace(self.spec.config, observation="privileged")
@@ -372,6 +375,11 @@ class Trainer:
         )
         updates, actor_opt = self.actor_optimiser.update(grad, ts.actor_opt, ts.actor)
         actor = optax.apply_updates(ts.actor, updates)
+        if self.warmup:  # the critic's warm-up: the actor and its optimiser's moments held
+            hold = ts.iteration < self.warmup
+            actor, actor_opt = jax.tree_util.tree_map(
+                lambda old, new: jnp.where(hold, old, new), (ts.actor, ts.actor_opt), (actor, actor_opt)
+            )
         rewards, seen = jax.lax.stop_gradient((rewards, seen))  # seen: the critic's inputs s_1 … s_h
         cstats = ts.critic_stats
         targets = td_lambda(rewards, value(ts.target, cstats, seen), s["gamma"], s["lam"])
@@ -660,7 +668,7 @@ def parse(argv=None) -> argparse.Namespace:
         "--critic-warmup",
         type=int,
         default=None,
-        help="windows at the start in which only the critic learns (the actor's step held at zero; default 0)",
+        help="windows at the start in which only the critic learns (the actor and its optimiser held; default 0)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (plain lines)")
     return parser.parse_args(argv)
@@ -716,7 +724,7 @@ def main(argv=None) -> int:
             settings, env = saved["settings"], saved["settings_env"]
             settings["net"] = tuple(settings["net"])
             args.profile, args.seed = saved.get("profile", args.profile), saved.get("seed", args.seed)  # the run's
-        trainer = Trainer(make_config(**env), settings)
+        trainer = Trainer(make_config(**env), settings, resume=args.resume)
         if args.resume:  # a checkpoint of another version fails here, before run.json is rewritten
             load_checkpoint(out / "checkpoint.npz", trainer, jax.eval_shape(lambda: trainer.init(args.seed)))
     except (ValueError, TypeError) as err:

@@ -3,8 +3,9 @@ roads of a variant, with everything the ``mpc`` row knows (the true state, the e
 a rear tyre's road ahead from its front tyre's) and with each taken away in turn: the rear tyres'
 road ahead (each tyre's road held at its height now beyond what the preview shows), the true state
 (plans from the Kalman filter's estimate, ``MpcSettings.estimated``), and then the truck (predicted
-with the nominal truck, ``MpcSettings.nominal``): that last plan knows what a policy of the
-observation knows.
+with the nominal truck, ``MpcSettings.nominal``): that plan knows what a policy of the
+observation knows; ``estimated_nominal_bounded`` is it with its residuals clipped to a policy's ±1
+(``MpcSettings.bounded``: the plans are otherwise unbounded).
 
     python docs/bench/mpc_information.py [--env CabRidePreview-v0] [--roads 9] [--only NAME ...]   (docs/results.md)
 """
