@@ -38,7 +38,7 @@ import numpy as np
 
 from vehjax import compile_cache
 
-from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save, check_trained_like
+from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save, trained_ppo
 from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 
@@ -80,18 +80,8 @@ def init_from(algo, env, run: Path) -> None:
     (``run/vecnormalize.pkl``) into ``algo`` and ``env``; ValueError where they do not fit."""
     import pickle
 
-    from stable_baselines3 import PPO
-
-    if not (run / "policy.zip").exists():
-        raise ValueError("no policy.zip there")
-    here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config)
-    if here is not None:  # what its actions mean and what it sees must be these
-        check_trained_like(run, here)
-    source = PPO.load(str(run / "policy.zip"), device="cpu")
-    if source.observation_space.shape != env.observation_space.shape:
-        raise ValueError(
-            f"it observes {source.observation_space.shape}, this environment gives {env.observation_space.shape}"
-        )
+    here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config: what its actions mean)
+    source = trained_ppo(run, here, env.observation_space.shape)
     try:
         algo.policy.load_state_dict(source.policy.state_dict())
     except RuntimeError as err:

@@ -150,6 +150,26 @@ def check_trained_like(run: Path, config) -> None:
             raise ValueError(f"it was trained with {key}={trained[key]!r}, this environment has {here!r}")
 
 
+def trained_ppo(run: Path, config, obs_shape: tuple):
+    """A run's ``policy.zip`` as an SB3 ``PPO``, to start training from (``--init-from``); ValueError
+    where there is none, where it is no PPO policy, where it was trained with another action,
+    observation or residual scale than ``config`` (:func:`check_trained_like`; ``None``: not a
+    CabRide environment, unchecked) or observes another shape than ``obs_shape``."""
+    from stable_baselines3 import PPO
+
+    if not (run / "policy.zip").exists():
+        raise ValueError("no policy.zip there")
+    if config is not None:
+        check_trained_like(run, config)
+    try:
+        algo = PPO.load(str(run / "policy.zip"), device="cpu")
+    except Exception as err:  # noqa: BLE001 - a SAC file, another format, a damaged zip
+        raise ValueError(f"policy.zip is not a PPO policy ({type(err).__name__})") from None
+    if algo.observation_space.shape != tuple(obs_shape):
+        raise ValueError(f"it observes {algo.observation_space.shape}, this environment gives {tuple(obs_shape)}")
+    return algo
+
+
 def fitted_weights(path) -> tuple[float, float]:
     """The LQG design weights (stroke, force) whose filter and starting gain a ``python -m
     train.fit_gain`` file's gain was fitted from; a ``ValueError`` naming the file otherwise."""

@@ -80,10 +80,10 @@ from .common import (
     VALIDATION_SEEDS,
     PlainProgress,
     atomic_save,
-    check_trained_like,
     fitted_gain_file,
     fitted_weights,
     roads_by_seed,
+    trained_ppo,
     validation_cost,
     variant,
 )
@@ -189,23 +189,14 @@ def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
     size; the normalisation)."""
     import pickle
 
-    from stable_baselines3 import PPO
+    import torch
 
     from .sb3_policy import from_sb3
 
-    if not (run / "policy.zip").exists():
-        raise ValueError(f"--init-from {run}: no policy.zip there")
     try:
-        check_trained_like(run, spec.config)
+        algo = trained_ppo(run, spec.config, (spec.obs_size,))
     except ValueError as err:
         raise ValueError(f"--init-from {run}: {err}") from None
-    try:
-        algo = PPO.load(str(run / "policy.zip"), device="cpu")
-    except Exception as err:  # noqa: BLE001 - a SAC file, another format, a damaged zip
-        raise ValueError(f"--init-from {run}: policy.zip is not a PPO policy ({type(err).__name__})") from None
-    if algo.observation_space.shape != (spec.obs_size,):
-        shape = algo.observation_space.shape
-        raise ValueError(f"--init-from {run}: it observes {shape}, this environment ({spec.obs_size},)")
     norm = pickle.loads((run / "vecnormalize.pkl").read_bytes()) if (run / "vecnormalize.pkl").exists() else None
     norm = norm if norm is not None and norm.norm_obs else None  # (as from_sb3 reads it)
     if norm is not None and (norm.clip_obs, norm.epsilon) != (OBS_CLIP, OBS_EPS):
@@ -213,8 +204,6 @@ def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
             f"--init-from {run}: its VecNormalize clips at {norm.clip_obs}, ε {norm.epsilon} "
             f"(here {OBS_CLIP}, {OBS_EPS})"
         )
-    import torch
-
     if algo.policy.activation_fn is not torch.nn.Tanh:
         raise ValueError(f"--init-from {run}: its network is not an MLP of tanh layers")
     _, p = from_sb3(algo, norm)  # (its checks: an MlpPolicy of Linear layers, no gSDE or squashing)
