@@ -16,11 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import model_from
+from test_sysid import mini_doc
 
-import vehjax
 from vehjax import road, sharding
 
-COMMON = textwrap.dedent(
+TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+COMMON = f"TESTS_DIR = {TESTS_DIR!r}\n" + textwrap.dedent(
     """
     import json, sys
     import jax, jax.numpy as jnp, numpy as np
@@ -28,9 +30,13 @@ COMMON = textwrap.dedent(
     from vehjax import control, road, sharding
     from vehjax.simulate import SimConfig, discretize, linear_system, rollout
 
-    # truck48 without its stops: the sharding is the subject, and the stop-free step compiles in a
-    # third of the time (the stops batched: tests/test_bumpstop_sim.py)
-    model = vehjax.without_bump_stops(vehjax.load_model("truck48"))
+    # the sharding is the subject: a 12-DOF cab on a frame on four road-driven tyres with four
+    # semi-active cab mounts (tests/test_sysid.py's mini model) compiles in a fraction of truck48's
+    # time (truck48 and its stops batched: tests/test_bumpstop_sim.py, tests/test_fleet.py)
+    sys.path.insert(0, TESTS_DIR)
+    from conftest import model_from
+    from test_sysid import mini_doc
+    model = model_from(mini_doc(), name="mini.toml")
     topo = model.topology
 
     def variants(n):
@@ -51,12 +57,8 @@ COMMON = textwrap.dedent(
     """
 )
 
-TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
-TWO_DEVICES = (
-    f"TESTS_DIR = {TESTS_DIR!r}\n"
-    + COMMON
-    + textwrap.dedent(
-        """
+TWO_DEVICES = COMMON + textwrap.dedent(
+    """
     out = {"devices": len(jax.devices())}
     one = sharding.default_mesh(jax.devices()[:1])
     cfg = SimConfig(dt=0.01)
@@ -109,20 +111,16 @@ TWO_DEVICES = (
             for a, b in zip(jax.tree_util.tree_leaves(sharding.gather(res, n)), jax.tree_util.tree_leaves(step(tree)))
         )
         # fit_batch: a fleet of 3 records (padded to 4) split over the devices, against one device
-        sys.path.insert(0, TESTS_DIR)
-        from conftest import model_from
-        from test_sysid import FACTORS, FREE, guesses, make_time_data, mini_doc
+        from test_sysid import FACTORS, FREE, guesses, make_time_data
         from vehjax import sysid
-        mini = model_from(mini_doc(), name="mini.toml")
-        records = [make_time_data(mini, s, duration=3.0) for s in (7, 8, 9)]
-        start, _ = guesses(mini, sysid.select(mini, FREE), FACTORS)
+        records = [make_time_data(model, s, duration=3.0) for s in (7, 8, 9)]
+        start, _ = guesses(model, sysid.select(model, FREE), FACTORS)
         fs = sysid.fit_batch(start, records, FREE)
         fu = sysid.fit_batch(start, records, FREE, mesh=one)
         out["fit"] = max(max(rel(a.value, b.value), rel(a.stderr, b.stderr)) for a, b in zip(fs, fu))
         out["fit_iterations"] = [[a.iterations for a in fs], [b.iterations for b in fu]]
     print("RESULT " + json.dumps(out))
     """
-    )
 )
 
 PROCESS = COMMON.replace(
@@ -182,7 +180,7 @@ def test_one_device_is_a_plain_vmap(x64):
     tree = {"a": np.arange(3.0)}
     placed, n = sharding.shard_batch(tree)
     assert placed is tree and n == 3
-    model = vehjax.without_bump_stops(vehjax.load_model("truck48"))  # as COMMON's
+    model = model_from(mini_doc(), name="mini.toml")  # as COMMON's
     x, y = model.road_channel_positions()
     rd = np.asarray(road.iso8608_channels_batch(jax.random.split(jax.random.PRNGKey(2), 3), "C", 16.0, 0.01, 50, x, y))
     traj = sharding.simulate_batch(model.topology, model.params, rd)
@@ -204,7 +202,7 @@ def test_two_cpu_devices_equal_unsharded():
     assert out["devices"] == 2
     for n in (3, 4):
         sim = out[f"sim{n}"]
-        assert sim["shape"] == [n, 151, 96] and sim["dtype"] == "float64"
+        assert sim["shape"] == [n, 151, 24] and sim["dtype"] == "float64"
         assert sim["vs_one_device"] <= 1e-12 and sim["vs_plain"] <= 1e-12, sim
     assert out["sim4"]["devices_used"] == 2 and "batch" in out["sim4"]["split"]  # the result stays split
     assert out["shared_params"] <= 1e-12 and out["batched_gains"] <= 1e-12

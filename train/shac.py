@@ -409,7 +409,7 @@ class Trainer:
             key=key,
             iteration=ts.iteration + 1,
         )
-        return ts, Metrics(loss, closses[-1], optax.global_norm(grad), jnp.mean(rewards))
+        return ts, Metrics(loss, closses[-1], optax.tree_utils.tree_norm(grad), jnp.mean(rewards))
 
     # set-up -------------------------------------------------------------------------------------
 
