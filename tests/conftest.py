@@ -5,6 +5,13 @@ import os
 # the suite compiles afresh (no persistent compilation cache: its workers would write one entry at
 # once; tests/test_cli.py and the bench's start rows turn it on where it is the subject)
 os.environ.setdefault("VEHJAX_COMPILE_CACHE", "0")
+# the suite is mostly XLA compiling (docs/performance.md, "The test suite"): its two workers share
+# two cores, so one thread each, and the CPU backend's optimisation off (a quarter off the time;
+# the programs' results are what the tests check, not their speed: benchmarks run without this)
+os.environ.setdefault(
+    "XLA_FLAGS",
+    "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1 --xla_backend_optimization_level=0",
+)
 
 import jax  # noqa: E402
 import numpy as np
