@@ -8,7 +8,8 @@ below), with the targets of all. Rows and columns are described in :mod:`vehjax.
   timed over whole rollout-and-update rounds after a first one (compilation);
 - ``learn/shac``: the same for ``python -m train --algo shac``'s quick profile (its iterations:
   the window's forward and backward pass, the critic's regression, and its validation episodes at
-  the profile's rate), against ``learn/ppo``. Full mode only (the quick mode leaves them out)."""
+  the profile's rate), against ``learn/ppo``; at N = 128 (the profile's trucks per window) and
+  512 (``--num-envs 512``). Full mode only (the quick mode leaves them out)."""
 
 from __future__ import annotations
 
@@ -41,24 +42,26 @@ def bench_learn(s: Settings) -> list[Row]:
     algo.learn(rounds * per_round, reset_num_timesteps=False)
     ppo = Row("learn/ppo", profile["num_envs"], (time.perf_counter() - t0) / rounds, per_round, note="SB3 PPO, quick")
     env.close()
-    args = shac.parse([])
-    settings, env_kwargs = shac.settings_from(args)
     from envs.cabride import make_config
 
-    trainer = shac.Trainer(make_config(**env_kwargs), settings)
-    ts, stats = trainer.init(0)
-    ts, m = trainer.step(ts, stats)
-    trainer.validate(ts.actor, stats)  # compiled
-    iterations = settings["eval_every"] * 2
-    t0 = time.perf_counter()
-    for i in range(iterations):
+    rows = [ppo]
+    for n in (128, 512):  # the quick profile's trucks per window, and four times as many
+        settings, env_kwargs = shac.settings_from(shac.parse(["--num-envs", str(n)]))
+        trainer = shac.Trainer(make_config(**env_kwargs), settings)
+        ts, stats = trainer.init(0)
         ts, m = trainer.step(ts, stats)
-        if (i + 1) % settings["eval_every"] == 0:
-            trainer.validate(ts.actor, stats)
-    jax.block_until_ready(m)
-    per_iteration = trainer.n * trainer.horizon
-    seconds = (time.perf_counter() - t0) / iterations
-    return [ppo, Row("learn/shac", trainer.n, seconds, per_iteration, vs="learn/ppo@64", note="train.shac, quick")]
+        trainer.validate(ts.actor, stats)  # compiled
+        iterations = settings["eval_every"] * 2
+        t0 = time.perf_counter()
+        for i in range(iterations):
+            ts, m = trainer.step(ts, stats)
+            if (i + 1) % settings["eval_every"] == 0:
+                trainer.validate(ts.actor, stats)
+        jax.block_until_ready(m)
+        seconds = (time.perf_counter() - t0) / iterations
+        note = "train.shac, quick" + ("" if n == 128 else f", --num-envs {n}")
+        rows.append(Row("learn/shac", n, seconds, n * trainer.horizon, vs="learn/ppo@64", note=note))
+    return rows
 
 
 GROUPS = {**bench.GROUPS, **env_bench.GROUPS, "learn": bench_learn}
