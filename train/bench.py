@@ -44,8 +44,8 @@ def bench_learn(s: Settings) -> list[Row]:
     env.close()
     from envs.cabride import make_config
 
-    rows = [ppo]
-    for n in (128, 512):  # the quick profile's trucks per window, and four times as many
+    rows, quick = [ppo], shac.PROFILES["quick"]["num_envs"]
+    for n in (quick, 4 * quick):  # the quick profile's trucks per window, and four times as many
         settings, env_kwargs = shac.settings_from(shac.parse(["--num-envs", str(n)]))
         trainer = shac.Trainer(make_config(**env_kwargs), settings)
         ts, stats = trainer.init(0)
@@ -59,7 +59,7 @@ def bench_learn(s: Settings) -> list[Row]:
                 trainer.validate(ts.actor, stats)
         jax.block_until_ready(m)
         seconds = (time.perf_counter() - t0) / iterations
-        note = "train.shac, quick" + ("" if n == 128 else f", --num-envs {n}")
+        note = "train.shac, quick" + ("" if n == quick else f", --num-envs {n}")
         rows.append(Row("learn/shac", n, seconds, n * trainer.horizon, vs="learn/ppo@64", note=note))
     return rows
 
