@@ -1,18 +1,18 @@
 """SHAC's environment steps per second against the number of trucks per window: the quick
 profile's window (h = 40, CabRide-v0) at N trucks, forward, its value and gradient, and a whole
 training iteration (the window's backward pass, the actor's step and the critic's regression),
-best of 4, the repeats interleaved.
+best of 4, the repeats interleaved (``vehjax.bench.measure``).
 
     python docs/bench/shac_batch_scaling.py [N ...]     (default 128 512 1024; docs/performance.md, "Learning")
 """
 
 import sys
-import time
 
 import jax
 
 from envs.cabride import make_config
 from train import shac
+from vehjax.bench import measure
 
 
 def timings(n: int) -> tuple[int, dict[str, float]]:
@@ -26,15 +26,7 @@ def timings(n: int) -> tuple[int, dict[str, float]]:
 
     fwd, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss))
     funcs = {"forward": lambda: fwd(ts.actor), "vg": lambda: vg(ts.actor), "step": lambda: trainer.step(ts, stats)}
-    for f in funcs.values():
-        jax.block_until_ready(f())
-    best = dict.fromkeys(funcs, float("inf"))
-    for _ in range(4):
-        for k, f in funcs.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f())
-            best[k] = min(best[k], time.perf_counter() - t0)
-    return n * trainer.horizon, best
+    return n * trainer.horizon, measure(funcs, repeats=4)
 
 
 print(f"{'N':>6} {'forward':>18} {'value and gradient':>20} {'iteration':>18}")
