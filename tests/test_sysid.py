@@ -519,6 +519,24 @@ def test_bad_time_data(case, message, mini, tmp_path):
     assert message in text and text.startswith(str(path)) and "\n" not in text
 
 
+def test_tables_given_in_memory_name_their_first_non_finite_value():
+    """The validators check arrays that no reader has seen (the readers check their own files)."""
+    from vehjax.data import frf_measurements, time_measurements
+
+    rows = np.array(_good_rows(), dtype=float)
+    rows[4, 5] = np.inf
+    cols = ["t"] + ROAD + ["seat.az", "cab_at_FL.az"]
+    with pytest.raises(DataError, match=r"^given: column 'seat\.az', row 6: not finite: inf$"):
+        time_measurements("given", cols, rows, ("FL", "FR", "RL", "RR"), ("seat.az", "cab_at_FL.az"))
+    f = np.linspace(1, 10, 8)
+    values = np.column_stack([f, np.cos(f), np.sin(f)])
+    values[2, 2] = np.nan
+    with pytest.raises(DataError, match=r"^given\.npz: column 'seat\.az/road\.FL\.im', index 2: not finite: nan$"):
+        frf_measurements(
+            "given.npz", ["f_hz", "seat.az/road.FL.re", "seat.az/road.FL.im"], values, ("road.FL",), ("seat.az",)
+        )
+
+
 def test_bad_npz_and_frf_data(mini, tmp_path):
     rows = np.array(_good_rows(), dtype=float)
     cols = ["t"] + ROAD + ["seat.az", "cab_at_FL.az"]

@@ -62,6 +62,14 @@ def _row(path, k: int) -> str:
     return f"index {k}" if str(path).lower().endswith(".npz") else f"row {k + 2}"
 
 
+def _check_finite(path, columns: list[str], values: np.ndarray) -> None:
+    """:class:`DataError` naming the first non-finite value's column and row (arrays given in memory)."""
+    bad = np.argwhere(~np.isfinite(values))
+    if bad.size:
+        k, j = (int(v) for v in bad[0])
+        raise DataError(f"{path}: column '{columns[j]}', {_row(path, k)}: not finite: {values[k, j]}")
+
+
 def uniform_time_step(path, t: np.ndarray, min_samples: int = 2) -> float:
     """The step of a uniform, increasing time column, or :class:`DataError` naming the first bad row."""
     if len(t) < min_samples:
@@ -231,10 +239,7 @@ def time_measurements(
             f"{path}: header: no measured channel (add columns named as the model's outputs, e.g. "
             f"{', '.join(outputs[:2])})"
         )
-    bad = np.argwhere(~np.isfinite(values))
-    if bad.size:
-        k, j = (int(v) for v in bad[0])
-        raise DataError(f"{path}: column '{columns[j]}', {_row(path, k)}: not finite: {values[k, j]}")
+    _check_finite(path, columns, values)
     t = values[:, columns.index("t")]
     uniform_time_step(path, t, min_samples)
     road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
@@ -293,10 +298,7 @@ def frf_measurements(
             f"{path}: header: no measured FRF (add '<output>/<input>.re' and '.im' columns, e.g. "
             f"{outputs[0]}/{inputs[0]}.re)"
         )
-    bad = np.argwhere(~np.isfinite(values))
-    if bad.size:
-        k, j = (int(v) for v in bad[0])
-        raise DataError(f"{path}: column '{columns[j]}', {_row(path, k)}: not finite: {values[k, j]}")
+    _check_finite(path, columns, values)
     f = values[:, columns.index("f_hz")]
     if len(f) < min_frequencies:
         raise DataError(f"{path}: column 'f_hz': {len(f)} frequencies, need at least {min_frequencies}")
