@@ -60,7 +60,7 @@ def bench_learn(s: Settings) -> list[Row]:
         jax.block_until_ready(m)
         seconds = (time.perf_counter() - t0) / iterations
         note = "train.shac, quick" + ("" if n == quick else f", --num-envs {n}")
-        rows.append(Row("learn/shac", n, seconds, n * trainer.horizon, vs="learn/ppo@64", note=note))
+        rows.append(Row("learn/shac", n, seconds, n * trainer.horizon, vs=f"learn/ppo@{ppo.n}", note=note))
     return rows
 
 
