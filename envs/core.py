@@ -16,9 +16,10 @@ damper through its first-order lag (``damper_lag``, 15 ms). ``action="lqg_residu
 :math:`\mathrm{clip}(a_{LQG} + a, -1, 1)`, :math:`a_{LQG}` the clipped-optimal LQG command
 (:func:`vehjax.control.lqg_command`) from the environment's own Kalman estimate, its regulator
 designed with cost weights ``lqg_weights`` (stroke, force; default 0.3/0.3, not tuned:
-``python -m train`` passes the tuned ``teacher_gains``), or with the gain fitted to the clipped
-closed loop in the ``train.fit_gain`` file ``lqg_gain``; a zero action drives the LQG controller,
-so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
+``python -m train`` passes the LQG's tuned ``gains``), or with the gain fitted to the clipped
+closed loop in the ``train.fit_gain`` file ``lqg_gain`` (fitted for this model and variant: the
+file records both, :func:`check_provenance`, and another's is an error); a zero action drives
+the LQG controller, so a policy starts from it. The sum is clipped, so where the LQG holds a damper at one end of its
 range a residual of ±1 reaches only the middle; ``residual_scale`` (default 1) multiplies the
 residual, :math:`\mathrm{clip}(a_{LQG} + s\,a, -1, 1)`: with s = 2 a residual reaches every command
 from any LQG command, as the ``train.mpc`` plans (unbounded residuals) do.
@@ -138,8 +139,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 from collections.abc import Callable
+from importlib import resources
 from pathlib import Path
 from typing import NamedTuple
 
@@ -380,12 +383,83 @@ class SensorNoise(NamedTuple):
     preview: jnp.ndarray  # (n_front, n_points) m, the previewed heights' noise now
 
 
-def load_lqg_gain(path: str, shape: tuple, name: str = "K") -> np.ndarray:
+VARIANT_FIELDS = ("fleet", *NOISE_FIELDS[:3], "preview", "preview_noise")  # a variant's options (envs.VARIANTS)
+PREVIEW_FIELDS = ("preview", "preview_noise")
+_REMAKE = {"fitted": "python -m train.fit_gain", "tuned": "python -m train.tune_baselines"}
+
+
+def model_sha256(model: str) -> str:
+    """The sha256 (hex) of a model file's bytes, ``model`` a path or a preset name (its file in
+    ``vehjax/presets``, as :func:`vehjax.load_model` resolves it): which truck a tuned or fitted
+    file was made for, whatever it is called."""
+    path = Path(model)
+    if path.is_file():
+        data = path.read_bytes()
+    elif str(model) in vehjax.preset_names():
+        data = (resources.files("vehjax") / "presets" / f"{model}.toml").read_bytes()
+    else:
+        raise vehjax.ModelError(f"{model}: no such model file or preset (presets: {', '.join(vehjax.preset_names())})")
+    return hashlib.sha256(data).hexdigest()
+
+
+def _json_value(value):
+    return json.loads(json.dumps(value))  # (a tuple as the list a JSON file holds)
+
+
+def provenance(config: CabRideConfig) -> dict:
+    """What a tuned or fitted file records of the environment it was made on: ``model`` (as the
+    config names it), ``model_sha256`` (:func:`model_sha256`: the file's content) and ``variant``
+    (the config's :data:`VARIANT_FIELDS`: its fleet, sensor noise and preview, JSON values)."""
+    return {
+        "model": str(config.model),
+        "model_sha256": model_sha256(config.model),
+        "variant": {f: _json_value(getattr(config, f)) for f in VARIANT_FIELDS},
+    }
+
+
+def check_provenance(path, saved: dict, config: CabRideConfig, what: str) -> None:
+    """A one-line ``ValueError`` naming the file ``path`` where its record ``saved`` (the file's
+    JSON, with :func:`provenance`'s fields) is of another model (by content) or variant than
+    ``config``; ``what``: ``"fitted"`` (a ``train.fit_gain`` file) or ``"tuned"`` (a
+    ``train.tune_baselines`` file). The preview's fields count only where the file was made with a
+    preview (a controller that reads it): one made without serves an environment with preview
+    too, its controller blind to it. A file without the record (made before files kept it) is an
+    error as well: what it was made for is unknown, so it is remade."""
+    remake = _REMAKE.get(what, "its maker")
+    if not isinstance(saved, dict) or not {"model", "model_sha256", "variant"} <= set(saved):
+        raise ValueError(
+            f"{path}: records no model and variant it was {what} for (a file of before they were recorded): "
+            f"remake it, {remake} --model {config.model}"
+        )
+    here = provenance(config)
+    if saved["model_sha256"] != here["model_sha256"]:
+        raise ValueError(
+            f"{path}: {what} for model {saved['model']} (sha256 {str(saved['model_sha256'])[:12]}), this environment "
+            f"has model {config.model} ({here['model_sha256'][:12]}): remake it, {remake} --model {config.model}"
+        )
+    was = saved["variant"] if isinstance(saved["variant"], dict) else {}
+    default = {f: _json_value(getattr(CabRideConfig, f)) for f in VARIANT_FIELDS}  # (a field not recorded)
+    fields = [f for f in VARIANT_FIELDS if f not in PREVIEW_FIELDS or was.get("preview")]
+    differ = [f for f in fields if was.get(f, default[f]) != here["variant"][f]]
+    if differ:
+        then = ", ".join(f"{f}={was.get(f, default[f])!r}" for f in differ)
+        now = ", ".join(f"{f}={here['variant'][f]!r}" for f in differ)
+        raise ValueError(f"{path}: {what} on {then}, this environment has {now}: use a file {what} on its variant")
+
+
+def load_lqg_gain(path: str, shape: tuple, name: str = "K", config: CabRideConfig | None = None) -> np.ndarray:
     """The gain ``name`` (float64; ``"K"``, or a preview fit's ``"Kw"``) of a ``python -m
-    train.fit_gain`` JSON file, checked against ``shape``."""
+    train.fit_gain`` JSON file, checked against ``shape`` and, given the environment's
+    ``config``, fitted for its model and variant (:func:`check_provenance`)."""
     try:
-        K = np.asarray(json.loads(Path(path).read_text())[name], np.float64)
-    except (OSError, ValueError, KeyError, TypeError) as err:
+        saved = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: not a train.fit_gain gain file ({type(err).__name__}: {err})") from None
+    if config is not None:
+        check_provenance(path, saved, config, "fitted")
+    try:
+        K = np.asarray(saved[name], np.float64)
+    except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a train.fit_gain gain file ({type(err).__name__}: {err})") from None
     if K.shape != tuple(shape) or not np.all(np.isfinite(K)):
         raise ValueError(f"{path}: {name} must be finite with shape {tuple(shape)} (this model's LQG), got {K.shape}")
@@ -501,7 +575,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
             lqg = design_lqg(config, model, a_ref, preview_steps=spec.preview_horizon if preview_gains else 0)
         if config.lqg_gain:  # a train.fit_gain file's gains in place of the design's
             for name in ("K", "Kw") if preview_gains else ("K",):
-                lqg[name] = load_lqg_gain(config.lqg_gain, lqg[name].shape, name)
+                lqg[name] = load_lqg_gain(config.lqg_gain, lqg[name].shape, name, config)
     params = EnvParams(
         **truck,
         rot_rows=jnp.asarray(rot, jnp.float32),
@@ -644,11 +718,17 @@ def road_scale(road, dt: float):
     return xp.sqrt(xp.maximum(road_severity(road, dt), 1e-12))
 
 
+def episode_road_scale(road, n_steps: int, dt: float):
+    """:func:`road_scale` (m/s) of an episode's road (…, ≥ T+1, n_road): of its first T + 1 samples
+    (T = ``n_steps``), the episode's own; a preview's look-ahead beyond them is not its road. The
+    divisor of :func:`episode_cost` and of every trainer's reward."""
+    return road_scale(road[..., : n_steps + 1, :], dt)
+
+
 def episode_cost(rewards, road, dt: float):
     """The training objective of one episode (or a batch, leading axes): minus the mean reward per
-    step (``rewards`` (…, T)) divided by :func:`road_scale` of its road's first T + 1 samples (the
-    episode's; a preview's look-ahead beyond them is not its road)."""
-    return -rewards.mean(axis=-1) / road_scale(road[..., : rewards.shape[-1] + 1, :], dt)
+    step (``rewards`` (…, T)) divided by :func:`episode_road_scale` of its road."""
+    return -rewards.mean(axis=-1) / episode_road_scale(road, rewards.shape[-1], dt)
 
 
 def sim_config(config: CabRideConfig) -> SimConfig:
@@ -983,6 +1063,15 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     """Pure: one control step. Returns ``(obs, state, reward, truncated, info)``."""
     config = spec.config
     sys = params.sys
+    # a diverged episode steps on from a zero state: its NaN never enters the step's arithmetic, where
+    # the reward's mask below would pass 0 × NaN = NaN into the gradient (the "double where")
+    safe = lambda x: jnp.where(state.diverged, jnp.zeros_like(x), x)  # noqa: E731
+    state = state._replace(
+        **{
+            f: jax.tree_util.tree_map(safe, getattr(state, f))
+            for f in ("sim", "filt", "last_action", "history", "estimate", "delayed")
+        }
+    )
     k = state.k
     u0, u1 = state.road[k], state.road[k + 1]
     action = jnp.clip(ACTIONS[config.action].apply(spec, params, state, action), -1.0, 1.0)

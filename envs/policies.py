@@ -21,7 +21,7 @@ from vehjax.simulate import Observation
 
 from . import core
 
-NAMES = ("passive", "skyhook", "groundhook", "hybrid")
+NAMES = ("passive", "skyhook", "groundhook", "hybrid", "skyhook_floor", "add", "sh_add")  # vehjax.control laws
 
 
 def decode(spec: core.EnvSpec, params: core.EnvParams, obs) -> Observation:
@@ -54,7 +54,9 @@ def policy_action(spec, params, name: str, gains: dict, obs):
 
 
 def default_gains(spec, params, name: str) -> dict:
-    """Untuned gains: passive at the model's setting, skyhook/groundhook gains at c_max, hybrid ½/½."""
+    """Untuned gains: passive at the model's setting, skyhook/groundhook gains at c_max, hybrid ½/½,
+    the floors at the model's setting, ADD's gain c_max / (2π · 1.5 Hz), Mixed SH-ADD's crossover
+    2π · 3 Hz between c_min and c_max."""
     sys = params.sys
     return {
         "passive": {"c": np.asarray(sys.c_nom)},
@@ -64,6 +66,13 @@ def default_gains(spec, params, name: str) -> dict:
             "c_sky": np.asarray(sys.c_max),
             "c_gnd": np.asarray(sys.c_max),
             "alpha": np.full(spec.n_dampers, 0.5),
+        },
+        "skyhook_floor": {"c_sky": np.asarray(sys.c_max), "c_floor": np.asarray(sys.c_nom)},
+        "add": {"k_add": np.asarray(sys.c_max) / (2 * np.pi * 1.5), "c_floor": np.asarray(sys.c_nom)},
+        "sh_add": {
+            "alpha": np.full(spec.n_dampers, 2 * np.pi * 3.0),
+            "c_low": np.asarray(sys.c_min),
+            "c_high": np.asarray(sys.c_max),
         },
     }[name]
 

@@ -292,14 +292,15 @@ def test_lqg_preview_residual_adds_to_the_preview_lq_command(tmp_path):
     np.testing.assert_allclose(obs[spec.frame_size : spec.frame_size + spec.n_dampers], expected, atol=1e-6)
     gains = tmp_path / "gains.json"
     K, Kw = 1.5 * np.asarray(arrays["K"]), 0.5 * np.asarray(arrays["Kw"])
-    gains.write_text(json.dumps({"K": K.tolist(), "Kw": Kw.tolist(), "lqg_weights": list(weights)}))
+    record = core.provenance(spec.config)  # (a train.fit_gain file's: fitted for this model and variant)
+    gains.write_text(json.dumps({**record, "K": K.tolist(), "Kw": Kw.tolist(), "lqg_weights": list(weights)}))
     fitted = gym.make("CabRidePreview-v0", lqg_gain=str(gains), **options).unwrapped.params
     np.testing.assert_allclose(np.asarray(fitted.lqg["K"]), K, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(fitted.lqg["Kw"]), Kw, rtol=1e-6)
     with pytest.raises(ValueError, match="lqg_preview_residual' feeds the previewed road forward: it needs preview"):
         gym.make("CabRide-v0", **options)
     k_only = tmp_path / "k_only.json"  # (another path: environments are built once per config)
-    k_only.write_text(json.dumps({"K": K.tolist(), "lqg_weights": list(weights)}))
+    k_only.write_text(json.dumps({**record, "K": K.tolist(), "lqg_weights": list(weights)}))
     with pytest.raises(ValueError, match="k_only.json: not a train.fit_gain gain file .KeyError: 'Kw'"):
         gym.make("CabRidePreview-v0", lqg_gain=str(k_only), **options)
 
@@ -312,7 +313,8 @@ def test_lqg_gain_file_replaces_the_regulator_gain(tmp_path):
     base = gym.make("CabRide-v0", observation="estimated", **SHORT).unwrapped.params.lqg
     K = np.asarray(base["K"]) * 1.5
     path = tmp_path / "gain.json"
-    path.write_text(json.dumps({"K": K.tolist(), "lqg_weights": [0.3, 0.3]}))
+    record = core.provenance(core.CabRideConfig())  # (a train.fit_gain file's: fitted for truck48, CabRide-v0)
+    path.write_text(json.dumps({**record, "K": K.tolist(), "lqg_weights": [0.3, 0.3]}))
     got = gym.make("CabRide-v0", observation="estimated", lqg_gain=str(path), **SHORT).unwrapped.params.lqg
     np.testing.assert_allclose(np.asarray(got["K"]), K, rtol=1e-6)
     for name in ("A", "L", "Cy"):
@@ -322,7 +324,7 @@ def test_lqg_gain_file_replaces_the_regulator_gain(tmp_path):
     with pytest.raises(ValueError, match="missing.json: not a train.fit_gain gain file"):
         gym.make("CabRide-v0", observation="estimated", lqg_gain=str(tmp_path / "missing.json"), **SHORT)
     bad = tmp_path / "narrow.json"  # (a new name: environments are cached by config, the file read once)
-    bad.write_text(json.dumps({"K": K[:, :5].tolist()}))
+    bad.write_text(json.dumps({**record, "K": K[:, :5].tolist()}))
     with pytest.raises(ValueError, match="narrow.json: K must be finite with shape"):
         gym.make("CabRide-v0", observation="estimated", lqg_gain=str(bad), **SHORT)
 

@@ -12,8 +12,8 @@ from envs import VARIANTS, core, policies
 from envs.cabride import make_config
 from train.common import LQG_FITTED as DEFAULT_OUT
 from train.common import LQG_PREVIEW_FITTED, episodes, roads_by_seed
-from train.evaluate import fitted_arrays
 from train.fit_gain import closed_loop_cost, fit, main, preview_loop_cost
+from train.registry import fitted_arrays
 
 WEIGHTS = (0.42, 0.22)
 CONFIG = make_config(
@@ -82,6 +82,9 @@ def test_fit_lowers_the_cost_and_the_cli_writes_the_gain(tmp_path, capsys):
     assert main(["--iters", "2", "--roads", "2", "--duration", "0.3", "--out", str(out)]) == 0
     saved = json.loads(out.read_text())
     assert np.asarray(saved["K"]).shape == K.shape and saved["cost_best"] <= saved["cost_start"]
+    # what it was fitted for (loading it for another model or variant is an error), on the environment's objective
+    assert saved["model"] == "truck48" and saved["model_sha256"] == core.model_sha256("truck48")
+    assert saved["variant"] == core.provenance(make_config())["variant"] and saved["settings"]["stroke_penalty"] == 10.0
     capsys.readouterr()
     assert main(["--roads", "0", "--out", str(tmp_path / "bad.json")]) == 2
     err = capsys.readouterr().err.strip()
@@ -231,14 +234,20 @@ def test_preview_fit_lowers_the_cost_and_the_cli_writes_both_gains(tmp_path, cap
     assert err.startswith("fit_gain: error: --preview") and "\n" not in err and not (tmp_path / "bad.json").exists()
 
 
-def test_the_shipped_preview_gains_fit_the_preview_variant():
+def test_the_shipped_preview_gains_fit_the_preview_variant(tmp_path):
     """train/lqg_preview_fitted.json: K and Kw of CabRidePreview-v0's preview LQ design's shapes,
-    fitted lower than its start; a file of other shapes is a one-line error naming it."""
+    fitted lower than its start; for another preview, or of other shapes, a one-line error naming it."""
     saved = json.loads(LQG_PREVIEW_FITTED.read_text())
     assert saved["cost_best"] < saved["cost_start"] and saved["settings"]["env"] == "CabRidePreview-v0"
     _, spec, params = core.make_cached(make_config(**VARIANTS["CabRidePreview-v0"]))
     arrays = fitted_arrays(spec, params, LQG_PREVIEW_FITTED, preview=True)
     np.testing.assert_array_equal(np.asarray(arrays["Kw"]), np.asarray(saved["Kw"], np.float32))
     _, short, short_params = core.make_cached(make_config(**{**VARIANTS["CabRidePreview-v0"], "preview": (0.5, 5.0)}))
-    with pytest.raises(ValueError, match=r"lqg_preview_fitted.json: Kw must be finite with shape"):
+    with pytest.raises(
+        ValueError, match=r"lqg_preview_fitted.json: fitted on preview=\[0.5, 1.0, .*has preview=\[0.5, 5.0\]"
+    ):
         fitted_arrays(short, short_params, LQG_PREVIEW_FITTED, preview=True)
+    relabelled = tmp_path / "short.json"  # (recorded for the short preview: its shapes are checked too)
+    relabelled.write_text(json.dumps({**saved, **core.provenance(short.config)}))
+    with pytest.raises(ValueError, match=r"short.json: Kw must be finite with shape"):
+        fitted_arrays(short, short_params, relabelled, preview=True)

@@ -25,11 +25,33 @@ TINY += ["--model", LINEAR, "--history", "1"]
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def linear_files(tmp_path_factory) -> dict:
+    """The shipped fitted gain and tuned baselines relabelled for the linear truck (the same shapes;
+    these tests check the pipeline's plumbing, not the gains, and a file made for another truck
+    is refused: tests/test_provenance.py): ``{"gain": path, "baselines": path}``."""
+    from envs.cabride import make_config
+    from train.common import provenance
+
+    folder = tmp_path_factory.mktemp("linear_files")
+    record = provenance(make_config(model=LINEAR))
+    files = {}
+    for key, source in (("gain", FITTED), ("baselines", DEFAULT_OUT)):
+        files[key] = str(folder / source.name)
+        Path(files[key]).write_text(json.dumps({**json.loads(source.read_text()), **record}))
+    return files
+
+
+def linear_args(files: dict) -> list[str]:
+    """train.evaluate's options for the linear truck's files (:func:`linear_files`)."""
+    return ["--baselines", files["baselines"], "--fitted", files["gain"]]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, linear_files):
     out = tmp_path_factory.mktemp("run")
     log = io.StringIO()
     with contextlib.redirect_stderr(log):
-        assert train_main(TINY + ["--out", str(out)]) == 0
+        assert train_main(TINY + ["--lqg-gain", linear_files["gain"], "--out", str(out)]) == 0
     (out / "stderr.txt").write_text(log.getvalue())
     return out
 
@@ -67,7 +89,7 @@ def test_validation_is_logged_for_the_curves(trained):
     assert np.all(np.isfinite(cost) & (cost > 0))
 
 
-def test_training_writes_everything(trained):
+def test_training_writes_everything(trained, linear_files):
     for name in (
         "policy.zip",
         "vecnormalize.pkl",
@@ -83,7 +105,9 @@ def test_training_writes_everything(trained):
     )
     # the profiles train a residual on the LQG with the fitted gain, on the Kalman filter's estimates
     assert run["env"]["observation"] == "estimated" and run["settings"]["imitate"] == "lqg"
-    assert run["env"]["action"] == "lqg_residual" and run["env"]["lqg_gain"] == str(FITTED)
+    assert run["env"]["action"] == "lqg_residual" and run["env"]["lqg_gain"] == "base_gain.json"
+    # the run keeps its own copy of the base gain (a refit of the file never changes this policy)
+    assert (trained / "base_gain.json").read_bytes() == Path(linear_files["gain"]).read_bytes()
     assert not list(trained.glob(".*tmp*"))  # atomic writes left no temporaries
 
 
@@ -126,10 +150,11 @@ def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, capsys):
+def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, linear_files, capsys):
     assert DEFAULT_OUT.exists()  # the tuned baselines ship with the repo
     code = evaluate_main(
         [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--bound-iters", "5", "--duration", "1"]
+        + linear_args(linear_files)
     )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
@@ -180,7 +205,7 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
+def test_privileged_observation_trains_and_evaluates(tmp_path, linear_files, capsys):
     """``--observation privileged`` (the diagnostic) trains (the LQG teacher reads its sensor
     blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
     out = tmp_path / "priv"
@@ -192,6 +217,7 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
         evaluate_main(
             [str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--mpc-roads", "0"]
             + ["--duration", "1"]
+            + linear_args(linear_files)
         )
         == 0
     )
@@ -205,10 +231,11 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, capsys):
+def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, linear_files, capsys):
     """``--action lqg_residual`` (the profiles' default) trains a residual on the LQG with the gain
-    fitted by train.fit_gain (its file and its design weights, ``teacher_gains``, recorded in
-    run.json; here with ``--stroke-penalty``); train.evaluate runs the policy in that environment
+    fitted by train.fit_gain (the run's copy of its file and its design weights, the LQG's tuned
+    ``gains``, recorded in run.json; here with ``--stroke-penalty``); without a gain for the
+    run's model the shipped one (truck48's) is refused; train.evaluate runs the policy in that environment
     (the others in the damping one): a zero residual there drives exactly the LQG controller with
     the fitted gain running its own filter on the same roads."""
     from envs import core, policies
@@ -219,12 +246,16 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     from train.evaluate import Controller, evaluate, run
 
     out = tmp_path / "res"
-    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "-1", "--out", str(out)]) == 2
+    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("train: error: no shipped fitted gain for model") and "\n" not in err and not out.exists()
+    tiny_res = TINY[:-2] + ["--lqg-gain", linear_files["gain"]]
+    assert train_main(tiny_res + ["--action", "lqg_residual", "--stroke-penalty", "-1", "--out", str(out)]) == 2
     assert (
         capsys.readouterr().err.strip() == "train: error: --stroke-penalty must be finite and >= 0, got -1.0"
         and not out.exists()
     )
-    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--observation", "sensors", "--out", str(out)]) == 2
+    assert train_main(tiny_res + ["--action", "lqg_residual", "--observation", "sensors", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert (
         err.startswith("train: error: action='lqg_residual'")
@@ -233,7 +264,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     )
     assert not out.exists()  # nothing written
     assert (
-        train_main(TINY[:-2] + ["--action", "lqg_preview_residual", "--observation", "estimated", "--out", str(out)])
+        train_main(tiny_res + ["--action", "lqg_preview_residual", "--observation", "estimated", "--out", str(out)])
         == 2
     )
     err = capsys.readouterr().err.strip()
@@ -242,15 +273,15 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
         and "\n" not in err
     )
     assert not out.exists()
-    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--residual-scale", "0", "--out", str(out)]) == 2
+    assert train_main(tiny_res + ["--action", "lqg_residual", "--residual-scale", "0", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "train: error: residual_scale must be finite and > 0 (a residual action's gain), got 0.0"
     assert not out.exists()
-    assert train_main(TINY[:-2] + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
+    assert train_main(tiny_res + ["--action", "lqg_residual", "--stroke-penalty", "50", "--out", str(out)]) == 0
     capsys.readouterr()
     env = json.loads((out / "run.json").read_text())["env"]
     assert env["stroke_penalty"] == 50.0  # the training reward's; the evaluation scores on the environment's own
-    gains = json.loads(baselines.read_text())["controllers"]["lqg"]["teacher_gains"]
+    gains = json.loads(baselines.read_text())["controllers"]["lqg"]["gains"]
     assert env["action"] == "lqg_residual" and env["observation"] == "estimated"
     assert env["lqg_weights"] == [gains["stroke_weight"], gains["force_weight"]]
     plots = tmp_path / "plots"
@@ -269,16 +300,26 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
                 "1",
                 "--plots",
                 str(plots),
+                *linear_args(linear_files),
             ]
         )
         == 0
     )
     assert np.isfinite(json.loads(capsys.readouterr().out)["controllers"]["policy"]["weighted_rms"])
     assert (plots / "bump.png").stat().st_size > 0  # the bump trace drives the policy in its own environment
-    _, runs, ctx = evaluate(out / "policy.zip", [1000], bound_iters=0, log=lambda m: None, duration=1.0)
+    _, runs, ctx = evaluate(
+        out / "policy.zip",
+        [1000],
+        bound_iters=0,
+        log=lambda m: None,
+        duration=1.0,
+        baselines_path=linear_files["baselines"],
+        fitted_path=linear_files["gain"],
+    )
     policy_spec = ctx[-1]["policy"].spec
     assert policy_spec.config.action == "lqg_residual" and ctx[0].config.action == "damping"  # the references: plain
-    assert env["lqg_gain"] == str(FITTED)
+    assert env["lqg_gain"] == "base_gain.json"  # (the run's copy: relative to the run)
+    assert (out / env["lqg_gain"]).read_bytes() == Path(linear_files["gain"]).read_bytes()
     assert env["model"] == LINEAR
     config = make_config(
         model=LINEAR,
@@ -286,13 +327,13 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
         observation="estimated",
         action="lqg_residual",
         lqg_weights=tuple(env["lqg_weights"]),
-        lqg_gain=env["lqg_gain"],
+        lqg_gain=str(out / env["lqg_gain"]),
     )
     _, spec, params = core.make_cached(config)
     roads = roads_by_seed(config, [1000, 1001])
     zero = run(Controller(spec, params, policies.zero(spec), ()), roads)
     _, plain_spec, plain_params = core.make_cached(make_config(model=LINEAR, duration=0.5, observation="estimated"))
-    K = jnp.asarray(json.loads(FITTED.read_text())["K"], jnp.float32)
+    K = jnp.asarray(json.loads(Path(linear_files["gain"]).read_text())["K"], jnp.float32)
 
     def lqg(arrays):
         return Controller(
@@ -372,12 +413,13 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
 
 
 @pytest.mark.slow
-def test_evaluate_plots_are_written(trained, tmp_path):
+def test_evaluate_plots_are_written(trained, linear_files, tmp_path):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
     out = tmp_path / "plots"
     code = evaluate_main(
         [str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--mpc-roads", "0", "--duration", "1"]
         + ["--plots", str(out)]
+        + linear_args(linear_files)
     )
     assert code == 0
     for name in ("psd.png", "bump.png", "training.png"):

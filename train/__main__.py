@@ -9,14 +9,18 @@ with checkpoints → final policy. Everything a run writes lies in ``--out``
 (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the final policy and its
 observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
 Ctrl-C, written atomically: nothing is lost), ``progress.csv`` (SB3's log; TensorBoard too when
-installed) and ``run.json`` (the settings). ``--resume`` continues from the checkpoint in
+installed), ``run.json`` (the settings) and, with a residual action, ``base_gain.json``: a copy of
+the gain file the residual's controller has, which ``run.json`` names (relative to the run), so a
+run folder is self-contained and a refit of the shipped gain never changes its policy's base
+controller (:func:`train.common.keep_base_gain`). ``--resume`` continues from the checkpoint in
 ``--out``, on the environment, number of environments and reward scaling recorded in its
 ``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
 
 Options of the training environment: ``--observation``, ``--history``, ``--action`` (the profiles'
 ``lqg_residual``: the policy's action is added to the LQG controller's command, that LQG with the
-gain of ``--lqg-gain``, by default the one ``python -m train.fit_gain`` fitted, else its design at
-``teacher_gains``; the imitation then fits the value function and a zero residual; ``damping``: the
+gain of ``--lqg-gain``, by default the one ``python -m train.fit_gain`` fitted (the shipped
+truck48's: for another ``--model`` fit one and give it), else its design at the LQG's tuned
+``gains``; the imitation then fits the value function and a zero residual; ``damping``: the
 policy commands the dampers, warm started by imitating the LQG; ``lqg_preview_residual``, with a
 preview: the residual is on the preview LQ controller, its gains those ``python -m train.fit_gain
 --preview`` fitted) and
@@ -89,6 +93,17 @@ def init_from(algo, env, run: Path) -> None:
     norm = run / "vecnormalize.pkl"
     if norm.exists():
         env.obs_rms = pickle.loads(norm.read_bytes()).obs_rms
+
+
+def _same(key: str, saved, given) -> bool:
+    """Whether an option given to ``--resume`` is the run's: equal, or for ``lqg_gain`` a file of
+    the same bytes as the run's copy."""
+    if saved == given:
+        return True
+    try:
+        return key == "lqg_gain" and bool(saved and given) and Path(saved).read_bytes() == Path(given).read_bytes()
+    except OSError:
+        return False
 
 
 def main(argv=None) -> int:
@@ -191,7 +206,14 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     compile_cache.enable()
-    from .common import fitted_gain_file, fitted_weights, teacher_lqg_weights
+    from .common import (
+        fitted_gain_file,
+        fitted_weights,
+        keep_base_gain,
+        resolve_run_gain,
+        tuned_lqg_weights,
+        variant_files,
+    )
 
     profile = dict(PROFILES[args.profile])
     if args.timesteps is not None:
@@ -234,13 +256,18 @@ def main(argv=None) -> int:
     profile["env"] = {**profile.get("env", {}), **env_given}
     if profile["env"].get("action", "damping") not in RESIDUAL_ACTIONS and "lqg_gain" not in env_given:
         profile["env"].pop("lqg_gain", None)  # the profile's gain file belongs to its residual action
-    if profile["env"].get("lqg_gain") == "fitted":  # the variant's (on a fleet: fitted across its trucks)
-        profile["env"]["lqg_gain"] = str(fitted_gain_file(profile["env"]))
     out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     if args.resume and not (out / "checkpoint.zip").exists():
         print(f"train: error: --resume: no checkpoint in {out}", file=sys.stderr)
         return 2
-    if args.resume and (out / "run.json").exists():  # continue what the checkpoint was trained on
+    resumed = args.resume and (out / "run.json").exists()  # (its environment is the run's, gain included)
+    if profile["env"].get("lqg_gain") == "fitted" and not resumed:  # the variant's (a fleet's: across its trucks)
+        try:
+            profile["env"]["lqg_gain"] = str(fitted_gain_file(profile["env"]))
+        except ValueError as err:  # (another model: no shipped gain for it)
+            print(f"train: error: {err}", file=sys.stderr)
+            return 2
+    if resumed:  # continue what the checkpoint was trained on
         try:
             saved = json.loads((out / "run.json").read_text())
         except json.JSONDecodeError as err:
@@ -253,7 +280,12 @@ def main(argv=None) -> int:
             **json.loads(json.dumps(dataclasses.asdict(CabRideConfig()))),
             **saved.get("env", saved.get("settings", {}).get("env", {})),
         }
-        clash = [f"--{k.replace('_', '-')} {v} (the run has {env[k]})" for k, v in env_given.items() if env[k] != v]
+        env = resolve_run_gain(out, env)  # (the run's own copy of its base gain)
+        clash = [
+            f"--{k.replace('_', '-')} {v} (the run has {env[k]})"
+            for k, v in env_given.items()
+            if not _same(k, env[k], v)
+        ]
         if clash:
             print(
                 f"train: error: --resume: {', '.join(clash)}: the checkpoint was trained on the run's environment",
@@ -274,10 +306,16 @@ def main(argv=None) -> int:
                 profile[key] = saved["settings"][key]
     elif profile["env"].get("action") in RESIDUAL_ACTIONS and "lqg_weights" not in profile["env"]:
         gain = profile["env"].get("lqg_gain")
-        try:  # the weights the gain file's fit started from (its filter's design), else the teacher's
-            profile["env"]["lqg_weights"] = fitted_weights(gain) if gain else teacher_lqg_weights()
-        except (ValueError, KeyError) as err:  # (KeyError: a tuned file without the teacher's gains)
-            print(f"train: error: --lqg-gain {err}", file=sys.stderr)
+        try:  # the weights the gain file's fit started from (its filter's design), else the LQG's tuned ones
+            if gain:
+                profile["env"]["lqg_weights"] = fitted_weights(gain)
+            else:  # (the variant's tuned file, tuned for this model and variant)
+                from envs.cabride import make_config
+
+                tuned = variant_files(bool(profile["env"].get("fleet")))[0]
+                profile["env"]["lqg_weights"] = tuned_lqg_weights(tuned, make_config(**profile["env"]))
+        except (ValueError, KeyError, TypeError) as err:  # (a file without the weights, another model's)
+            print(f"train: error: {'--lqg-gain ' if gain else ''}{err}", file=sys.stderr)
             return 2
 
     import torch
@@ -294,6 +332,8 @@ def main(argv=None) -> int:
         print(f"train: error: {err}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    # the run keeps its own copy of the base gain, run.json naming it relative to the run
+    profile["env"] = keep_base_gain(out, profile["env"])
     if args.resume:
         algo = (PPO if args.algo == "ppo" else SAC).load(str(ckpt), env=env, device="cpu")
     else:
@@ -326,7 +366,10 @@ def main(argv=None) -> int:
         "algo": args.algo,
         "seed": args.seed,
         "settings": profile,
-        "env": dataclasses.asdict(env.get_attr("config")[0]),
+        "env": {
+            **dataclasses.asdict(env.get_attr("config")[0]),
+            **{k: v for k, v in profile["env"].items() if k == "lqg_gain"},  # (the run's copy)
+        },
     }
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
 

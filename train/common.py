@@ -30,6 +30,7 @@ import numpy as np
 
 from envs import core
 from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler, Trucks
+from envs.core import check_provenance, model_sha256, provenance  # noqa: F401 - train's too (one definition)
 
 HERE = Path(__file__).parent
 TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baselines
@@ -103,7 +104,12 @@ def seeds_in(seeds, named: range, what: str) -> list[int]:
     return seeds
 
 
-ENV_OPTIONS = ("model", "fleet", *core.NOISE_FIELDS[:3], "preview", "preview_noise")  # what --env sets
+ENV_OPTIONS = ("model", *core.VARIANT_FIELDS)  # what --env sets
+
+# Provenance. Every tuned or fitted file records the model it was made for (its name and the sha256
+# of its file's bytes, :func:`model_sha256`) and the variant (:data:`envs.core.VARIANT_FIELDS`:
+# ENV_OPTIONS but the model): ``**provenance(config)`` in the file, :func:`check_provenance` where it
+# is loaded for an environment (a one-line ValueError naming the file and what differs).
 
 
 def variant(env_id: str) -> dict:
@@ -127,10 +133,52 @@ RESIDUAL_ACTIONS = ("lqg_residual", "lqg_preview_residual")  # CabRide actions a
 def fitted_gain_file(env: dict) -> Path:
     """The shipped ``python -m train.fit_gain`` file a residual on the environment ``env`` (CabRide
     kwargs) adds to: with ``action="lqg_preview_residual"`` the preview LQ controller's gains,
-    else the LQG's fitted on the variant (across the fleet's trucks on a fleet)."""
-    if env.get("action") == "lqg_preview_residual":
-        return LQG_PREVIEW_FITTED
-    return variant_files(bool(env.get("fleet")))[1]
+    else the LQG's fitted on the variant (across the fleet's trucks on a fleet). The shipped files
+    are the preset truck48's: for another ``model`` (by content) a ``ValueError`` saying to fit one."""
+    preview = env.get("action") == "lqg_preview_residual"
+    path = LQG_PREVIEW_FITTED if preview else variant_files(bool(env.get("fleet")))[1]
+    model = env.get("model", core.CabRideConfig.model)
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return path  # (the environment names what is wrong with it)
+    if isinstance(saved, dict) and saved.get("model_sha256") not in (None, model_sha256(model)):
+        raise ValueError(
+            f"no shipped fitted gain for model {model} ({path.name} is {saved.get('model')}'s): fit one, python -m "
+            f"train.fit_gain --model {model}{' --preview' if preview else ''} --out FILE, and give --lqg-gain FILE"
+        )
+    return path
+
+
+BASE_GAIN = "base_gain.json"  # a run folder's copy of the gain file its policy's base controller has
+
+
+def keep_base_gain(run: Path, env: dict) -> dict:
+    """``env`` (CabRide kwargs) for a run's ``run.json``: the gain file its ``lqg_gain`` names copied
+    into the run folder ``run`` (:data:`BASE_GAIN`, atomically) and named by that path, relative to
+    the folder. A run folder is then self-contained: refitting the file it was trained on (the
+    shipped ``train/lqg_fitted.json``) never changes its policy's base controller. Without a gain
+    file ``env`` as it is; where ``lqg_gain`` is the run's copy already (a resumed run) nothing is
+    copied. Read back with :func:`resolve_run_gain`."""
+    gain = env.get("lqg_gain")
+    if not gain:
+        return env
+    source, target = Path(gain), Path(run) / BASE_GAIN
+    if not (target.exists() and source.resolve() == target.resolve()):
+        data = source.read_bytes()
+        atomic_save(lambda tmp: tmp.write_bytes(data), target)
+    return {**env, "lqg_gain": BASE_GAIN}
+
+
+def resolve_run_gain(run: Path, env: dict) -> dict:
+    """``env`` (a ``run.json``'s CabRide kwargs, of the run folder ``run``) with its ``lqg_gain`` as
+    a path from here: the run's copy (:func:`keep_base_gain`; a relative path) in the run folder;
+    an absolute path, or a relative one not in the folder (a ``run.json`` of before runs kept
+    their gain: relative to the working directory), as it is."""
+    gain = env.get("lqg_gain")
+    if not gain or Path(gain).is_absolute() or not (gain == BASE_GAIN or (Path(run) / gain).exists()):
+        return env
+    return {**env, "lqg_gain": str(Path(run) / gain)}
 
 
 def check_trained_like(run: Path, config) -> None:
@@ -179,21 +227,31 @@ def fitted_weights(path) -> tuple[float, float]:
         raise ValueError(f"{path}: not a train.fit_gain file ({type(err).__name__}: {err})") from None
 
 
-def tuned_controllers(path: Path = TUNED_BASELINES) -> dict:
-    """The ``controllers`` of a ``python -m train.tune_baselines`` file (a clear error if absent)."""
+def tuned_controllers(path: Path = TUNED_BASELINES, config=None) -> dict:
+    """The ``controllers`` of a ``python -m train.tune_baselines`` file (a clear error if absent);
+    given ``config`` (a :class:`envs.core.CabRideConfig`), a one-line ``ValueError`` where the
+    file was tuned for another model or variant (:func:`check_provenance`)."""
     path = Path(path)
     try:
-        return json.loads(path.read_text())["controllers"]
+        saved = json.loads(path.read_text())
+        controllers = saved["controllers"]
     except FileNotFoundError:
         raise ValueError(f"{path}: no tuned baselines (run python -m train.tune_baselines)") from None
-    except (ValueError, KeyError) as err:
+    except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a train.tune_baselines file ({type(err).__name__}: {err})") from None
+    if config is not None:
+        check_provenance(path, saved, config, "tuned")
+    return controllers
 
 
-def teacher_lqg_weights(path: Path = TUNED_BASELINES) -> list[float]:
-    """The LQG's (stroke, force) weights tuned for the road-scaled training reward (``teacher_gains``)."""
-    gains = tuned_controllers(path)["lqg"]["teacher_gains"]
-    return [float(gains["stroke_weight"]), float(gains["force_weight"])]
+def tuned_lqg_weights(path: Path = TUNED_BASELINES, config=None) -> list[float]:
+    """The LQG's (stroke, force) cost weights tuned on the score (the ``lqg`` entry's ``gains``:
+    one objective for every controller), checked against ``config`` as :func:`tuned_controllers`."""
+    try:
+        gains = tuned_controllers(path, config)["lqg"]["gains"]
+        return [float(gains["stroke_weight"]), float(gains["force_weight"])]
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"{path}: no tuned LQG weights ({type(err).__name__}: {err})") from None
 
 
 class Roads(NamedTuple):

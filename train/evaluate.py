@@ -1,52 +1,44 @@
-"""Evaluate a trained policy against every reference controller and the best possible on held-out roads.
+"""Evaluate trained policies against every registered controller and the bound on held-out roads.
 
-    python -m train.evaluate POLICY [--seeds 1000-1049] [--json] [--baselines FILE] [--plots DIR]
+    python -m train.evaluate [POLICY ...] [--seeds 1000-1099] [--json] [--save FILE] [--plots DIR]
 
 Held-out roads: seed s (of the evaluation's range, :mod:`train.common`, never used in training,
 tuning or fitting) gives road class B, C, D for s mod 3 and speed 40, 60, 80 km/h for (s div 3)
-mod 3. On every road each controller drives the same episode, all of them pure JAX policies in
-:func:`envs.core.rollout` (one compiled scan per controller): ``policy`` (the SB3 policy with
-its VecNormalize statistics, run in JAX by :func:`train.sb3_policy.from_sb3`, in an environment
-with the model and the observation and action options (``model``, ``history``, ``observation``,
-``action``, ``lqg_weights``, ``lqg_gain``, ``residual_scale``) of the ``run.json`` beside it), ``passive_nominal``
-(the model file's setting), the tuned ``passive_tuned``, ``skyhook_tuned``, ``groundhook_tuned``,
-``hybrid_tuned``, ``lqg_tuned`` (the clipped-optimal LQG on the same sensors, its own Kalman filter; all
-``train/tuned_baselines.json``), ``lqg_teacher`` (that LQG with the weights tuned for the training
-reward: what ``python -m train`` imitates, or adds its residual to), ``lqg_fitted`` (that LQG with
-its gain fitted to the clipped closed loop through the differentiable simulator,
-``python -m train.fit_gain``, when ``train/lqg_fitted.json`` exists), on an environment with
-``preview`` ``lqg_preview`` (the preview LQ controller: ``lqg_tuned``'s design with the previewed
-road, and the rear tyres' road a wheelbase later, fed forward, :func:`envs.policies.lqg_preview`),
-``lqg_preview_fitted`` (that controller from ``lqg_fitted``'s design, its feedback and preview gains
-fitted to the clipped closed loop, ``python -m train.fit_gain --preview``, when
-``train/lqg_preview_fitted.json`` exists),
-``mpc`` (on the first ``--mpc-roads`` roads, default 9: every class and speed of the default seeds;
-:mod:`train.mpc`: receding-horizon optimisation of a residual on ``lqg_fitted`` through the
-simulator from the true state and the road as far as the truck's wheels and the variant's preview
-have seen it, a causal reference; ``mpc_roads`` in the
-JSON gives every row's mean over those same roads) and ``bound``: the per-step
-damping commands optimised for that road, known in advance, by gradient descent through the
-differentiable simulator (warm-started from the best controller on the road, so it is at least as
-good as each), the best any semi-active controller could do (to the optimiser's accuracy).
+mod 3; the reported rows are the evaluation set's :data:`train.protocol.REPORTED_SEEDS` (the
+default). On every road each controller drives the same episode, all of them pure JAX policies
+in :func:`envs.core.rollout` (one compiled scan per controller).
+
+The rows: ``policy``, when POLICY files are given (each a ``DIR/policy.zip`` of ``python -m
+train``, an SB3 policy with its VecNormalize statistics run in JAX by
+:func:`train.sb3_policy.from_sb3`, in an environment with the options of the ``run.json`` beside
+it; several files, one per training seed, of one environment: the row is their mean per road, with
+each seed's figures and their range), then every entry of :data:`train.registry.REGISTRY` in its
+order (the model file's passive setting, the tuned classical laws and LQG of ``--baselines``, the
+fitted LQG of ``--fitted``, with preview the preview LQ controllers, ``mpc`` on the first
+``--mpc-roads`` roads and the ``bound``, kept per road set, :mod:`train.bound`). A registered
+controller's row appears here without any change to this module.
+
+Figures per row, averaged over the roads: the benchmark's **score** (:func:`envs.core.episode_cost`,
+:mod:`train.protocol`), the driver-seat Wk-weighted r.m.s. (m/s²), and against ``lqg_fitted`` and
+``passive_tuned`` (``vs_lqg_fitted``, ``vs_passive_tuned``) each of their changes, the ratio of the
+means minus one (%, :func:`train.protocol.change`), with its 95 % paired bootstrap interval over
+the roads (``mpc``: on its roads); for ``policy``, ``gap_closed``: the share of the gap between
+``passive_tuned`` and the bound it closes, with its interval. Also VDV (m/s^1.75), ISO 2631-1
+comfort reaction, r.m.s. and max semi-active stroke (m: the largest |stroke| of any semi-active
+mount on each road, averaged like the rest; also the largest over the roads, ``max_stroke_worst``,
+and per road class, ``max_stroke_by_class``), time over the stroke limit (s), the time in contact
+summed over every bump stop of the model (s, ``stop_contact``), the largest bump-stop force (N,
+``peak_stop_force``), mean reward per step, and ``per_road`` each of them road by road.
+``bound_violations``: the rows and roads that score under the bound (none, if the bound holds).
+``max_stroke_at_max_damping``: the largest stroke per road class with every damper held at its
+maximum, about the least a fixed setting gives.
 
 ``--env`` evaluates on a CabRide variant (default the policy's own, from its ``run.json``, else
 CabRide-v0); on a fleet each held-out road's truck has the road's seed, every controller knows
-only the nominal truck, and the figures are also given by the trucks' payload (``by_payload``:
-empty, part and fully laden thirds of the fleet's maximum).
-
-Figures per controller, averaged over the roads: driver-seat Wk-weighted r.m.s. (m/s²), its
-change against tuned passive (%, the mean of each road's; ``change_vs_tuned``, and
-``change_vs_nominal`` against the model file's passive setting), VDV (m/s^1.75), ISO 2631-1
-comfort reaction, r.m.s. and max semi-active stroke (m: the largest |stroke| of any semi-active
-mount on each road, averaged like the rest; also the largest over the roads, ``max_stroke_worst``, and per road class,
-``max_stroke_by_class``), time over the stroke limit (s: with a model whose semi-active mounts
-have bump stops, the limits are their clearances, and this is the time any of those stops is in
-contact), the time in contact summed over every bump stop of the model (s, ``stop_contact``), the
-largest bump-stop force on the road (N, ``peak_stop_force``), mean reward per step.
-``max_stroke_at_max_damping``: the largest stroke per road
-class with every damper held at its maximum, about the least a fixed setting gives (is the stroke
-limit reachable at all on those roads?). Plots (``--plots``):
-seat acceleration PSD per controller with |Wk|², a time trace over a bump, the training curve.
+only the nominal truck, and the figures are also given by the trucks' payload (``by_payload``).
+``--save FILE`` writes the JSON result with the command that made it (what ``python -m
+train.report`` builds the tables from). Plots (``--plots``): seat acceleration PSD per controller
+with |Wk|², a time trace over a bump, the training curve.
 """
 
 from __future__ import annotations
@@ -55,10 +47,10 @@ import argparse
 import dataclasses
 import json
 import pickle
+import shlex
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -68,12 +60,13 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import comfort, compile_cache
 
-from . import mpc
+from . import mpc, protocol, registry
 from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
     LQG_PREVIEW_FITTED,
     Roads,
+    atomic_save,
     fitted_weights,
     roads_by_seed,
     run_episodes,
@@ -82,24 +75,12 @@ from .common import (
     variant,
     variant_files,
 )
-from .optim import adam_keep_best
+from .registry import Controller
 from .sb3_policy import from_sb3
 
-CONTROLLERS = (
-    "policy",
-    "passive_nominal",
-    "passive_tuned",
-    "skyhook_tuned",
-    "groundhook_tuned",
-    "hybrid_tuned",
-    "lqg_tuned",
-    "lqg_teacher",
-    "lqg_fitted",
-    "lqg_preview",
-    "lqg_preview_fitted",
-    "mpc",
-    "bound",
-)
+REFERENCES = ("lqg_fitted", "passive_tuned")  # the rows every other is compared with (vs_<name>)
+COMPARED = ("score", "weighted_rms")  # the figures compared
+BOUND_TOLERANCE = 1e-6  # relative: a row scoring under the bound by more is a violation
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -115,17 +96,6 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds: need at least one non-negative seed, got '{text}'")
     return seeds
-
-
-class Controller(NamedTuple):
-    """A controller to evaluate: the environment it acts in (spec, params: the policy's own, for
-    its action's meaning) and a pure policy with its parameters and initial state."""
-
-    spec: core.EnvSpec
-    params: core.EnvParams
-    policy: object
-    policy_params: object
-    policy_state: object = ()
 
 
 def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
@@ -145,12 +115,13 @@ def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
         per_road=per_road,
         trucks=roads.trucks,
     )
-    return _arrays(r)
+    return _arrays(r, c.spec.config.dt)
 
 
-def _arrays(r: core.Rollout) -> dict:
+def _arrays(r: core.Rollout, dt: float) -> dict:
     info = r.info
     out = {
+        "score": core.episode_cost(r.rewards, r.state.road, dt),
         "aw": info.weighted_acceleration,
         "stroke": info.strokes,
         "reward": r.rewards,
@@ -160,46 +131,6 @@ def _arrays(r: core.Rollout) -> dict:
         "peak_stop_force": r.state.peak_stop_force,
     }
     return {k: np.asarray(v) for k, v in out.items()}
-
-
-def optimise_bound(spec, params, roads: Roads, init_actions, iters=200, lr=0.05, log=None):
-    """Per-road open-loop actions minimising each road's episode cost (:func:`envs.core.episode_cost`;
-    Adam on z, a = tanh z), from ``init_actions`` (roads, steps, dampers). Keeps each road's best
-    iterate, so the result is never worse than the start."""
-    zero = jnp.zeros((), jnp.int32)
-
-    def cost(z):
-        r = run_episodes(
-            spec,
-            params,
-            _tanh_schedule,
-            z,
-            zero,
-            roads.keys,
-            roads.gd0,
-            roads.speed,
-            per_road=True,
-            trucks=roads.trucks,
-        )
-        return core.episode_cost(r.rewards, r.state.road, spec.config.dt)
-
-    def value_and_grad(z):
-        c, vjp = jax.vjp(cost, z)
-        return c, vjp(jnp.ones_like(c))[0]  # the roads are independent: one pass gives each road's gradient
-
-    z = jnp.arctanh(jnp.clip(jnp.asarray(init_actions, jnp.float32), -0.995, 0.995))
-
-    def progress(i, cost, best):
-        if log is not None and (i % 25 == 0 or i == 1):
-            log(f"bound: iteration {i}/{iters}, mean cost {float(jnp.mean(best)):.4f}")
-
-    best_z, _ = adam_keep_best(jax.jit(value_and_grad), z, iters, lr, 1e-8, progress)
-    return np.asarray(jnp.tanh(best_z))
-
-
-def _tanh_schedule(z, obs, k, key):
-    """The bound's open-loop policy: actions tanh(z) (steps, dampers)."""
-    return jnp.tanh(z[k]), k + 1
 
 
 def weighted_rms(aw):
@@ -214,6 +145,7 @@ def summarise(run, limits, dt):
     rms = weighted_rms(aw)
     s = np.abs(stroke)
     return {
+        "score": np.asarray(run["score"], np.float64),
         "weighted_rms": rms,
         "vdv": np.asarray(comfort.vdv(jnp.asarray(aw), dt)),
         "rms_stroke": np.sqrt(np.mean(stroke**2, axis=(1, 2))),
@@ -266,7 +198,10 @@ class LearnedPolicy:
             if k in env:
                 self.env_options[k] = env[k]
         # what its action means: a damping command, or a residual on the LQG of these weights
-        self.action_options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain", "residual_scale") if k in env}
+        from .common import resolve_run_gain  # (its base gain: the run's own copy, named relative to the run)
+
+        options = {k: env[k] for k in ("action", "lqg_weights", "lqg_gain", "residual_scale") if k in env}
+        self.action_options = resolve_run_gain(path.parent, options)
 
     def controller(self, config) -> Controller:
         """The policy in its own environment: ``config``'s dynamics, roads and reward, its
@@ -284,60 +219,20 @@ class LearnedPolicy:
             )
 
 
-def controllers(spec, params, tuned: dict, fitted_path=None, preview_fitted_path=None) -> dict[str, Controller]:
-    """The reference controllers of the module docstring (all but ``policy``, ``mpc`` and ``bound``)."""
-    reference = {name: policies.reference(spec, params, name) for name in policies.NAMES}
-
-    def gains(g):
-        return policies.gains_array(spec, g)
-
-    out = {
-        "passive_nominal": Controller(
-            spec, params, reference["passive"], gains(policies.default_gains(spec, params, "passive"))
-        )
-    }
-    for name in ("passive", "skyhook", "groundhook", "hybrid"):
-        out[f"{name}_tuned"] = Controller(spec, params, reference[name], gains(tuned[name]["gains"]))
-    lqg = policies.lqg(spec, params)  # one policy: the three LQGs share one compiled episode
-    preview_lq = policies.lqg_preview(spec, params) if spec.config.preview else None
-
-    def lqg_controller(arrays):
-        return Controller(spec, params, lqg, arrays, policies.lqg_init(spec, arrays))
-
-    def preview_controller(arrays):  # (the two preview LQ controllers share one compiled episode too)
-        return Controller(spec, params, preview_lq, arrays, policies.lqg_preview_init(spec, arrays))
-
-    if "lqg" in tuned:  # (absent from a baselines file written before it existed)
-        out["lqg_tuned"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["gains"]))
-        if spec.config.preview:  # the preview LQ controller: the tuned LQG's design, the road ahead fed forward
-            design = policies.lqg_params(spec, params, tuned["lqg"]["gains"], preview=True)
-            out["lqg_preview"] = preview_controller(design)
-        if "teacher_gains" in tuned["lqg"]:  # what python -m train imitates (or adds its residual to)
-            out["lqg_teacher"] = lqg_controller(policies.lqg_params(spec, params, tuned["lqg"]["teacher_gains"]))
-    if fitted_path is not None and Path(fitted_path).exists():  # python -m train.fit_gain: K fitted to the clipped loop
-        out["lqg_fitted"] = lqg_controller(fitted_arrays(spec, params, fitted_path))
-    if spec.config.preview and preview_fitted_path is not None and Path(preview_fitted_path).exists():
-        arrays = fitted_arrays(spec, params, preview_fitted_path, preview=True)  # fit_gain --preview: K and Kw
-        out["lqg_preview_fitted"] = preview_controller(arrays)
-    return out
-
-
-def fitted_arrays(spec, params, path, preview: bool = False) -> dict:
-    """The LQG's arrays (with ``preview`` the preview LQ controller's) of the design a ``python -m
-    train.fit_gain`` file was fitted from, its fitted gains (``K``; with ``preview`` and ``Kw``) in
-    place of the design's; a ``ValueError`` naming the file if they do not fit this environment."""
-    lqg_weights = fitted_weights(path)
-    weights = {"stroke_weight": lqg_weights[0], "force_weight": lqg_weights[1]}
-    design = policies.lqg_params(spec, params, weights, preview=preview)
-    names = ("K", "Kw") if preview else ("K",)
-    return {**design, **{k: jnp.asarray(core.load_lqg_gain(path, design[k].shape, k), jnp.float32) for k in names}}
+def load_policies(paths) -> list[LearnedPolicy]:
+    """The policy files of one row (one per training seed): a ``ValueError`` where they were
+    trained on different environments or actions."""
+    learned = [LearnedPolicy(p) for p in paths]
+    for other, path in zip(learned[1:], paths[1:]):
+        if (other.env_options, other.action_options) != (learned[0].env_options, learned[0].action_options):
+            raise ValueError(f"{path}: trained on another environment or action than {paths[0]} (one row, one env)")
+    return learned
 
 
 def evaluate(
-    policy_path,
-    seeds,
+    policy_paths=(),
+    seeds=protocol.REPORTED_SEEDS,
     baselines_path=None,
-    bound_iters=200,
     log=print,
     duration=None,
     fitted_path=None,
@@ -345,9 +240,16 @@ def evaluate(
     env_id=None,
     mpc_roads=0,
     preview_fitted_path=None,
+    bound: bool = True,
+    bound_dir=None,
 ):
-    learned = LearnedPolicy(policy_path) if policy_path is not None else None
-    options = {} if learned is None else dict(learned.env_options)  # observation history: same dynamics and reward
+    """The rows of the module docstring on the roads of ``seeds``. Returns ``(result, runs, (spec,
+    params, controllers))``: the JSON-able result, each row's episode arrays and what ran them."""
+    if isinstance(policy_paths, (str, Path)):
+        policy_paths = [policy_paths]
+    policy_paths = [Path(p) for p in policy_paths]
+    learned = load_policies(policy_paths)
+    options = {} if not learned else dict(learned[0].env_options)  # observation history: same dynamics and reward
     if env_id is not None:  # a variant's truck, sensors and preview instead of the policy's own
         options = {**{k: v for k, v in options.items() if k not in ENV_OPTIONS}, **variant(env_id)}
     if model is not None:  # a preset name or model file instead of the environment's own
@@ -358,82 +260,127 @@ def evaluate(
     baselines_path = defaults[0] if baselines_path is None else baselines_path
     fitted_path = defaults[1] if fitted_path is None else fitted_path
     preview_fitted_path = LQG_PREVIEW_FITTED if preview_fitted_path is None else preview_fitted_path
-    if learned is not None:
-        learned.check(spec)  # (the action options do not change the observation)
-    roads = roads_by_seed(config, seeds_in(seeds, EVALUATION_SEEDS, "evaluation"))
-    acts = controllers(spec, params, tuned_controllers(baselines_path), fitted_path, preview_fitted_path)
-    if learned is not None:
+    for one in learned:
+        one.check(spec)  # (the action options do not change the observation)
+    seeds = seeds_in(seeds, EVALUATION_SEEDS, "evaluation")
+    roads = roads_by_seed(config, seeds)
+    ctx = registry.Context(
+        config,
+        spec,
+        params,
+        tuned=tuned_controllers(baselines_path, config) if Path(baselines_path).exists() else None,
+        fitted=Path(fitted_path),
+        preview_fitted=Path(preview_fitted_path),
+        mpc_roads=min(int(mpc_roads), len(seeds)),
+        with_bound=bound,
+        bound_dir=None if bound_dir is None else Path(bound_dir),
+        log=log,
+    )
+    acts, runs, seed_runs = {}, {}, []
+    for one, path in zip(learned, policy_paths):
         # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
-        acts = {"policy": learned.controller(config), **acts}
-    runs = {}
-    for name, controller in acts.items():
         t0 = time.perf_counter()
-        runs[name] = run(controller, roads)
-        log(f"{name}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
-    mpc_roads = min(int(mpc_roads), len(seeds))
-    if mpc_roads > 0:
-        if "lqg_fitted" not in acts:
-            raise ValueError("the mpc row plans a residual on lqg_fitted: it needs the fitted gain's file (--fitted)")
+        acts.setdefault("policy", one.controller(config))
+        seed_runs.append(run(one.controller(config), roads))
+        log(f"policy {path}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
+    for name, entry in registry.REGISTRY.items():
         t0 = time.perf_counter()
-        runs["mpc"] = mpc_episodes(config, _first(roads, mpc_roads), fitted_path)
-        log(f"mpc: {mpc_roads} roads in {time.perf_counter() - t0:.1f} s")
-    if bound_iters > 0:  # from the best controller on each road (mpc's on its roads, where it is the best)
-        names = [n for n in runs if n != "mpc"]
-        rewards = np.stack([runs[n]["reward"].mean(axis=1) for n in names])  # (controllers, roads)
-        best = rewards.argmax(axis=0)
-        init = np.stack([runs[names[b]]["action"][i] for i, b in enumerate(best)])
-        if mpc_roads > 0:
-            better = runs["mpc"]["reward"].mean(axis=1) > rewards.max(axis=0)[:mpc_roads]
-            init[:mpc_roads][better] = runs["mpc"]["action"][better]
-        # open loop, the observation unread: the plain sensor environment (the same dynamics and reward)
-        _, plain_spec, plain_params = core.make_cached(dataclasses.replace(config, observation="sensors", history=0))
-        actions = optimise_bound(plain_spec, plain_params, roads, init, iters=bound_iters, log=log)
-        schedule = Controller(
-            plain_spec, plain_params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)
-        )
-        runs["bound"] = run(schedule, roads, per_road=True)
+        if entry.build is not None:
+            controller = entry.build(ctx)
+            if controller is None:
+                continue
+            acts[name] = controller
+            runs[name] = run(controller, roads)
+        else:
+            out = entry.episodes(ctx, roads, runs)
+            if out is None:
+                continue
+            runs[name] = out
+        log(f"{name}: {len(runs[name]['score'])} roads in {time.perf_counter() - t0:.1f} s")
     limits = np.asarray(params.stroke_limits)
     per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
-    result = {"roads": roads.infos, "controllers": {}}
-    if mpc_roads > 0:  # on its roads, each row's mean over the same roads
-        result["mpc_roads"] = {
-            "roads": mpc_roads,
-            "weighted_rms": {name: float(np.mean(m["weighted_rms"][:mpc_roads])) for name, m in per.items()},
-        }
-    references = {"nominal": "passive_nominal", "tuned": "passive_tuned"}  # change_vs_*, per road (%)
+    if seed_runs:  # the policy row: each road's mean over the training seeds
+        each = [summarise(r, limits, config.dt) for r in seed_runs]
+        per = {"policy": {k: np.mean([e[k] for e in each], axis=0) for k in each[0]}, **per}
+        runs = {"policy": seed_runs[0], **runs}
+    result = {
+        "env": env_id or _variant_name(config),
+        "seeds": _seed_text(seeds),
+        "n_roads": len(seeds),
+        "score": protocol.SCORE,
+        "roads": roads.infos,
+        "controllers": {},
+    }
     for name, m in per.items():
-        infos = roads.infos[:mpc_roads] if name == "mpc" else roads.infos
+        n = len(m["score"])  # (mpc: its first roads)
+        infos = roads.infos[:n]
         entry = {k: float(np.mean(v)) for k, v in m.items()}
-        changes = {}
-        for what, ref in references.items():
-            if ref in per:
-                base = per[ref]["weighted_rms"][: len(m["weighted_rms"])]  # (mpc: its roads only)
-                changes[f"change_vs_{what}"] = 100 * (m["weighted_rms"] / base - 1)
-                entry[f"change_vs_{what}"] = float(np.mean(changes[f"change_vs_{what}"]))
+        entry["roads"] = n
+        if name == "bound":
+            entry["record"] = {k: v for k, v in runs["bound"]["record"].items() if k not in ("scores", "warm_start")}
+        for ref in REFERENCES:
+            if ref in per and ref != name:
+                entry[f"vs_{ref}"] = {q: protocol.paired_change(m[q], per[ref][q][:n]) for q in COMPARED}
         entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
         entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
         entry["max_stroke_by_class"] = _by_class(infos, m["max_stroke"])
-        entry["per_road"] = {k: [float(x) for x in v] for k, v in {**m, **changes}.items()}
+        entry["per_road"] = {k: [float(x) for x in v] for k, v in m.items()}
         if spec.fleet is not None:
             entry["by_payload"] = _by_payload(infos, spec.fleet.max_payload, m["weighted_rms"])
         result["controllers"][name] = entry
+    c = result["controllers"]
+    if seed_runs:
+        c["policy"]["seeds"] = [
+            {"run": str(path.parent), **{q: float(np.mean(e[q])) for q in COMPARED}}
+            for path, e in zip(policy_paths, each)
+        ]
+        c["policy"]["range"] = {
+            q: [min(e[q] for e in c["policy"]["seeds"]), max(e[q] for e in c["policy"]["seeds"])] for q in COMPARED
+        }
+    if "bound" in per:
+        result["bound_violations"] = _violations(per)
+        if "passive_tuned" in per:
+            for name in c:
+                if name not in ("bound", "passive_tuned") and c[name]["roads"] == len(seeds):
+                    c[name]["gap_closed"] = protocol.gap_closed(
+                        per[name]["score"], per["passive_tuned"]["score"], per["bound"]["score"]
+                    )
     # the least stroke any damper setting gives, for scale: every damper held at its maximum
     ones = jnp.ones((config.n_steps, spec.n_dampers), jnp.float32)
     stiff = run(Controller(spec, params, policies.open_loop, ones, jnp.zeros((), jnp.int32)), roads)
     result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, limits, config.dt)["max_stroke"])
-    c = result["controllers"]
-    if "policy" in c and "bound" in c:
-        gap = c["passive_tuned"]["weighted_rms"] - c["bound"]["weighted_rms"]
-        closed = c["passive_tuned"]["weighted_rms"] - c["policy"]["weighted_rms"]
-        c["policy"]["gap_closed"] = float(closed / gap) if gap > 0 else None
     return result, runs, (spec, params, acts)
 
 
-def _first(roads: Roads, n: int) -> Roads:
-    """The first ``n`` roads of a set."""
-    cut = lambda x: x[:n]  # noqa: E731
-    trucks = None if roads.trucks is None else jax.tree_util.tree_map(cut, roads.trucks)
-    return Roads(roads.keys[:n], roads.gd0[:n], roads.speed[:n], roads.infos[:n], trucks)
+def _violations(per: dict) -> dict:
+    """``{row: [road index, …]}``: the roads on which a row scores under the bound (by more than
+    :data:`BOUND_TOLERANCE`, relative)."""
+    bound = per["bound"]["score"]
+    out = {}
+    for name, m in per.items():
+        if name == "bound":
+            continue
+        under = np.flatnonzero(m["score"] < bound[: len(m["score"])] * (1 - BOUND_TOLERANCE))
+        if under.size:
+            out[name] = under.tolist()
+    return out
+
+
+def _variant_name(config) -> str:
+    """The registered variant ``config`` is (its truck, sensors and preview), else ``"custom"``."""
+    from envs import VARIANTS
+
+    for env_id, kwargs in VARIANTS.items():
+        if all(getattr(config, k) == getattr(make_config(**kwargs), k) for k in ENV_OPTIONS):
+            return env_id
+    return "custom"
+
+
+def _seed_text(seeds) -> str:
+    """``"1000-1099"`` for a run of consecutive seeds, else the comma list."""
+    if seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 1:
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ",".join(map(str, seeds))
 
 
 def mpc_episodes(config, roads: Roads, fitted_path, settings: mpc.MpcSettings = mpc.DEFAULT) -> dict:
@@ -444,7 +391,7 @@ def mpc_episodes(config, roads: Roads, fitted_path, settings: mpc.MpcSettings = 
     options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
     _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
     r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, settings, roads.trucks)
-    return _arrays(r)
+    return _arrays(r, spec.config.dt)
 
 
 PAYLOAD_BANDS = {"empty": (0.0, 1 / 3), "part": (1 / 3, 2 / 3), "laden": (2 / 3, 1.0)}  # of the fleet's maximum
@@ -467,32 +414,54 @@ def _by_class(roads, values):
     return {cls: float(max(v for v, r in zip(values, roads) if r["road_class"] == cls)) for cls in classes}
 
 
+def _change_cell(entry: dict | None) -> str:
+    if not entry:
+        return "—"
+    lo, hi = entry["ci95"]
+    return f"{entry['change']:+.1f} % [{lo:+.1f}, {hi:+.1f}]"
+
+
 def table(result) -> str:
+    """The result as Markdown: one row per controller, then the gap closed, the bound's record."""
     rows = [
-        "| controller | Wk rms [m/s²] | vs tuned passive | VDV [m/s^1.75] | comfort | rms stroke [mm] "
-        "| max stroke [mm] | worst road [mm] | over limit [s] | on stops [s] | peak stop force [kN] | reward/step |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| controller | roads | score | vs lqg_fitted | Wk rms [m/s²] | vs lqg_fitted | VDV [m/s^1.75] | comfort "
+        "| rms stroke [mm] | max stroke [mm] | worst road [mm] | over limit [s] | on stops [s] "
+        "| peak stop force [kN] | reward/step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    mpc = result.get("mpc_roads")
     for name, c in result["controllers"].items():
-        if name == "mpc":
-            name = f"mpc (first {mpc['roads']} roads)"
+        vs = c.get("vs_lqg_fitted", {})
         rows.append(
-            f"| {name} | {c['weighted_rms']:.4f} | {c.get('change_vs_tuned', float('nan')):+.1f} % | {c['vdv']:.3f} | "
-            f"{c['comfort']} | "
+            f"| {name} | {c['roads']} | {c['score']:.4f} | {_change_cell(vs.get('score'))} | {c['weighted_rms']:.4f} | "
+            f"{_change_cell(vs.get('weighted_rms'))} | {c['vdv']:.3f} | {c['comfort']} | "
             f"{1e3 * c['rms_stroke']:.1f} | {1e3 * c['max_stroke']:.1f} | {1e3 * c['max_stroke_worst']:.1f} | "
             f"{c['time_over_limit']:.2f} | {c['stop_contact']:.2f} | {1e-3 * c['peak_stop_force']:.1f} | "
             f"{c['mean_reward']:.4f} |"
         )
-    if "gap_closed" in result["controllers"].get("policy", {}):
-        g = result["controllers"]["policy"]["gap_closed"]
+    policy = result["controllers"].get("policy", {})
+    if policy.get("seeds"):
         rows.append(
-            f"\npolicy closes {100 * g:.0f} % of the gap between tuned passive and the bound" if g is not None else ""
+            f"\npolicy: {len(policy['seeds'])} training seeds, score "
+            + ", ".join(f"{s['score']:.4f}" for s in policy["seeds"])
+            + f" (range {policy['range']['score'][0]:.4f}–{policy['range']['score'][1]:.4f})"
         )
-    if mpc:
+    if policy.get("gap_closed"):
+        g = policy["gap_closed"]
         rows.append(
-            f"\nWk rms [m/s²] on mpc's {mpc['roads']} roads: "
-            + ", ".join(f"{name} {v:.4f}" for name, v in mpc["weighted_rms"].items())
+            f"policy closes {100 * g['value']:.0f} % [{100 * g['ci95'][0]:.0f}, {100 * g['ci95'][1]:.0f}] "
+            "of the score's gap between tuned passive and the bound"
+        )
+    if "bound" in result["controllers"]:
+        r = result["controllers"]["bound"]["record"]["convergence"]
+        rows.append(
+            f"\nbound: {r['optimiser']}, {r['iterations']} iterations, {r['message']}; its last {r['window']} "
+            f"iterations improved it by {100 * r['last_improvement']:.2g} %"
+        )
+        violations = result.get("bound_violations", {})
+        rows.append(
+            "no row scores under the bound on any road"
+            if not violations
+            else "UNDER THE BOUND: " + "; ".join(f"{k} on {len(v)} roads" for k, v in violations.items())
         )
     classes = result.get("max_stroke_at_max_damping", {})
     if classes:
@@ -604,12 +573,18 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "policy", nargs="?", help="DIR/policy.zip from python -m train (omit to evaluate the baselines only)"
+        "policy",
+        nargs="*",
+        help="DIR/policy.zip from python -m train, one per training seed of one row (none: the baselines only)",
     )
+    reported = protocol.REPORTED_SEEDS
     parser.add_argument(
-        "--seeds", default="1000-1049", help="held-out road seeds, FIRST-LAST or a list (default 1000-1049)"
+        "--seeds",
+        default=f"{reported.start}-{reported.stop - 1}",
+        help="held-out road seeds, FIRST-LAST or a list (default %(default)s, the reported roads)",
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--save", type=Path, default=None, help="also write the JSON result, with its command, here")
     parser.add_argument(
         "--baselines",
         default=None,
@@ -628,13 +603,18 @@ def main(argv=None) -> int:
         help="the preview LQ controller's gains from python -m train.fit_gain --preview (lqg_preview_fitted, on an "
         f"environment with preview; absent: no row; default {LQG_PREVIEW_FITTED.name} in train/)",
     )
-    parser.add_argument("--bound-iters", type=int, default=200, help="gradient iterations of the bound (0: skip it)")
+    parser.add_argument(
+        "--no-bound",
+        action="store_true",
+        help="leave out the bound row (default: the road set's kept bound, train/bounds/, computed once where missing)",
+    )
+    parser.add_argument("--bound-dir", type=Path, default=None, help="kept bounds' folder (default train/bounds/)")
     parser.add_argument(
         "--mpc-roads",
         type=int,
         default=9,
         help="run the mpc row (train.mpc: receding-horizon optimisation through the simulator, a residual on "
-        "lqg_fitted) on the first N roads (default 9: every class and speed of the default seeds; 0: skip it)",
+        "lqg_fitted) on the first N roads (default 9: every class and speed; 0: skip it)",
     )
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
@@ -656,19 +636,24 @@ def main(argv=None) -> int:
             args.policy,
             seeds,
             args.baselines,
-            args.bound_iters,
             log=log,
             duration=args.duration,
             fitted_path=args.fitted,
             preview_fitted_path=args.preview_fitted,
             env_id=args.env,
             mpc_roads=args.mpc_roads,
+            bound=not args.no_bound,
+            bound_dir=args.bound_dir,
         )
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
     if args.plots:
-        plots(result, runs, ctx, args.plots, args.policy)
+        plots(result, runs, ctx, args.plots, args.policy[0] if args.policy else None)
+    if args.save:
+        command = "python -m train.evaluate " + shlex.join(sys.argv[1:] if argv is None else argv)
+        saved = {"command": command, **result}
+        atomic_save(lambda tmp: tmp.write_text(json.dumps(saved) + "\n"), args.save)
     print(json.dumps(result) if args.json else table(result))
     return 0
 

@@ -1,6 +1,6 @@
 """Fit the LQG controller's feedback gain to the clipped closed loop, through the differentiable simulator.
 
-    python -m train.fit_gain [--iters 60] [--roads 64] [--stroke-penalty 25] [--out runs/lqg_fitted.json]
+    python -m train.fit_gain [--iters 60] [--roads 54] [--env CabRide-v0] [--model truck48] [--out runs/lqg_fitted.json]
 
 The clipped-optimal LQG (:func:`vehjax.control.lqg`) commands the force deviation
 :math:`g = -K\\hat X` (:math:`\\hat X` its Kalman filter's estimate), which the damper makes where it
@@ -10,15 +10,20 @@ closed loop is not what it optimises. Here K itself is fitted to that closed loo
 .. math:: J(K) = \\frac{1}{R}\\sum_{roads} \\frac{-\\bar r(K)}{\\sqrt{S_{road}}}
 
 (:math:`\\bar r` the mean CabRide reward per step of the episode driven by the LQG with gain K and
-its own filter, with bump-stop penalty ``--stroke-penalty``; :math:`S_{road}` the road's severity,
-:func:`envs.core.episode_cost`: the training objective of ``python -m train``), over ``--roads``
-roads of the fitting set (:mod:`train.common`: seeds from 20 000, class and speed by seed as the
-evaluation maps its own; never the evaluation's seeds), the gradient taken through the simulator,
+its own filter, with the environment's bump-stop penalty unless ``--stroke-penalty``;
+:math:`S_{road}` the road's severity, :func:`envs.core.episode_cost`: the benchmark's score,
+:mod:`train.protocol`, one objective for every controller), over the first ``--roads`` (default
+all 54) of the protocol's tuning roads (:func:`train.protocol.tuning_roads`: the roads every
+tuned controller is tuned on; never the evaluation's), the gradient taken through the simulator,
 the filter and the clip (zero where a damper is clipped). The filter and the starting K are the
-design at the LQG's ``teacher_gains`` (``train/tuned_baselines.json``); the best iterate on the
-training roads is kept. ``train.evaluate --fitted FILE`` reports the result as ``lqg_fitted``
-(by default it reads the one shipped, ``train/lqg_fitted.json``, which ``--out`` that file
-remakes; the default ``--out`` writes beside the runs, over no tracked file).
+design at the LQG's tuned cost weights (its ``gains`` in the variant's tuned file,
+``train/tuned_baselines.json`` or on a fleet ``train/tuned_baselines_fleet.json``, or
+``--baselines``: tuned for the same model and variant); the best iterate on the training roads
+is kept. The file written records the model (its name and file's sha256) and the variant it was
+fitted for (:func:`train.common.provenance`): loading it for another is an error. ``--model`` fits
+another truck's (the shipped files are truck48's). ``train.evaluate --fitted FILE`` reports the
+result as ``lqg_fitted`` (by default it reads the one shipped, ``train/lqg_fitted.json``, which
+``--out`` that file remakes; the default ``--out`` writes beside the runs, over no tracked file).
 
 ``--preview`` (on an environment with preview, e.g. ``--env CabRidePreview-v0``) fits the preview LQ
 controller (:func:`envs.policies.lqg_preview`: the LQG's command with the previewed road's slopes fed
@@ -45,18 +50,19 @@ from envs.cabride import make_config
 from vehjax import compile_cache
 
 from .common import (
-    FITTING_SEEDS,
     LQG_FITTED,
     LQG_FITTED_FLEET,
     LQG_PREVIEW_FITTED,
     Roads,
     atomic_save,
     episodes,
-    roads_by_seed,
-    teacher_lqg_weights,
+    provenance,
+    tuned_lqg_weights,
     variant,
+    variant_files,
 )
 from .optim import adam_keep_best
+from .protocol import TUNING_ROADS, tuning_roads
 
 
 def closed_loop_cost(spec, params, K, roads: Roads):
@@ -87,17 +93,16 @@ def preview_loop_cost(spec, params, arrays: dict, gains: dict, roads: Roads):
     return jnp.mean(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
 
 
-def fit(config, roads=64, iters=60, lr=0.01, log=print, preview=False):
-    """Fit the gains from the design at the config's ``lqg_weights`` (stroke, force) on ``roads``
-    roads of the fitting set for ``config``: K of the LQG (``config`` an ``"estimated"`` /
-    ``"lqg_residual"`` CabRideConfig), or with ``preview`` K and the preview gains Kw of the
-    preview LQ controller (``config`` with ``preview``). Adam steps of ``lr`` times each gain's
-    mean |·| at the start. Returns ``(gains, start, costs)``: the best and the starting gains
-    (dicts of float32 arrays, ``"K"`` and with ``preview`` ``"Kw"``) and J per iteration."""
+def fit(config, roads=TUNING_ROADS, iters=60, lr=0.01, log=print, preview=False):
+    """Fit the gains from the design at the config's ``lqg_weights`` (stroke, force) on the first
+    ``roads`` of the tuning roads (:func:`train.protocol.tuning_roads`) for ``config``: K of the
+    LQG (``config`` an ``"estimated"`` / ``"lqg_residual"`` CabRideConfig), or with ``preview`` K
+    and the preview gains Kw of the preview LQ controller (``config`` with ``preview``). Adam
+    steps of ``lr`` times each gain's mean |·| at the start. Returns ``(gains, start, costs)``:
+    the best and the starting gains (dicts of float32 arrays, ``"K"`` and with ``preview``
+    ``"Kw"``) and J per iteration."""
     _, spec, params = core.make_cached(config)
-    if not 1 <= roads <= len(FITTING_SEEDS):
-        raise ValueError(f"--roads must be 1 to {len(FITTING_SEEDS)} (the fitting set's seeds), got {roads}")
-    train_roads = roads_by_seed(config, FITTING_SEEDS[:roads])
+    train_roads = tuning_roads(config, roads)  # (the protocol's: the roads every tuned controller is tuned on)
     if preview:
         if not config.preview:
             raise ValueError("--preview fits the preview LQ controller: it needs an environment with preview")
@@ -132,13 +137,19 @@ def fit(config, roads=64, iters=60, lr=0.01, log=print, preview=False):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.fit_gain", description=__doc__.split("\n\n")[0])
     parser.add_argument("--iters", type=int, default=60)
-    parser.add_argument("--roads", type=int, default=64, help="roads of the fitting set (seeds from 20000)")
+    parser.add_argument(
+        "--roads",
+        type=int,
+        default=TUNING_ROADS,
+        help=f"the first N of the protocol's tuning roads (default {TUNING_ROADS}: all; train.protocol.tuning_roads)",
+    )
     parser.add_argument("--duration", type=float, default=10.0, help="episode length in s")
     parser.add_argument(
         "--stroke-penalty",
         type=float,
-        default=25.0,
-        help="bump-stop penalty of the fitted cost (the environment's is 10)",
+        default=core.CabRideConfig.stroke_penalty,
+        help=f"bump-stop penalty of the fitted cost (default the environment's, {core.CabRideConfig.stroke_penalty}: "
+        "the score every controller is tuned on)",
     )
     parser.add_argument("--lr", type=float, default=0.01, help="Adam step, relative to each starting gain's mean |.|")
     parser.add_argument(
@@ -158,7 +169,17 @@ def main(argv=None) -> int:
         "--env",
         default="CabRide-v0",
         help="the CabRide variant to fit on (on a fleet: the LQG designed on the nominal truck, its gains fitted "
-        "over the fitting set's trucks)",
+        "over the tuning roads' trucks)",
+    )
+    parser.add_argument(
+        "--model", default=None, help="CabRide model= to fit for: a preset or a model file (default truck48)"
+    )
+    parser.add_argument(
+        "--baselines",
+        type=Path,
+        default=None,
+        help="the train.tune_baselines file whose LQG cost weights design the filter and the starting gain, tuned "
+        "for the same model and variant (default the variant's shipped one)",
     )
     args = parser.parse_args(argv)
     compile_cache.enable()
@@ -172,19 +193,17 @@ def main(argv=None) -> int:
         if not ok:
             print(f"fit_gain: error: {name} must be positive (a penalty may be 0), got {value}", file=sys.stderr)
             return 2
-    weights = teacher_lqg_weights()
-    try:
-        env = variant(args.env)
-    except ValueError as err:
-        print(f"fit_gain: error: {err}", file=sys.stderr)
-        return 2
     out = args.out or Path("runs/lqg_preview_fitted.json" if args.preview else "runs/lqg_fitted.json")
     options = {} if args.preview else {"observation": "estimated", "action": "lqg_residual"}
     t0 = time.perf_counter()
     try:
-        config = make_config(
-            **env, **options, lqg_weights=tuple(weights), duration=args.duration, stroke_penalty=args.stroke_penalty
-        )
+        env = variant(args.env)
+        if args.model is not None:
+            env["model"] = args.model
+        kwargs = {**env, **options, "duration": args.duration, "stroke_penalty": args.stroke_penalty}
+        baselines = args.baselines or variant_files(bool(kwargs.get("fleet")))[0]
+        weights = tuned_lqg_weights(baselines, make_config(**kwargs))  # (tuned for this model and variant)
+        config = make_config(**kwargs, lqg_weights=tuple(weights))
         gains, _, costs = fit(
             config,
             roads=args.roads,
@@ -198,11 +217,12 @@ def main(argv=None) -> int:
         return 2
     settings = ("iters", "roads", "duration", "stroke_penalty", "lr", "env", "preview")
     result = {
+        **provenance(config),  # the model and variant it is fitted for: loading it for another is an error
         **{k: v.tolist() for k, v in gains.items()},
         "lqg_weights": weights,
         "cost_start": costs[0],
         "cost_best": min(costs),
-        "settings": {k: getattr(args, k) for k in settings},
+        "settings": {**{k: getattr(args, k) for k in settings}, "baselines": str(baselines)},
         "minutes": (time.perf_counter() - t0) / 60,
     }
     atomic_save(lambda tmp: tmp.write_text(json.dumps(result) + "\n"), out)

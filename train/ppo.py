@@ -38,10 +38,10 @@ CHECKPOINT_EVERY = 500_000  # environment steps
 def _road_scaled_reward_class():
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    from envs.core import road_scale
+    from envs.core import episode_road_scale
 
     class RoadScaledReward(VecEnvWrapper):
-        """Training reward = CabRide reward / :func:`envs.core.road_scale` of the episode's road (the
+        """Training reward = CabRide reward / :func:`envs.core.episode_road_scale` of the episode's road (the
         per-step form of :func:`envs.core.episode_cost`, the training objective; VecNormalize
         rescales anyway). Logged episode rewards (VecMonitor, below this wrapper) stay the
         environment's."""
@@ -55,7 +55,7 @@ def _road_scaled_reward_class():
             v = self.base.venv
             # on the device, one number per episode back: a host view of the road would also block
             # the next step's donation of the state
-            return np.asarray(road_scale(v.state.road, v.config.dt))
+            return np.asarray(episode_road_scale(v.state.road, v.config.n_steps, v.config.dt))
 
         def reset(self):
             obs = self.venv.reset()
@@ -133,7 +133,7 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
     from .common import RESIDUAL_ACTIONS, tuned_controllers
 
     tuned = tuned_controllers()[teacher]
-    gains = tuned.get("teacher_gains", tuned["gains"])  # (lqg: tuned for the road-scaled training reward)
+    gains = tuned["gains"]  # (tuned on the score, the road-scaled cost it trains on: one objective)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
     residual = base.config.action in RESIDUAL_ACTIONS
     if residual and teacher != "lqg":

@@ -12,7 +12,7 @@ takes the gradient of
 through the window (the simulator, the Kalman filter, the LQG command and the clip: truncated
 backpropagation, the window's start state held fixed), the value beyond it from the target critic
 :math:`V_{\bar\phi}`. :math:`r_t` is the CabRide reward divided by the episode's
-:func:`envs.core.road_scale` (the training objective of ``python -m train`` and
+:func:`envs.core.episode_road_scale` (the training objective of ``python -m train`` and
 ``train.fit_gain``), times 1 − γ (values then of the order of a step's reward). One Adam step
 on θ (its gradient clipped to a global norm; a step whose gradient is not finite is skipped),
 then the critic: ``critic_iters`` passes of minibatch Adam on
@@ -49,7 +49,8 @@ Saved (all in ``--out``): ``policy.zip``, a Stable-Baselines3 ``PPO`` with the s
 ``PPO.load``, ``python -m train.evaluate DIR/policy.zip`` and PPO fine-tuning
 (``python -m train --init-from DIR``) take it unchanged; ``checkpoint.npz`` (atomic, every
 ``CHECKPOINT_EVERY`` iterations and on Ctrl-C; ``--resume`` continues bit for bit);
-``progress.csv``; ``run.json``.
+``progress.csv``; ``run.json``; ``base_gain.json``, the residual's gain file, copied (run.json
+names the copy, relative to the run: :func:`train.common.keep_base_gain`).
 """
 
 from __future__ import annotations
@@ -82,6 +83,8 @@ from .common import (
     atomic_save,
     fitted_gain_file,
     fitted_weights,
+    keep_base_gain,
+    resolve_run_gain,
     roads_by_seed,
     trained_ppo,
     validation_cost,
@@ -227,7 +230,7 @@ class TrainState(NamedTuple):
     critic_opt: object
     obs: jnp.ndarray  # (N, obs_size)
     env: core.EnvState  # batched (N, …)
-    scale: jnp.ndarray  # (N,) each episode's road_scale
+    scale: jnp.ndarray  # (N,) each episode's episode_road_scale
     truck_seeds: jnp.ndarray  # (N,) int32, each env's truck seed (0 without a fleet)
     trucks: dict | None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
     key: jnp.ndarray
@@ -316,7 +319,7 @@ class Trainer:
         trucks = self.build_trucks(truck_seeds)
         reset = jax.vmap(core.reset, in_axes=(None, self._axes(trucks), 0, 0, 0))
         obs, env = reset(self.spec, self._params(params, trucks), jax.vmap(jax.random.PRNGKey)(seeds), gd0, speed)
-        scale = core.road_scale(env.road[:, : cfg.n_steps + 1], cfg.dt)
+        scale = core.episode_road_scale(env.road, cfg.n_steps, cfg.dt)
         return ts._replace(obs=obs, env=env, scale=scale, truck_seeds=truck_seeds, trucks=trucks)
 
     def critic_input(self, params: core.EnvParams, trucks, env: core.EnvState, obs):
@@ -710,7 +713,7 @@ def main(argv=None) -> int:
             if not (out / "checkpoint.npz").exists():
                 raise ValueError(f"--resume: no checkpoint in {out}")
             saved = json.loads((out / "run.json").read_text())
-            settings, env = saved["settings"], saved["settings_env"]
+            settings, env = saved["settings"], resolve_run_gain(out, saved["settings_env"])  # (its gain: the run's)
             settings["net"] = tuple(settings["net"])
             args.profile, args.seed = saved.get("profile", args.profile), saved.get("seed", args.seed)  # the run's
         trainer = Trainer(make_config(**env), settings, resume=args.resume)
@@ -720,13 +723,14 @@ def main(argv=None) -> int:
         print(f"train: error: {err}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    env = keep_base_gain(out, env)  # the run's own copy of its base gain, named relative to the run
     run = {
         "profile": args.profile,
         "algo": "shac",
         "seed": args.seed,
         "settings": trainer.settings,  # (the network of --init-from's policy)
         "settings_env": env,
-        "env": dataclasses.asdict(trainer.config),
+        "env": {**dataclasses.asdict(trainer.config), **{k: v for k, v in env.items() if k == "lqg_gain"}},
     }
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
     bar, lines = None, PlainProgress("shac", int(settings["iterations"]), "iterations")

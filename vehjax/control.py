@@ -23,6 +23,18 @@ side with :math:`-c\,v`.
   :math:`+c\,v`): :math:`c = -c_{gnd}\dot z_u / v` if :math:`-\dot z_u v > 0`, else :math:`c_{min}`.
 - hybrid: :math:`c = \alpha\,c_{sky}(\ldots) + (1-\alpha)\,c_{gnd}(\ldots)`, each term as above
   (zero where its condition fails), then clipped.
+- skyhook with a passive floor: the continuous skyhook's coefficient, never below :math:`c_p`
+  (``c_floor``): :math:`c = \max(c_p, c_{sky}\dot z_s / v)` if :math:`\dot z_s v > 0`, else
+  :math:`c_p`; clipped.
+- ADD, acceleration-driven damper (Savaresi et al., 2005), continuous: the force
+  :math:`-k\,\ddot z_s` (k kg, ``k_add``) where the damper can make it: :math:`c = \max(c_p,
+  k\ddot z_s / v)` if :math:`\ddot z_s v > 0`, else :math:`c_p` (``c_floor``); clipped. As k grows
+  it becomes the two-state ADD (:math:`c_{max}` if :math:`\ddot z_s v > 0`).
+- Mixed skyhook–ADD (Savaresi & Spelta, ASME JDSMC 129, 2007), two-state: with crossover
+  :math:`\alpha` (rad/s), :math:`c_{high}` where :math:`\ddot z_s^2 \le \alpha^2 \dot z_s^2` and
+  :math:`\dot z_s v > 0` (skyhook, below the crossover) or :math:`\ddot z_s^2 > \alpha^2 \dot
+  z_s^2` and :math:`\ddot z_s v > 0` (ADD, above it), else :math:`c_{low}`; the paper's law has
+  :math:`c_{low} = c_{min}`, :math:`c_{high} = c_{max}` (here tunable within them).
 - alternating: :math:`c_{min}` and :math:`c_{max}` on alternate steps (a stress test of the
   discretisation, not a controller anyone would use).
 - lqg (clipped optimal): the damper force an LQ regulator asks of an active actuator, made where
@@ -71,6 +83,22 @@ def _hybrid(params, obs, state):
         -obs.v_to, obs.v_rel
     )
     return jnp.maximum(c, obs.c_min), state
+
+
+def _skyhook_floor(params, obs, state):
+    c = params["c_sky"] * _ratio(obs.v_body, obs.v_rel)
+    return jnp.maximum(c, params["c_floor"]), state
+
+
+def _add(params, obs, state):
+    c = params["k_add"] * _ratio(obs.a_body, obs.v_rel)
+    return jnp.maximum(c, params["c_floor"]), state
+
+
+def _sh_add(params, obs, state):
+    sky = obs.a_body**2 <= params["alpha"] ** 2 * obs.v_body**2  # below the crossover: skyhook's condition
+    on = jnp.where(sky, obs.v_body * obs.v_rel > 0, obs.a_body * obs.v_rel > 0)
+    return jnp.where(on, params["c_high"], params["c_low"]), state
 
 
 def _clip_force(f, v, c_min, c_max):
@@ -138,6 +166,21 @@ def hybrid() -> Controller:
     return _HYBRID
 
 
+def skyhook_floor() -> Controller:
+    """Continuous skyhook over a passive floor, ``params = {"c_sky": gain, "c_floor": c_p}`` (N s/m)."""
+    return _SKYHOOK_FLOOR
+
+
+def add() -> Controller:
+    """Continuous acceleration-driven damper, ``params = {"k_add": kg, "c_floor": c_p}`` (N s/m)."""
+    return _ADD
+
+
+def sh_add() -> Controller:
+    """Mixed skyhook–ADD, ``params = {"alpha": rad/s, "c_low", "c_high"}`` (N s/m)."""
+    return _SH_ADD
+
+
 def lqg() -> Controller:
     """Clipped-optimal LQG, ``params = lqg_design(...)``; its state is the Kalman filter's estimate
     and the damper coefficients it expects (through the design's lag)."""
@@ -154,10 +197,27 @@ _SKYHOOK = Controller("skyhook", _skyhook)
 _SKYHOOK_ONOFF = Controller("skyhook_onoff", _skyhook_onoff)
 _GROUNDHOOK = Controller("groundhook", _groundhook)
 _HYBRID = Controller("hybrid", _hybrid)
+_SKYHOOK_FLOOR = Controller("skyhook_floor", _skyhook_floor)
+_ADD = Controller("add", _add)
+_SH_ADD = Controller("sh_add", _sh_add)
 _LQG = Controller("lqg", _lqg, init=_lqg_init)
 _ALTERNATING = Controller("alternating", _alternating, init=lambda params, n: jnp.zeros((), jnp.int32), observes=False)
 
-BY_NAME = {c.name: c for c in (_PASSIVE, _SKYHOOK, _SKYHOOK_ONOFF, _GROUNDHOOK, _HYBRID, _LQG, _ALTERNATING)}
+BY_NAME = {
+    c.name: c
+    for c in (
+        _PASSIVE,
+        _SKYHOOK,
+        _SKYHOOK_ONOFF,
+        _GROUNDHOOK,
+        _HYBRID,
+        _SKYHOOK_FLOOR,
+        _ADD,
+        _SH_ADD,
+        _LQG,
+        _ALTERNATING,
+    )
+}
 
 
 def default_params(name: str, model: Model) -> dict:
@@ -168,13 +228,16 @@ def default_params(name: str, model: Model) -> dict:
             "the lqg controller's parameters are a design for a step and a seat: "
             "use control.lqg_default_params(model, dt)"
         )
-    c_max = model.params["semi_active"]["max"]
+    c_min, c_max = model.params["semi_active"]["min"], model.params["semi_active"]["max"]
     return {
         "passive": passive_params(model),
         "skyhook": {"c_sky": c_max},
         "skyhook_onoff": {},
         "groundhook": {"c_gnd": c_max},
         "hybrid": {"c_sky": c_max, "c_gnd": c_max, "alpha": np.full_like(c_max, 0.5)},
+        "skyhook_floor": {"c_sky": c_max, "c_floor": passive_params(model)["c"]},
+        "add": {"k_add": c_max / (2 * np.pi * 1.5), "c_floor": passive_params(model)["c"]},
+        "sh_add": {"alpha": np.full_like(c_max, 2 * np.pi * 3.0), "c_low": c_min, "c_high": c_max},
         "alternating": {},
     }[name]
 

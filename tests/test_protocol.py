@@ -1,0 +1,157 @@
+"""The benchmark's protocol (train.protocol, train.registry, train.bound, train.evaluate): a
+registered controller's row, the kept bound that moves with no evaluated policy and lies under
+every row, the paired bootstrap against an independent resampling."""
+
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import core, policies
+from envs.cabride import make_config
+from train import bound, protocol, registry
+from train.common import provenance
+from train.evaluate import evaluate
+
+LINEAR = str(Path(__file__).parents[1] / "examples" / "sysid_truck48" / "truck48_linear.toml")
+SEEDS = [1000, 1001, 1002]
+DURATION = 0.5
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    """A baselines file for the linear truck: every law at its untuned gains (what the rows are
+    does not matter here, only that every one runs), the LQG at the default weights."""
+    config = make_config(model=LINEAR, duration=DURATION)
+    _, spec, params = core.make_cached(config)
+    controllers = {
+        law: {"gains": {k: np.asarray(v).tolist() for k, v in policies.default_gains(spec, params, law).items()}}
+        for law in policies.NAMES
+    }
+    controllers["lqg"] = {"gains": {"stroke_weight": 0.3, "force_weight": 0.3}}
+    path = tmp_path_factory.mktemp("tuned") / "tuned.json"
+    path.write_text(json.dumps({**provenance(config), "controllers": controllers}))
+    return path
+
+
+def constant(name, level):
+    """A toy registered controller: every damper commanded ``level`` (in [-1, 1]) all the time."""
+
+    def build(ctx):
+        n = ctx.config.n_steps
+        actions = jnp.full((n, ctx.spec.n_dampers), level, jnp.float32)
+        return registry.Controller(ctx.spec, ctx.params, policies.open_loop, actions, jnp.zeros((), jnp.int32))
+
+    return registry.Entry(name, "classical", f"every damper at {level}", build=build, roster=False)
+
+
+@pytest.fixture
+def toy():
+    """Register toy controllers for one test, unregistered after it."""
+    names = []
+
+    def add(entry):
+        names.append(registry.register(entry).name)
+        return entry
+
+    yield add
+    for name in names:
+        registry.unregister(name)
+
+
+def run(tuned, bound_dir, **kw):
+    result, runs, _ = evaluate(
+        (),
+        SEEDS,
+        baselines_path=tuned,
+        fitted_path=bound_dir / "no_fitted_gain.json",
+        model=LINEAR,
+        duration=DURATION,
+        log=lambda m: None,
+        bound_dir=bound_dir,
+        **kw,
+    )
+    return result, runs
+
+
+def test_a_registered_toy_controller_is_a_row_and_the_bound_does_not_move_with_it(tuned, toy, tmp_path):
+    """Two evaluations of the same roads, each of another 'policy' under test (a toy controller
+    registered here, not in evaluate's code), each computing its bound afresh: the bound is the
+    same to the bit, lies at or under every row on every road, and states its convergence."""
+    results = []
+    for i, level in enumerate((-0.4, 0.6)):
+        entry = toy(constant(f"toy_{i}", level))
+        result, runs = run(tuned, tmp_path / f"bounds_{i}")
+        assert entry.name in result["controllers"]  # the toy's row, with the protocol's figures
+        row = result["controllers"][entry.name]
+        assert {"score", "weighted_rms", "vs_lqg_fitted", "vs_passive_tuned", "gap_closed"} - {"vs_lqg_fitted"} <= set(
+            row
+        )
+        registry.unregister(entry.name)
+        results.append((result, runs))
+    (a, runs_a), (b, runs_b) = results
+    assert a["controllers"]["bound"]["per_road"]["score"] == b["controllers"]["bound"]["per_road"]["score"]
+    np.testing.assert_array_equal(runs_a["bound"]["action"], runs_b["bound"]["action"])
+    for result in (a, b):
+        scores = np.array(result["controllers"]["bound"]["per_road"]["score"])
+        for name, c in result["controllers"].items():
+            assert np.all(scores <= np.array(c["per_road"]["score"])), name
+        assert result["bound_violations"] == {}
+        record = result["controllers"]["bound"]["record"]["convergence"]
+        assert record["optimiser"] == "scipy L-BFGS-B" and record["iterations"] > 0 and "criterion" in record
+        assert np.isfinite(record["last_improvement"])
+        # the bound improves on its warm start: it is an optimum, not a copy of the best controller
+        assert result["controllers"]["bound"]["score"] < min(
+            c["score"] for n, c in result["controllers"].items() if n != "bound"
+        )
+
+
+def test_a_kept_bound_is_read_back_not_recomputed(tuned, tmp_path, monkeypatch):
+    first, _ = run(tuned, tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 1 and len(list(tmp_path.glob("*.json"))) == 1
+
+    def no(*a, **k):
+        raise AssertionError("recomputed a kept bound")
+
+    monkeypatch.setattr(bound, "compute", no)
+    again, _ = run(tuned, tmp_path)
+    assert again["controllers"]["bound"]["per_road"]["score"] == first["controllers"]["bound"]["per_road"]["score"]
+    # a kept bound that no longer reproduces its scores is an error naming its file, not a silent figure
+    meta = next(tmp_path.glob("*.json"))
+    record = json.loads(meta.read_text())
+    record["scores"] = [s * 0.9 for s in record["scores"]]
+    meta.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match=f"{meta.name}.*no longer reproduces"):
+        run(tuned, tmp_path)
+
+
+def test_the_bound_is_kept_per_road_set_and_environment():
+    config = make_config(model=LINEAR, duration=DURATION)
+    assert bound.name(config, SEEDS) == bound.name(
+        make_config(model=LINEAR, duration=DURATION, observation="estimated", history=2), SEEDS
+    )  # what only a controller reads leaves the bound as it is
+    assert bound.name(config, SEEDS) != bound.name(config, SEEDS[:2])
+    assert bound.name(config, SEEDS) != bound.name(make_config(model=LINEAR, duration=2 * DURATION), SEEDS)
+    assert bound.name(config, SEEDS) != bound.name(make_config(duration=DURATION), SEEDS)  # another model
+
+
+def test_paired_change_is_the_ratio_of_means_with_an_independent_bootstraps_interval():
+    rng = np.random.default_rng(3)
+    y = rng.uniform(0.3, 2.5, 100)  # per-road figures of the reference
+    x = y * rng.normal(0.95, 0.03, 100)  # a controller about 5 % better, road by road
+    out = protocol.paired_change(x, y)
+    assert out["change"] == pytest.approx(100 * (x.mean() / y.mean() - 1), rel=1e-12)
+    idx = rng.integers(0, 100, (20_000, 100))  # resampling the roads, both rows together
+    resampled = 100 * (x[idx].mean(axis=1) / y[idx].mean(axis=1) - 1)
+    lo, hi = np.percentile(resampled, [2.5, 97.5])
+    np.testing.assert_allclose(out["ci95"], [lo, hi], atol=0.05)
+    assert out["ci95"][0] < out["change"] < out["ci95"][1] < 0
+    same = protocol.paired_change(y, y)
+    assert same["change"] == 0 and same["ci95"] == [0.0, 0.0]
+    # the gap closed: a controller halfway from the reference to the bound closes half of it
+    b = 0.8 * y
+    gap = protocol.gap_closed(0.9 * y, y, b)
+    assert gap["value"] == pytest.approx(0.5) and gap["ci95"][0] == pytest.approx(0.5) == gap["ci95"][1]
+    assert protocol.gap_closed(x, y, y) is None  # no gap to close

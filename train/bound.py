@@ -1,0 +1,274 @@
+r"""The bound: on each road, the damping commands that minimise its score, the road known in advance.
+
+.. math:: B_{road} = \min_{a_0, \dots, a_{T-1} \in [-1, 1]^{n}} S_{road}(a)
+
+(:math:`S` the benchmark's score, :func:`envs.core.episode_cost`; :math:`a_k` the step's damping
+commands, ``action="damping"``: −1 each damper at its minimum, +1 at its maximum). No causal
+semi-active controller can do better on that road; a controller's distance to it is what it leaves
+on the table.
+
+**Optimiser.** L-BFGS-B (:func:`scipy.optimize.minimize`) on the sum of the roads' scores (the roads
+are independent: the Hessian is block-diagonal, and the sum's gradient holds each road's), the
+gradient through the differentiable simulator, the box :math:`[-1, 1]` as bounds, so on/off
+commands are reachable. It stops when an iteration lowers the sum by less than :data:`FTOL` of it
+(float32's resolution of the sum: the simulator's arithmetic), when the largest projected gradient
+falls under :data:`GTOL`, or after :data:`MAX_ITER` iterations; the kept file records which, the
+iterations, and the relative improvement over the last :data:`LAST` iterations.
+
+**Warm start.** Each road starts from the commands of the lowest-score controller of a fixed roster
+on that road: the registry's entries marked ``roster`` (:mod:`train.registry`: tuned passive, the
+tuned classical laws, the LQGs) and ``mpc`` where its fitted gain exists, each run here in the
+plain environment (observation read by no one). Never from the evaluated policy: the bound does
+not move with what is evaluated. Each road keeps the better of its optimum and its warm start, so
+it lies at or under every roster controller on every road.
+
+**Kept per road set.** Computed once for an environment's dynamics and reward (the config with its
+observation, history and action options at their plain values), its model file's content and its
+road seeds, and kept in ``train/bounds/`` (:data:`KEPT`) as ``NAME.npz`` (the commands) and
+``NAME.json`` (the key, the per-road scores, the convergence record); an evaluation of those roads
+reads it back in seconds (one open-loop episode per road) and checks that it reproduces the kept
+scores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import optimize
+
+from envs import core, policies
+
+from .common import Roads, atomic_save, model_sha256, run_episodes
+
+KEPT = Path(__file__).parent / "bounds"
+FTOL = 1e-7  # relative decrease of the sum of scores per iteration (float32's resolution of it)
+GTOL = 1e-9  # largest projected gradient component
+MAX_ITER = 1500
+LAST = 10  # the convergence record's window (iterations)
+REPRODUCE_RTOL = 1e-5  # a kept bound's rerun scores against its recorded ones
+
+
+def plain_config(config: core.CabRideConfig) -> core.CabRideConfig:
+    """``config`` with what only a controller reads at its plain values: the bound's environment
+    (the same dynamics, roads and reward)."""
+    defaults = core.CabRideConfig()
+    return dataclasses.replace(
+        config,
+        observation="sensors",
+        history=0,
+        action="damping",
+        lqg_weights=defaults.lqg_weights,
+        lqg_gain="",
+        residual_scale=1.0,
+    )
+
+
+def key(config: core.CabRideConfig, seeds) -> dict:
+    """What a kept bound is for: the plain config, the model file's content hash and the seeds."""
+    plain = dataclasses.asdict(plain_config(config))
+    return {"config": plain, "model_sha256": model_sha256(config.model), "seeds": [int(s) for s in seeds]}
+
+
+def name(config: core.CabRideConfig, seeds) -> str:
+    """The kept files' stem: the seed range and the key's hash."""
+    k = key(config, seeds)
+    digest = hashlib.sha256(json.dumps(k, sort_keys=True).encode()).hexdigest()[:12]
+    s = k["seeds"]
+    span = f"{s[0]}-{s[-1]}" if s == list(range(s[0], s[-1] + 1)) else f"{len(s)}roads"
+    return f"{config.model.replace('/', '_').removesuffix('.toml')}-{span}-{digest}"
+
+
+def _rollout(spec, params, actions, roads: Roads):
+    return run_episodes(
+        spec,
+        params,
+        policies.open_loop,
+        actions,
+        jnp.zeros((), jnp.int32),
+        roads.keys,
+        roads.gd0,
+        roads.speed,
+        per_road=True,
+        trucks=roads.trucks,
+    )
+
+
+def scores(spec, params, actions, roads: Roads) -> np.ndarray:
+    """Per-road scores (float64 NumPy) of the open-loop ``actions`` (roads, steps, dampers)."""
+    r = _rollout(spec, params, jnp.asarray(actions, jnp.float32), roads)
+    return np.asarray(core.episode_cost(r.rewards, r.state.road, spec.config.dt), np.float64)
+
+
+def optimise(spec, params, roads: Roads, start, log=print, max_iter: int = MAX_ITER) -> tuple[np.ndarray, dict]:
+    """L-BFGS-B from ``start`` (roads, steps, dampers) in [-1, 1]: the optimised commands and the
+    convergence record (scipy's message, iterations, evaluations, the sum's relative improvement over
+    the last :data:`LAST` iterations)."""
+    shape = start.shape
+
+    def total(a):
+        r = _rollout(spec, params, a, roads)
+        return jnp.sum(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
+
+    value_grad = jax.jit(jax.value_and_grad(total))
+
+    def fun(x):
+        v, g = value_grad(jnp.asarray(x.reshape(shape), jnp.float32))
+        return float(v), np.asarray(g, np.float64).ravel()
+
+    history: list[float] = []
+    t0 = time.perf_counter()
+
+    def callback(intermediate_result):
+        history.append(float(intermediate_result.fun))
+        n = len(history)
+        if log is not None and (n == 1 or n % 50 == 0):
+            log(f"bound: iteration {n}, mean score {history[-1] / shape[0]:.5f} ({time.perf_counter() - t0:.0f} s)")
+
+    res = optimize.minimize(
+        fun,
+        np.clip(np.asarray(start, np.float64), -1.0, 1.0).ravel(),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(-1.0, 1.0)] * int(np.prod(shape)),
+        callback=callback,
+        options={"maxiter": max_iter, "ftol": FTOL, "gtol": GTOL, "maxcor": 20},
+    )
+    ref = history[-LAST - 1] if len(history) > LAST else (history[0] if history else float(res.fun))
+    record = {
+        "optimiser": "scipy L-BFGS-B",
+        "criterion": f"relative decrease of the sum of scores per iteration < {FTOL:g}, projected gradient < "
+        f"{GTOL:g}, or {max_iter} iterations",
+        "message": str(res.message),
+        "converged": bool(res.success),
+        "iterations": int(res.nit),
+        "evaluations": int(res.nfev),
+        "window": LAST,
+        "last_improvement": float((ref - res.fun) / abs(ref)) if ref else 0.0,  # relative, over the window
+        "seconds": time.perf_counter() - t0,
+    }
+    return np.asarray(res.x.reshape(shape), np.float32), record
+
+
+def roster_actions(ctx, roads: Roads, log=print) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """The warm start: per road, the applied commands of the lowest-score roster controller
+    (``ctx`` a :class:`train.registry.Context` on the plain config). Returns the commands (roads,
+    steps, dampers), each road's warm-start score and controller, and the roster's names."""
+    from . import registry
+    from .evaluate import run
+
+    names, actions, costs = [], [], []
+    for entry in registry.REGISTRY.values():
+        if not entry.roster or entry.build is None:
+            continue
+        controller = entry.build(ctx)
+        if controller is None:
+            continue
+        out = run(controller, roads)
+        names.append(entry.name)
+        actions.append(out["action"])
+        costs.append(out["score"])
+    if ctx.fitted is not None and Path(ctx.fitted).exists():
+        from .evaluate import mpc_episodes
+
+        t0 = time.perf_counter()
+        out = mpc_episodes(ctx.config, roads, ctx.fitted)
+        log(f"bound: mpc's warm start on {len(roads.infos)} roads in {time.perf_counter() - t0:.0f} s")
+        names.append("mpc")
+        actions.append(out["action"])
+        costs.append(out["score"])
+    if not names:
+        raise ValueError("the bound's roster is empty: no tuned baselines file (run python -m train.tune_baselines)")
+    costs = np.stack(costs)  # (controllers, roads)
+    best = costs.argmin(axis=0)
+    start = np.stack([actions[b][i] for i, b in enumerate(best)])
+    return start, costs.min(axis=0), [names[b] for b in best], names
+
+
+def compute(ctx, roads: Roads, seeds, log=print, max_iter: int = MAX_ITER) -> tuple[np.ndarray, dict]:
+    """The bound's commands and its record (the kept JSON) on ``roads`` (their ``seeds``), ``ctx``
+    a :class:`train.registry.Context` (its config, tuned and fitted files)."""
+    from . import registry
+
+    config = plain_config(ctx.config)
+    _, spec, params = core.make_cached(config)
+    plain = dataclasses.replace(ctx, config=config, spec=spec, params=params, shared={})
+    t0 = time.perf_counter()
+    start, start_scores, start_from, roster = roster_actions(plain, roads, log)
+    log(f"bound: warm start (roster {', '.join(roster)}) mean score {start_scores.mean():.5f}")
+    opt, record = optimise(spec, params, roads, start, log, max_iter)
+    opt_scores = scores(spec, params, opt, roads)
+    keep = opt_scores <= start_scores
+    actions = np.where(keep[:, None, None], opt, start)
+    final = scores(spec, params, actions, roads)
+    record = {
+        "key": key(ctx.config, seeds),
+        "score": SCORE_NAME,
+        "roster": roster,
+        "scores": final.tolist(),
+        "mean_score": float(final.mean()),
+        "warm_start": {"scores": start_scores.tolist(), "from": start_from, "mean_score": float(start_scores.mean())},
+        "convergence": {**record, "roads_kept_at_warm_start": int((~keep).sum())},
+        "minutes": (time.perf_counter() - t0) / 60,
+        "registry": sorted(e.name for e in registry.REGISTRY.values() if e.roster),
+    }
+    return actions, record
+
+
+SCORE_NAME = "envs.core.episode_cost"
+
+
+def paths(config, seeds, folder: Path | None = None) -> tuple[Path, Path]:
+    stem = name(config, seeds)
+    folder = KEPT if folder is None else Path(folder)
+    return folder / f"{stem}.npz", folder / f"{stem}.json"
+
+
+def kept(ctx, roads: Roads, seeds, compute_missing: bool = True, log=print) -> tuple[np.ndarray, dict]:
+    """The kept bound of ``roads`` (their ``seeds``) for ``ctx``'s environment: read back and
+    checked (its rerun scores against the recorded ones), or computed and kept where missing
+    (``compute_missing``; else a ``ValueError`` naming the file)."""
+    npz, meta = paths(ctx.config, seeds, ctx.bound_dir)
+    if npz.exists() and meta.exists():
+        record = json.loads(meta.read_text())
+        actions = np.load(npz)["actions"]
+        if actions.shape[0] != len(seeds):
+            raise ValueError(f"{npz}: {actions.shape[0]} roads' commands, the set has {len(seeds)}")
+        return actions, record
+    if not compute_missing:
+        raise ValueError(f"{npz}: no kept bound for these roads (python -m train.evaluate --bound computes it)")
+    log(f"bound: none kept for {npz.name}; computing it")
+    actions, record = compute(ctx, roads, seeds, log)
+    atomic_save(lambda tmp: np.savez_compressed(tmp, actions=actions), npz)
+    atomic_save(lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"), meta)
+    log(f"bound: kept {npz} ({record['minutes']:.1f} min, {record['convergence']['message']})")
+    return actions, record
+
+
+def episodes(ctx, roads: Roads, runs=None, seeds=None, log=None) -> dict:
+    """The ``bound`` row's episodes (:func:`train.evaluate.run`'s arrays and the kept record under
+    ``"record"``): the kept bound's commands rerun on ``roads``, their scores checked against the
+    kept ones."""
+    from .evaluate import run
+    from .registry import Controller
+
+    log = ctx.log if log is None else log
+    seeds = [int(i["road_seed"]) for i in roads.infos] if seeds is None else seeds
+    actions, record = kept(ctx, roads, seeds, log=log)
+    config = plain_config(ctx.config)
+    _, spec, params = core.make_cached(config)
+    out = run(Controller(spec, params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)), roads, True)
+    if not np.allclose(out["score"], record["scores"], rtol=REPRODUCE_RTOL, atol=0):
+        worst = float(np.max(np.abs(out["score"] / np.asarray(record["scores"]) - 1)))
+        raise ValueError(
+            f"{paths(ctx.config, seeds, ctx.bound_dir)[1]}: the kept bound no longer reproduces its scores "
+            f"(worst road off by {worst:.2e}): the simulator changed; delete it to recompute"
+        )
+    out["record"] = record
+    return out

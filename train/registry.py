@@ -1,0 +1,348 @@
+"""The controller registry: every row ``python -m train.evaluate`` reports and every law ``python
+-m train.tune_baselines`` tunes, each declared once.
+
+An :class:`Entry` says how to build the row's policy (:attr:`Entry.build`, from a
+:class:`Context`: the environment and the tuned and fitted files), where its gains come from
+(:attr:`Entry.source`) and, for a tuned law, its tuning space (:attr:`Entry.space`: each gain's
+range, searched per group of dampers, :func:`damper_groups`). Oracle entries (``mpc``, ``bound``)
+produce their episodes themselves (:attr:`Entry.episodes`). Adding a controller is one
+:func:`register` call::
+
+    from train import registry
+    registry.register(registry.Entry("my_law", "classical", "my law, fixed gains", build=my_build))
+
+and its row appears in ``train.evaluate``'s output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from envs import core, policies
+
+
+class Controller(NamedTuple):
+    """A controller to evaluate: the environment it acts in (spec, params: the policy's own, for
+    its action's meaning) and a pure policy with its parameters and initial state."""
+
+    spec: core.EnvSpec
+    params: core.EnvParams
+    policy: object
+    policy_params: object
+    policy_state: object = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """A tuned gain's search range, in its own units: ``lo``, ``hi``; ``log``: searched in log10;
+    ``extend``: the range may be widened (a decade, or by its width) where the optimum lies on that
+    edge (a gain may; a coefficient within the damper's range or a share in [0, 1] may not: there
+    the edge is the hardware's or the law's)."""
+
+    lo: float
+    hi: float
+    log: bool = True
+    extend: bool = True
+
+
+@dataclasses.dataclass
+class Context:
+    """What building a row needs: the environment (``config``, ``spec``, ``params``), the tuned
+    baselines (``tuned``: the ``controllers`` of a ``train.tune_baselines`` file, or None) and the
+    fitted-gain files (``fitted``: ``lqg_fitted``'s, ``preview_fitted``: ``lqg_preview_fitted``'s,
+    None or a path), the oracles' options and a ``log(msg)``. ``shared`` memoises the pure
+    policies rows share, so that rows of one law share one compiled episode."""
+
+    config: core.CabRideConfig
+    spec: core.EnvSpec
+    params: core.EnvParams
+    tuned: dict | None = None
+    fitted: Path | None = None
+    preview_fitted: Path | None = None
+    mpc_roads: int = 0  # the mpc row on the first this many roads (0: none)
+    with_bound: bool = False  # the bound row (train.bound: kept per road set, computed where missing)
+    bound_dir: Path | None = None  # where kept bounds are (None: train.bound.KEPT)
+    log: Callable = print
+    shared: dict = dataclasses.field(default_factory=dict)
+
+    def policy(self, name: str):
+        """The pure policy ``name`` (a law of :data:`envs.policies.NAMES`, ``"lqg"`` or
+        ``"lqg_preview"``), one object per context."""
+        if name not in self.shared:
+            if name == "lqg":
+                self.shared[name] = policies.lqg(self.spec, self.params)
+            elif name == "lqg_preview":
+                self.shared[name] = policies.lqg_preview(self.spec, self.params)
+            else:
+                self.shared[name] = policies.reference(self.spec, self.params, name)
+        return self.shared[name]
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One row: ``name`` (the row's key), ``kind`` (``"reference"``, ``"classical"``,
+    ``"model-based"`` or ``"oracle"``), ``source`` (one line: what it is and where its gains come
+    from). ``build(ctx) -> Controller | None`` (None: not applicable here, e.g. no file, no preview);
+    an oracle has ``episodes(ctx, roads, runs) -> arrays | None`` instead (``runs``: the other rows'
+    episodes so far). ``law`` and ``space(ctx) -> {gain: Range}``: a tuned law's name in the
+    baselines file and its tuning space (``per_group``: one value per damper group, else one for
+    all). ``roster``: a warm start of the bound."""
+
+    name: str
+    kind: str
+    source: str
+    build: Callable | None = None
+    episodes: Callable | None = None
+    law: str = ""
+    space: Callable | None = None
+    per_group: bool = True
+    roster: bool = True
+
+
+REGISTRY: dict[str, Entry] = {}
+
+
+def register(entry: Entry) -> Entry:
+    """Add ``entry`` (a clear error if its name is taken)."""
+    if entry.name in REGISTRY:
+        raise ValueError(f"a controller named {entry.name!r} is registered already")
+    if (entry.build is None) == (entry.episodes is None):
+        raise ValueError(f"{entry.name}: an entry has build or (an oracle) episodes, one of them")
+    REGISTRY[entry.name] = entry
+    return entry
+
+
+def unregister(name: str) -> None:
+    REGISTRY.pop(name, None)
+
+
+def tuned_laws() -> list[Entry]:
+    """The entries ``train.tune_baselines`` tunes, in registration order."""
+    return [e for e in REGISTRY.values() if e.space is not None]
+
+
+def damper_groups(ctx: Context) -> list[tuple[str, list[int]]]:
+    """The semi-active dampers grouped by their mount's x position (m, front first), named
+    ``front``/``rear`` where there are two such groups, else ``x=…``: the groups a tuned law has
+    one gain each for."""
+    import vehjax
+
+    model = vehjax.load_model(ctx.config.model)
+    at = np.asarray(model.params["mount"]["at"])
+    x = np.round([at[s.mount, 0] for s in model.topology.semi_active], 3)
+    values = sorted(set(x.tolist()), reverse=True)
+    names = ["front", "rear"] if len(values) == 2 else [f"x={v:g}" for v in values]
+    return [(n, [i for i, xi in enumerate(x) if xi == v]) for n, v in zip(names, values)]
+
+
+def _classical(law: str):
+    def build(ctx: Context):
+        if ctx.tuned is None or law not in ctx.tuned:
+            return None
+        gains = policies.gains_array(ctx.spec, ctx.tuned[law]["gains"])
+        return Controller(ctx.spec, ctx.params, ctx.policy(law), gains)
+
+    return build
+
+
+def _lqg_controller(ctx: Context, arrays: dict) -> Controller:
+    return Controller(ctx.spec, ctx.params, ctx.policy("lqg"), arrays, policies.lqg_init(ctx.spec, arrays))
+
+
+def _preview_controller(ctx: Context, arrays: dict) -> Controller:
+    return Controller(
+        ctx.spec, ctx.params, ctx.policy("lqg_preview"), arrays, policies.lqg_preview_init(ctx.spec, arrays)
+    )
+
+
+def fitted_arrays(spec, params, path, preview: bool = False) -> dict:
+    """The LQG's arrays (with ``preview`` the preview LQ controller's) of the design a ``python -m
+    train.fit_gain`` file was fitted from, its fitted gains (``K``; with ``preview`` and ``Kw``) in
+    place of the design's; a one-line ``ValueError`` naming the file if they do not fit this
+    environment: fitted for another model or variant (:func:`envs.core.check_provenance`) or of
+    other shapes."""
+    from .common import fitted_weights
+
+    lqg_weights = fitted_weights(path)
+    weights = {"stroke_weight": lqg_weights[0], "force_weight": lqg_weights[1]}
+    design = policies.lqg_params(spec, params, weights, preview=preview)
+    names = ("K", "Kw") if preview else ("K",)
+    return {
+        **design,
+        **{k: jnp.asarray(core.load_lqg_gain(path, design[k].shape, k, spec.config), jnp.float32) for k in names},
+    }
+
+
+def _passive_nominal(ctx: Context):
+    gains = policies.gains_array(ctx.spec, policies.default_gains(ctx.spec, ctx.params, "passive"))
+    return Controller(ctx.spec, ctx.params, ctx.policy("passive"), gains)
+
+
+def _lqg_tuned(ctx: Context):
+    if ctx.tuned is None or "lqg" not in ctx.tuned:
+        return None
+    return _lqg_controller(ctx, policies.lqg_params(ctx.spec, ctx.params, ctx.tuned["lqg"]["gains"]))
+
+
+def _lqg_fitted(ctx: Context):
+    if ctx.fitted is None or not Path(ctx.fitted).exists():
+        return None
+    return _lqg_controller(ctx, fitted_arrays(ctx.spec, ctx.params, ctx.fitted))
+
+
+def _lqg_preview(ctx: Context):
+    if not ctx.spec.config.preview or ctx.tuned is None or "lqg" not in ctx.tuned:
+        return None
+    return _preview_controller(ctx, policies.lqg_params(ctx.spec, ctx.params, ctx.tuned["lqg"]["gains"], preview=True))
+
+
+def _lqg_preview_fitted(ctx: Context):
+    if not ctx.spec.config.preview or ctx.preview_fitted is None or not Path(ctx.preview_fitted).exists():
+        return None
+    return _preview_controller(ctx, fitted_arrays(ctx.spec, ctx.params, ctx.preview_fitted, preview=True))
+
+
+def _c_range(ctx: Context) -> tuple[float, float]:
+    sys = ctx.params.sys
+    return float(np.min(sys.c_min)), float(np.max(sys.c_max))
+
+
+def _coefficient(ctx):  # a damping coefficient within the dampers' range: its edges are the hardware's
+    lo, hi = _c_range(ctx)
+    return Range(lo, hi, extend=False)
+
+
+def _gain(ctx):  # a gain (N s/m) whose sky or ground force the damper makes where it can: unbounded above
+    lo, hi = _c_range(ctx)
+    return Range(lo, 8 * hi)
+
+
+SPACES = {
+    "passive": lambda ctx: {"c": _coefficient(ctx)},
+    "skyhook": lambda ctx: {"c_sky": _gain(ctx)},
+    "skyhook_floor": lambda ctx: {"c_sky": _gain(ctx), "c_floor": _coefficient(ctx)},
+    "groundhook": lambda ctx: {"c_gnd": _gain(ctx)},
+    "hybrid": lambda ctx: {"c_sky": _gain(ctx), "c_gnd": _gain(ctx), "alpha": Range(0.0, 1.0, log=False, extend=False)},
+    # k_add (kg): the force k z̈ per the sky gain at 0.5-10 Hz (k = c / ω)
+    "add": lambda ctx: {
+        "k_add": Range(_c_range(ctx)[0] / (2 * np.pi * 10), 8 * _c_range(ctx)[1] / (2 * np.pi * 0.5)),
+        "c_floor": _coefficient(ctx),
+    },
+    # alpha (rad/s): the crossover between the skyhook and ADD regimes, 0.3-30 Hz
+    "sh_add": lambda ctx: {
+        "alpha": Range(2 * np.pi * 0.3, 2 * np.pi * 30),
+        "c_low": _coefficient(ctx),
+        "c_high": _coefficient(ctx),
+    },
+}
+LAW_SOURCES = {
+    "passive": "tuned passive: one constant coefficient per damper group",
+    "skyhook": "continuous clipped skyhook (Karnopp)",
+    "skyhook_floor": "skyhook over a tuned passive floor",
+    "groundhook": "continuous clipped groundhook",
+    "hybrid": "hybrid skyhook-groundhook",
+    "add": "acceleration-driven damper (Savaresi et al. 2005), continuous, over a passive floor",
+    "sh_add": "Mixed skyhook-ADD (Savaresi & Spelta 2007), two-state, its levels tuned",
+}
+
+
+def _lqg_space(ctx):
+    # (stroke_weight, force_weight) of envs.core.design_lqg's cost: dimensionless, unbounded either way
+    return {"stroke_weight": Range(0.01, 100.0), "force_weight": Range(0.003, 30.0)}
+
+
+def _mpc_episodes(ctx: Context, roads, runs):
+    from .evaluate import mpc_episodes
+
+    if ctx.mpc_roads <= 0:
+        return None
+    if "lqg_fitted" not in runs:
+        raise ValueError("the mpc row plans a residual on lqg_fitted: it needs the fitted gain's file (--fitted)")
+    from .protocol import first_roads
+
+    return mpc_episodes(ctx.config, first_roads(roads, ctx.mpc_roads), ctx.fitted)
+
+
+def _bound_episodes(ctx: Context, roads, runs):
+    from . import bound
+
+    if not ctx.with_bound:
+        return None
+    return bound.episodes(ctx, roads, runs)
+
+
+def _defaults() -> None:
+    register(Entry("passive_nominal", "reference", "the model file's passive setting", build=_passive_nominal))
+    for law in policies.NAMES:
+        register(
+            Entry(
+                f"{law}_tuned",
+                "classical",
+                f"{LAW_SOURCES[law]}; gains tuned on the score (train.tune_baselines)",
+                build=_classical(law),
+                law=law,
+                space=SPACES[law],
+            )
+        )
+    register(
+        Entry(
+            "lqg_tuned",
+            "model-based",
+            "clipped-optimal LQG on the dampers' sensors, its cost weights tuned on the score (train.tune_baselines)",
+            build=_lqg_tuned,
+            law="lqg",
+            space=_lqg_space,
+            per_group=False,
+        )
+    )
+    register(
+        Entry(
+            "lqg_fitted",
+            "model-based",
+            "that LQG's gain K fitted to the clipped closed loop on the score (train.fit_gain)",
+            build=_lqg_fitted,
+        )
+    )
+    register(
+        Entry(
+            "lqg_preview",
+            "model-based",
+            "the tuned LQG's design with the previewed road fed forward (with preview)",
+            build=_lqg_preview,
+        )
+    )
+    register(
+        Entry(
+            "lqg_preview_fitted",
+            "model-based",
+            "the preview LQ controller, K and Kw fitted on the score (train.fit_gain --preview)",
+            build=_lqg_preview_fitted,
+        )
+    )
+    register(
+        Entry(
+            "mpc",
+            "oracle",
+            "receding-horizon plans through the simulator from the true state (train.mpc), first --mpc-roads roads",
+            episodes=_mpc_episodes,
+            roster=False,
+        )
+    )
+    register(
+        Entry(
+            "bound",
+            "oracle",
+            "each road's commands optimised knowing the road, kept per road set (train.bound)",
+            episodes=_bound_episodes,
+            roster=False,
+        )
+    )
+
+
+_defaults()
