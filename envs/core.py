@@ -1063,20 +1063,15 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     """Pure: one control step. Returns ``(obs, state, reward, truncated, info)``."""
     config = spec.config
     sys = params.sys
-    # a diverged episode steps on from a zero state: its NaN never enters the step's arithmetic, where
-    # the reward's mask below would pass 0 × NaN = NaN into the gradient (the "double where")
-    safe = lambda x: jnp.where(state.diverged, jnp.zeros_like(x), x)  # noqa: E731
-    state = state._replace(
-        **{
-            f: jax.tree_util.tree_map(safe, getattr(state, f))
-            for f in ("sim", "filt", "last_action", "history", "estimate", "delayed")
-        }
-    )
     k = state.k
     u0, u1 = state.road[k], state.road[k + 1]
     action = jnp.clip(ACTIONS[config.action].apply(spec, params, state, action), -1.0, 1.0)
     command = action_to_damping(params, action)
     sim = sim_step(sys, params.disc, sim_config(config), state.sim, u0, u1, command, params.mats)
+    diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
+    # a diverged episode runs on from a zero state: its overflow never enters the arithmetic below,
+    # where the reward's mask would pass 0 x inf = NaN into the gradient (the "double where")
+    sim = jax.tree_util.tree_map(lambda x: jnp.where(diverged, jnp.zeros_like(x), x), sim)
     seat_acc = params.seat_rows @ sim.qdd
     rot_acc = params.rot_rows @ sim.qdd
     wk, wd, we = params.filters
@@ -1089,7 +1084,6 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
     force = sim.c * (sys.b @ sim.x[n:] - sys.l @ sim.udot)
     r = reward(params.reward, params.a_ref, (az, ay, ar, ap), stroke, params.stroke_limits)
     stop_force = stop_forces(sys, sim.x, u1, sim.udot)  # at the step's end (t_{k+1}^-)
-    diverged = state.diverged | ~jnp.all(jnp.isfinite(sim.x)) | (jnp.max(jnp.abs(sim.x)) > DIVERGED)
     r = jnp.where(diverged, 0.0, r)
     sum_aw2 = state.sum_aw2 + az**2
     history = state.history

@@ -445,10 +445,9 @@ def _model_without_dampers():
     return str(path)
 
 
-def test_divergence_is_truncated_never_nan(tmp_path):
-    """An unstable model (a body balanced on soft springs 0.5 m below its CG with gravity on:
-    roll stiffness minus m g h < 0, an inverted pendulum growing as e^{4 t}) runs away; the
-    episode ends with diverged, finite obs, zero reward."""
+def _unstable_model(tmp_path) -> str:
+    """A model that runs away: a body balanced on soft springs 0.5 m below its CG with gravity on
+    (roll stiffness minus m g h < 0, an inverted pendulum growing as e^{4 t}); its file's path."""
     text = (
         """
 gravity = true
@@ -497,7 +496,12 @@ at = [0.0, 0.0, 1.0]
     )
     path = tmp_path / "unstable.toml"
     path.write_text(text)
-    e = gym.make("CabRide-v0", model=str(path), duration=10.0)
+    return str(path)
+
+
+def test_divergence_is_truncated_never_nan(tmp_path):
+    """The unstable model runs away; the episode ends with diverged, finite obs, zero reward."""
+    e = gym.make("CabRide-v0", model=_unstable_model(tmp_path), duration=10.0)
     e.reset(seed=0)
     for k in range(1000):  # noqa: B007 (k is read after the loop)
         obs, r, term, trunc, info = e.step(np.zeros(4, np.float32))
@@ -505,6 +509,25 @@ at = [0.0, 0.0, 1.0]
         if trunc:
             break
     assert info["diverged"] and trunc and k < 999 and r == 0.0 and np.all(obs == 0)
+
+
+def test_a_diverged_episode_passes_no_nan_into_the_gradient(tmp_path):
+    """The gradient of an episode's return through a run-away (the unstable model, past its
+    divergence) is finite: the diverged state is zeroed before the reward is computed from it, so
+    the reward's mask never multiplies an overflow (0 x inf = NaN would make the trainers'
+    ``apply_if_finite`` drop the whole batch's update). The return's gradient before the
+    divergence is not zero: the mask does not cut it."""
+    config = core.CabRideConfig(model=_unstable_model(tmp_path), duration=30.0)  # (long enough to overflow)
+    spec, params = core.make(config)
+    obs, state = core.reset(spec, params, jax.random.PRNGKey(0), 1e-5, 15.0)
+
+    def episode_return(level):
+        out = core.rollout(spec, params, lambda p, o, s, k: (jnp.full(spec.n_dampers, p), s), level, (), obs, state)
+        return jnp.sum(out.rewards), out.info.diverged
+
+    (ret, diverged), grad = jax.value_and_grad(episode_return, has_aux=True)(jnp.float32(0.3))
+    assert bool(diverged[-1]) and not bool(diverged[0])  # it ran away within the episode
+    assert np.isfinite(float(ret)) and np.isfinite(float(grad)) and float(grad) != 0.0
 
 
 def test_render_returns_documented_frame(env):

@@ -12,7 +12,7 @@ import pytest
 from envs import core, policies
 from envs.cabride import make_config
 from train import bound, protocol, registry
-from train.common import provenance
+from train.common import provenance, roads_by_seed
 from train.evaluate import evaluate
 
 LINEAR = str(Path(__file__).parents[1] / "examples" / "sysid_truck48" / "truck48_linear.toml")
@@ -155,3 +155,35 @@ def test_paired_change_is_the_ratio_of_means_with_an_independent_bootstraps_inte
     gap = protocol.gap_closed(0.9 * y, y, b)
     assert gap["value"] == pytest.approx(0.5) and gap["ci95"][0] == pytest.approx(0.5) == gap["ci95"][1]
     assert protocol.gap_closed(x, y, y) is None  # no gap to close
+
+
+def test_an_interrupted_bound_resumes_from_its_kept_parts(tuned, tmp_path, monkeypatch):
+    """The bound is optimised a part of the roads at a time, each part kept as it is done: a
+    computation stopped after its first part optimises only the rest when run again, and gives
+    the commands an uninterrupted one gives."""
+    monkeypatch.setattr(bound, "PART_ROADS", 2)  # (3 roads: two parts)
+    config = make_config(model=LINEAR, duration=DURATION)
+    _, spec, params = core.make_cached(config)
+    ctx = registry.Context(config, spec, params, tuned=json.loads(tuned.read_text())["controllers"])
+    roads = roads_by_seed(config, SEEDS)
+    whole, record = bound.compute(ctx, roads, SEEDS, log=lambda m: None, max_iter=20)
+    assert len(record["convergence"]["parts"]) == 2
+    parts = tmp_path / "parts"
+    optimise, calls = bound.optimise, []
+
+    def stop_after_one(*a, **k):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return optimise(*a, **k)
+
+    monkeypatch.setattr(bound, "optimise", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        bound.compute(ctx, roads, SEEDS, log=lambda m: None, max_iter=20, parts=parts)
+    assert sorted(p.name for p in parts.iterdir()) == ["part0.json", "part0.npz", "warm_start.npz"]
+    counted = []
+    monkeypatch.setattr(bound, "optimise", lambda *a, **k: counted.append(1) or optimise(*a, **k))
+    resumed, again = bound.compute(ctx, roads, SEEDS, log=lambda m: None, max_iter=20, parts=parts)
+    assert counted == [1]  # the second part only
+    np.testing.assert_array_equal(resumed, whole)
+    assert again["scores"] == record["scores"]

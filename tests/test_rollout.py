@@ -109,40 +109,68 @@ def _close(got, want, what):
     assert got == pytest.approx(want, rel=2e-5, abs=1e-7), what
 
 
+@pytest.fixture(scope="module")
+def reference_files(linear_truck, tmp_path_factory) -> dict:
+    """The reference's tuned baselines and fitted gain, relabelled for the linear truck they were
+    made on (they predate the files' record of their model: tests/test_provenance.py)."""
+    from train.common import provenance
+
+    folder = tmp_path_factory.mktemp("reference_files")
+    record = provenance(make_config(model=linear_truck))
+    files = {}
+    for key, name in (("baselines", "refactor_tuned_baselines.json"), ("fitted", "refactor_lqg_fitted.json")):
+        files[key] = folder / name
+        files[key].write_text(json.dumps({**json.loads((DATA / name).read_text()), **record}))
+    return files
+
+
 @pytest.mark.slow
-def test_evaluate_and_the_bound_give_the_figures_before(linear_truck):
+def test_evaluate_gives_the_figures_before(linear_truck, reference_files):
+    """The rows that are still rows (the bound is now :mod:`train.bound`'s, tests/test_protocol.py;
+    ``lqg_teacher`` is no longer a row: one objective, one tuned LQG)."""
     from train import evaluate
 
     res, _, _ = evaluate.evaluate(
         None,
         [1000, 1001, 1002, 1004],
-        baselines_path=DATA / "refactor_tuned_baselines.json",
-        bound_iters=3,
+        baselines_path=reference_files["baselines"],
+        bound=False,
         log=lambda m: None,
         duration=2.0,
-        fitted_path=DATA / "refactor_lqg_fitted.json",
+        fitted_path=reference_files["fitted"],
         model=linear_truck,
     )
-    for name, ref in REFERENCE["evaluate"].items():
-        for key, value in ref.items():
+    rows = set(REFERENCE["evaluate"]) - {"bound", "lqg_teacher"}
+    assert rows <= set(res["controllers"])
+    for name in rows:
+        for key, value in REFERENCE["evaluate"][name].items():
             _close(res["controllers"][name][key], value, f"{name}.{key}")
     for cls, value in REFERENCE["evaluate_max_damping"].items():
         _close(res["max_stroke_at_max_damping"][cls], value, cls)
 
 
 @pytest.mark.slow
-def test_tuning_gives_the_figures_before(linear_truck):
-    from train import tune_baselines
+def test_tuning_objective_gives_the_figures_before(linear_truck):
+    """train.tune_baselines' objective (every damper at each point's gains, one coordinate for
+    all) at the reference's grid points: its mean reward, Wk r.m.s. and score (the reference's
+    ``scaled``, minus the score)."""
+    from train import registry, tune_baselines
 
     config = make_config(duration=2.0, model=linear_truck)
     spec, params = core.make(config)
+    ctx = registry.Context(config, spec, params)
     roads = roads_spread(config, 3)
     for name in ("passive", "skyhook", "hybrid", "lqg"):
         ref = REFERENCE["tune"][name]
-        grid = {k: np.asarray(v) for k, v in ref["grid"].items()}
-        got = tune_baselines.grid_search(spec, params, name, grid, roads)
-        for values, key in zip(got, ("reward", "rms", "scaled")):
-            np.testing.assert_allclose(np.asarray(values), ref[key], rtol=2e-5, err_msg=f"{name}.{key}")
+        entry = registry.REGISTRY[f"{name}_tuned"]
+        space = tune_baselines.Space(entry.space(ctx), [("all", list(range(spec.n_dampers)))], spec.n_dampers)
+        for g, values in ref["grid"].items():  # (every reference point inside the ranges: none is widened)
+            assert space.ranges[g].lo <= min(values) and max(values) <= space.ranges[g].hi, (name, g)
+        n = len(next(iter(ref["grid"].values())))
+        points = np.array([[space.coordinate(g, ref["grid"][g][i]) for g in space.ranges] for i in range(n)])
+        score, rms, reward, _ = tune_baselines.Objective(ctx, entry, space, roads)(points)
+        for values, key in ((reward, "reward"), (rms, "rms"), (-score, "scaled")):
+            np.testing.assert_allclose(values, ref[key], rtol=2e-5, err_msg=f"{name}.{key}")
 
 
 @pytest.mark.slow

@@ -41,6 +41,21 @@ def trainer(config):
     return shac.Trainer(make_config(**config), SETTINGS)
 
 
+def test_the_reset_and_the_critic_draw_from_independent_streams():
+    """Over a run's iterations no key is used twice: the next iteration's, the critic's minibatch
+    order and the episodes' reset are one three-way split (``fold_in(key, 1)`` for the reset, as
+    before, is ``split(key)[1]``, the critic's key, under JAX's partitionable threefry)."""
+    key = jax.random.PRNGKey(7)
+    assert np.array_equal(jax.random.fold_in(key, 1), jax.random.split(key)[1])  # (why one split)
+    used = []
+    for _ in range(50):
+        keys = shac.iteration_keys(key)
+        used += [tuple(np.asarray(keys.critic)), tuple(np.asarray(keys.reset))]
+        key = keys.next
+        used.append(tuple(np.asarray(key)))
+    assert len(set(used)) == len(used)
+
+
 def test_td_lambda_by_hand():
     r = jnp.array([[1.0], [2.0], [3.0]])
     v = jnp.array([[10.0], [20.0], [30.0]])  # V(s_1), V(s_2), V(s_3)

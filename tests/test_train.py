@@ -1,6 +1,7 @@
 """Training end to end on a tiny budget, checkpoint resume, evaluation JSON, the bound."""
 
 import contextlib
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -9,11 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from train import registry
 from train.__main__ import main as train_main
 from train.common import LQG_FITTED as FITTED
 from train.common import TUNED_BASELINES as DEFAULT_OUT
-from train.evaluate import CONTROLLERS, parse_seeds
 from train.evaluate import main as evaluate_main
+from train.evaluate import parse_seeds
 
 # the training pipeline's tests run on truck48 without its bump stops (the sysid example's file, which
 # test_bumpstop checks is exactly that): what they check is the pipeline (options, files,
@@ -89,6 +91,27 @@ def test_validation_is_logged_for_the_curves(trained):
     assert np.all(np.isfinite(cost) & (cost > 0))
 
 
+def test_the_saved_policy_is_the_best_on_the_validation_roads(trained):
+    """PPO's save rule is SHAC's: ``policy.zip`` is the policy best on the validation roads among
+    those ``validation.csv`` scored (the start, as training goes, the end), recorded in run.json."""
+    from envs import core
+    from envs.cabride import make_config
+    from train.common import VALIDATION_ROADS, VALIDATION_SEEDS, roads_by_seed, validation_cost
+    from train.evaluate import LearnedPolicy
+
+    rows = [r.split(",") for r in (trained / "validation.csv").read_text().splitlines()[1:]]
+    costs = [float(r[2]) for r in rows]
+    best = int(np.argmin(costs))
+    run = json.loads((trained / "run.json").read_text())
+    assert run["best_cost"] == pytest.approx(costs[best], rel=1e-5) and run["best_steps"] == int(rows[best][0])
+    assert len(set(costs)) > 1  # (the policies scored differ: which one is kept matters)
+    fields = {f.name for f in dataclasses.fields(core.CabRideConfig)} - {"action", "lqg_gain", "lqg_weights"}
+    config = make_config(**{k: v for k, v in run["env"].items() if k in fields})
+    c = LearnedPolicy(trained / "policy.zip").controller(config)  # (in its own environment: the residual's)
+    roads = roads_by_seed(config, VALIDATION_SEEDS[:VALIDATION_ROADS])
+    assert validation_cost(c.spec, c.params, c.policy, c.policy_params, roads) == pytest.approx(costs[best], rel=1e-4)
+
+
 def test_training_writes_everything(trained, linear_files):
     for name in (
         "policy.zip",
@@ -96,6 +119,9 @@ def test_training_writes_everything(trained, linear_files):
         "checkpoint.zip",
         "checkpoint_vecnormalize.pkl",
         "progress.csv",
+        "validation.csv",
+        "best.zip",
+        "best_vecnormalize.pkl",
         "run.json",
     ):
         assert (trained / name).exists(), name
@@ -150,34 +176,37 @@ def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_evaluate_json_has_every_controller_and_the_bound_wins(trained, linear_files, capsys):
+def test_evaluate_json_has_every_registered_row(trained, linear_files, capsys):
+    """Every registered row that applies (no preview here; the bound is tests/test_protocol.py's)
+    with the score, the Wk r.m.s. and the paired changes against lqg_fitted and tuned passive."""
     assert DEFAULT_OUT.exists()  # the tuned baselines ship with the repo
     code = evaluate_main(
-        [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--bound-iters", "5", "--duration", "1"]
+        [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--no-bound", "--duration", "1"]
         + linear_args(linear_files)
     )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
-    assert (
-        set(out["controllers"]) == set(CONTROLLERS) - {"lqg_preview", "lqg_preview_fitted"} and len(out["roads"]) == 3
-    )  # no preview
-    for c in out["controllers"].values():
-        keys = ("weighted_rms", "change_vs_nominal", "change_vs_tuned", "vdv", "max_stroke", "time_over_limit")
-        for key in (*keys, "per_road"):
-            assert key in c
-        assert c["stop_contact"] == 0 and c["peak_stop_force"] == 0  # the linear truck has no stops
-    bound = np.array(out["controllers"]["bound"]["per_road"]["mean_reward"])
+    expected = set(registry.REGISTRY) - {"lqg_preview", "lqg_preview_fitted", "bound"}
+    assert set(out["controllers"]) == {"policy"} | expected and len(out["roads"]) == 3 and out["n_roads"] == 3
+    assert out["seeds"] == "1000-1002" and out["score"].startswith("episode cost")
     for name, c in out["controllers"].items():
-        assert np.all(bound >= np.array(c["per_road"]["mean_reward"]) - 1e-6), name
-    assert out["controllers"]["passive_nominal"]["change_vs_nominal"] == 0.0
-    assert out["controllers"]["passive_tuned"]["change_vs_tuned"] == 0.0
+        for key in ("score", "weighted_rms", "vdv", "max_stroke", "time_over_limit", "per_road", "roads"):
+            assert key in c, (name, key)
+        assert c["stop_contact"] == 0 and c["peak_stop_force"] == 0  # the linear truck has no stops
+        if name != "lqg_fitted":
+            change = c["vs_lqg_fitted"]["score"]  # a ratio of means, and its paired interval
+            ref = out["controllers"]["lqg_fitted"]["per_road"]["score"][: c["roads"]]
+            assert change["change"] == pytest.approx(100 * (np.mean(c["per_road"]["score"]) / np.mean(ref) - 1))
+            assert change["ci95"][0] <= change["change"] <= change["ci95"][1]
+    assert "vs_lqg_fitted" not in out["controllers"]["lqg_fitted"]
+    assert out["controllers"]["policy"]["seeds"][0]["run"] == str(trained)
     classes = {r["road_class"] for r in out["roads"]}
     assert set(out["max_stroke_at_max_damping"]) == classes
     for c in out["controllers"].values():  # max stroke: per road, averaged like every figure; the worst road's too
         per_road = c["per_road"]["max_stroke"]
         assert c["max_stroke"] == pytest.approx(np.mean(per_road), rel=1e-6) and c["max_stroke_worst"] == max(per_road)
         assert (
-            set(c["max_stroke_by_class"]) == classes and max(c["max_stroke_by_class"].values()) == c["max_stroke_worst"]
+            set(c["max_stroke_by_class"]) <= classes and max(c["max_stroke_by_class"].values()) == c["max_stroke_worst"]
         )
 
 
@@ -191,15 +220,13 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     run = json.loads((trained / "run.json").read_text())
     run["env"]["history"] = 0
     (tmp_path / "run.json").write_text(json.dumps(run))
-    assert (
-        evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--duration", "1"]) == 2
-    )
+    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--no-bound", "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert (
         err.startswith("evaluate: error:") and "policy observes (273,)" in err and "(139,)" in err and "\n" not in err
     )
     (tmp_path / "run.json").write_text("{not json")
-    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
+    assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
 
@@ -215,7 +242,7 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, linear_files, cap
     assert run["env"]["observation"] == "privileged"
     assert (
         evaluate_main(
-            [str(out / "policy.zip"), "--seeds", "1000", "--json", "--bound-iters", "0", "--mpc-roads", "0"]
+            [str(out / "policy.zip"), "--seeds", "1000", "--json", "--no-bound", "--mpc-roads", "0"]
             + ["--duration", "1"]
             + linear_args(linear_files)
         )
@@ -225,7 +252,7 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, linear_files, cap
     assert np.isfinite(result["controllers"]["policy"]["weighted_rms"])
     run["env"]["observation"] = "full"
     (out / "run.json").write_text(json.dumps(run))
-    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--bound-iters", "0"]) == 2
+    assert evaluate_main([str(out / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "observation='full'" in err and "\n" not in err
 
@@ -292,8 +319,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
                 "--seeds",
                 "1000",
                 "--json",
-                "--bound-iters",
-                "0",
+                "--no-bound",
                 "--mpc-roads",
                 "0",
                 "--duration",
@@ -310,7 +336,7 @@ def test_lqg_residual_trains_and_evaluates_as_its_lqg_plus_the_policy(tmp_path, 
     _, runs, ctx = evaluate(
         out / "policy.zip",
         [1000],
-        bound_iters=0,
+        bound=False,
         log=lambda m: None,
         duration=1.0,
         baselines_path=linear_files["baselines"],
@@ -380,17 +406,23 @@ def test_parse_seeds():
         parse_seeds("a-b")
 
 
-def test_road_scaled_reward_divides_each_episode_by_its_own_road():
+@pytest.mark.parametrize("preview", [False, True])
+def test_road_scaled_reward_divides_each_episode_by_its_own_road(preview):
     """The wrapper's reward equals the adapter's divided by sqrt(mean-square road velocity) of the
-    episode the reward belongs to, across the same-step autoreset (4 envs, 0.05 s episodes)."""
+    episode the reward belongs to, across the same-step autoreset (4 envs, 0.05 s episodes): of
+    its own T + 1 samples, as envs.core.episode_cost and SHAC divide, also with a preview, whose
+    road runs on past the episode (the previewed look-ahead is not the episode's road)."""
     from stable_baselines3.common.vec_env import VecMonitor
 
+    from envs import PREVIEW_POINTS
     from envs.core import road_severity
     from envs.sb3 import CabRideVecEnv
     from train.ppo import _road_scaled_reward_class
 
+    options = {"preview": PREVIEW_POINTS} if preview else {}
+
     def make():
-        env = VecMonitor(CabRideVecEnv(num_envs=4, duration=0.05))
+        env = VecMonitor(CabRideVecEnv(num_envs=4, duration=0.05, **options))
         env.seed(3)
         return env
 
@@ -402,7 +434,9 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road():
     severities = []
     for t in range(3 * n_steps):
         if t % n_steps == 0:  # a new episode's roads (the same seeds in both)
-            severities.append(np.asarray(road_severity(base.state.road, dt)))
+            road = np.asarray(base.state.road)
+            assert road.shape[1] > n_steps + 1 if preview else road.shape[1] == n_steps + 1
+            severities.append(np.asarray(road_severity(road[:, : n_steps + 1], dt)))
             assert np.all(severities[-1] > 0)
         a = rng.uniform(-1, 1, (4, base.core_spec.n_dampers)).astype(np.float32)
         _, r_plain, done_p, _ = plain.step(a)
@@ -417,7 +451,7 @@ def test_evaluate_plots_are_written(trained, linear_files, tmp_path):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
     out = tmp_path / "plots"
     code = evaluate_main(
-        [str(trained / "policy.zip"), "--seeds", "1000", "--bound-iters", "0", "--mpc-roads", "0", "--duration", "1"]
+        [str(trained / "policy.zip"), "--seeds", "1000", "--no-bound", "--mpc-roads", "0", "--duration", "1"]
         + ["--plots", str(out)]
         + linear_args(linear_files)
     )

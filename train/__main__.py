@@ -4,17 +4,20 @@ through the simulator's gradients instead, :mod:`train.shac`, its own options).
     python -m train [--profile quick|full] [--algo ppo|sac|shac] [--out DIR] [--resume] [--seed 0]
 
 Reads top to bottom: profile → batched environment (the SB3 adapter, VecMonitor, the road-scaled
-training reward of :func:`envs.core.road_scale`, VecNormalize) → algorithm → imitation warm start → learn
-with checkpoints → final policy. Everything a run writes lies in ``--out``
-(default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the final policy and its
-observation statistics), ``checkpoint.zip``/``checkpoint_vecnormalize.pkl`` (periodic and on
-Ctrl-C, written atomically: nothing is lost), ``progress.csv`` (SB3's log; TensorBoard too when
-installed), ``run.json`` (the settings) and, with a residual action, ``base_gain.json``: a copy of
-the gain file the residual's controller has, which ``run.json`` names (relative to the run), so a
-run folder is self-contained and a refit of the shipped gain never changes its policy's base
-controller (:func:`train.common.keep_base_gain`). ``--resume`` continues from the checkpoint in
-``--out``, on the environment, number of environments and reward scaling recorded in its
-``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
+training reward of :func:`envs.core.episode_road_scale`, VecNormalize) → algorithm → imitation
+warm start → learn with checkpoints and validation → the best policy. Everything a run writes
+lies in ``--out`` (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the
+policy best on the validation roads, checked as training goes and at its end, and its observation
+statistics: the save rule of both trainers, :class:`Validation`; ``best.zip`` and
+``best_vecnormalize.pkl`` keep it as training goes), ``checkpoint.zip`` /
+``checkpoint_vecnormalize.pkl`` (periodic and on Ctrl-C, written atomically: nothing is lost),
+``progress.csv`` (SB3's log; TensorBoard too when installed), ``validation.csv``, ``run.json``
+(the settings, the best validation cost and its step) and, with a residual action,
+``base_gain.json``: a copy of the gain file the residual's controller has, which ``run.json``
+names (relative to the run), so a run folder is self-contained and a refit of the shipped gain
+never changes its policy's base controller (:func:`train.common.keep_base_gain`). ``--resume``
+continues from the checkpoint in ``--out``, on the environment, number of environments and reward
+scaling recorded in its ``run.json``. Evaluate with ``python -m train.evaluate DIR/policy.zip``.
 
 Options of the training environment: ``--observation``, ``--history``, ``--action`` (the profiles'
 ``lqg_residual``: the policy's action is added to the LQG controller's command, that LQG with the
@@ -50,33 +53,48 @@ class Validation:
     """``validation.csv`` (``env_steps, wall_s, val_cost``): the deterministic policy's mean
     training objective on the validation roads (:func:`train.common.validation_cost`, the first
     :data:`train.common.VALIDATION_ROADS`, as SHAC's quick profile), every ``timesteps /
-    VALIDATIONS`` steps; ``wall_s`` counts from the run's start (a resumed run continues the
-    file's clock)."""
+    VALIDATIONS`` steps and at the end; ``wall_s`` counts from the run's start (a resumed run
+    continues the file's clock). The save rule of both trainers: the best policy so far on these
+    roads is kept (``best.zip``, ``best_vecnormalize.pkl``, atomically) and is the run's
+    ``policy.zip``, as ``train.shac`` saves its best-on-validation actor."""
 
     VALIDATIONS = 20
 
-    def __init__(self, path: Path, config, profile: dict, resume: bool):
+    def __init__(self, out: Path, config, profile: dict, resume: bool):
         from envs import core
 
         from .common import VALIDATION_ROADS, VALIDATION_SEEDS, roads_by_seed
 
-        self.path, self.every = path, max(1, int(profile["timesteps"]) // self.VALIDATIONS)
+        self.out, self.path = out, out / "validation.csv"
+        self.every = max(1, int(profile["timesteps"]) // self.VALIDATIONS)
         _, self.spec, self.params = core.make_cached(config)
         self.roads = roads_by_seed(config, VALIDATION_SEEDS[:VALIDATION_ROADS])
-        rows = path.read_text().splitlines()[1:] if resume and path.exists() else []
+        rows = self.path.read_text().splitlines()[1:] if resume and self.path.exists() else []
         self.offset = float(rows[-1].split(",")[1]) if rows else 0.0
+        self.best, self.best_steps, self.last_steps = None, None, None
+        if rows and (out / "best.zip").exists():  # (the best of the rows so far is the kept one)
+            steps, costs = zip(*((int(r.split(",")[0]), float(r.split(",")[2])) for r in rows))
+            i = int(np.argmin(costs))
+            self.best, self.best_steps, self.last_steps = costs[i], steps[i], steps[-1]
         if not rows:
-            path.write_text("env_steps,wall_s,val_cost\n")
+            self.path.write_text("env_steps,wall_s,val_cost\n")
         self.t0 = time.perf_counter()
 
     def __call__(self, algo, env, steps: int) -> None:
         from .common import validation_cost
         from .sb3_policy import from_sb3
 
+        if steps == self.last_steps:
+            return
         policy, params = from_sb3(algo, env)
         cost = validation_cost(self.spec, self.params, policy, params, self.roads)
         with open(self.path, "a") as f:
             f.write(f"{steps},{self.offset + time.perf_counter() - self.t0:.2f},{cost:.6g}\n")
+        self.last_steps = steps
+        if self.best is None or cost < self.best:
+            self.best, self.best_steps = cost, steps
+            atomic_save(lambda p: algo.save(str(p)), self.out / "best.zip")
+            atomic_save(lambda p: env.save(str(p)), self.out / "best_vecnormalize.pkl")
 
 
 def init_from(algo, env, run: Path) -> None:
@@ -390,7 +408,7 @@ def main(argv=None) -> int:
 
     bar = not args.no_progress and sys.stderr.isatty()
     lines = PlainProgress(args.algo, profile["timesteps"], "steps")
-    validation = Validation(out / "validation.csv", env.get_attr("config")[0], profile, resume=args.resume)
+    validation = Validation(out, env.get_attr("config")[0], profile, resume=args.resume)
 
     class Validate(BaseCallback):  # the validation roads' cost, as train.shac logs it, for the curves
         def __init__(self):
@@ -431,11 +449,17 @@ def main(argv=None) -> int:
         )
         return 130
     save_checkpoint()
-    atomic_save(lambda p: algo.save(str(p)), out / "policy.zip")
-    atomic_save(lambda p: env.save(str(p)), out / "vecnormalize.pkl")
+    validation(algo, env, algo.num_timesteps)  # (the last policy competes too)
+    # the saved policy is the best on the validation roads (one save rule with train.shac)
+    for kept, name in (("best.zip", "policy.zip"), ("best_vecnormalize.pkl", "vecnormalize.pkl")):
+        data = (out / kept).read_bytes()
+        atomic_save(lambda p, data=data: p.write_bytes(data), out / name)
     minutes = (time.perf_counter() - t0) / 60
-    print(f"trained {algo.num_timesteps} steps in {minutes:.1f} min; policy: {out / 'policy.zip'}")
-    run["train_minutes"] = minutes
+    print(
+        f"trained {algo.num_timesteps} steps in {minutes:.1f} min; best validation cost {validation.best:.4f} "
+        f"(step {validation.best_steps}); policy: {out / 'policy.zip'}"
+    )
+    run.update(train_minutes=minutes, best_cost=validation.best, best_steps=validation.best_steps)
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
     return 0
 

@@ -7,18 +7,21 @@ commands, ``action="damping"``: −1 each damper at its minimum, +1 at its maxim
 semi-active controller can do better on that road; a controller's distance to it is what it leaves
 on the table.
 
-**Optimiser.** L-BFGS-B (:func:`scipy.optimize.minimize`) on the sum of the roads' scores (the roads
-are independent: the Hessian is block-diagonal, and the sum's gradient holds each road's), the
-gradient through the differentiable simulator, the box :math:`[-1, 1]` as bounds, so on/off
-commands are reachable. It stops when an iteration lowers the sum by less than :data:`FTOL` of it
-(float32's resolution of the sum: the simulator's arithmetic), when the largest projected gradient
-falls under :data:`GTOL`, or after :data:`MAX_ITER` iterations; the kept file records which, the
-iterations, and the relative improvement over the last :data:`LAST` iterations.
+**Optimiser.** L-BFGS-B (:func:`scipy.optimize.minimize`) on the sum of the scores of
+:data:`PART_ROADS` roads at a time (the roads are independent: the sum is separable, so a part's
+optimum is the whole set's on those roads, and each part is kept as it is done, so a long
+computation resumes), the gradient through the differentiable simulator, the box :math:`[-1, 1]`
+as bounds, so on/off commands are reachable. A part stops when an iteration lowers its sum by less
+than :data:`FTOL` of it (float32's resolution of the sum: the simulator's arithmetic), when the
+largest projected gradient falls under :data:`GTOL`, or after :data:`MAX_ITER` iterations; the
+kept file records which for each part, its iterations, and the relative improvement over its last
+:data:`LAST` iterations (the set's figure: the largest of its parts').
 
 **Warm start.** Each road starts from the commands of the lowest-score controller of a fixed roster
 on that road: the registry's entries marked ``roster`` (:mod:`train.registry`: tuned passive, the
-tuned classical laws, the LQGs) and ``mpc`` where its fitted gain exists, each run here in the
-plain environment (observation read by no one). Never from the evaluated policy: the bound does
+tuned classical laws, the LQGs) and, on the first :data:`train.protocol.MPC_ROADS` roads (the
+``mpc`` row's), ``mpc`` where its fitted gain exists, each run here in the plain environment
+(observation read by no one). Never from the evaluated policy: the bound does
 not move with what is evaluated. Each road keeps the better of its optimum and its warm start, so
 it lies at or under every roster controller on every road.
 
@@ -35,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -46,11 +50,13 @@ from scipy import optimize
 from envs import core, policies
 
 from .common import Roads, atomic_save, model_sha256, run_episodes
+from .protocol import MPC_ROADS, first_roads, roads_between
 
 KEPT = Path(__file__).parent / "bounds"
 FTOL = 1e-7  # relative decrease of the sum of scores per iteration (float32's resolution of it)
 GTOL = 1e-9  # largest projected gradient component
-MAX_ITER = 1500
+MAX_ITER = 600  # per part of PART_ROADS roads
+PART_ROADS = 10  # roads optimised together (the sum is separable: a part's optimum is the whole's there)
 LAST = 10  # the convergence record's window (iterations)
 REPRODUCE_RTOL = 1e-5  # a kept bound's rerun scores against its recorded ones
 
@@ -174,15 +180,17 @@ def roster_actions(ctx, roads: Roads, log=print) -> tuple[np.ndarray, np.ndarray
         names.append(entry.name)
         actions.append(out["action"])
         costs.append(out["score"])
-    if ctx.fitted is not None and Path(ctx.fitted).exists():
+    n_mpc = min(MPC_ROADS, len(roads.infos))  # (the mpc row's roads: it takes ~20 s a road)
+    if ctx.fitted is not None and Path(ctx.fitted).exists() and n_mpc:
         from .evaluate import mpc_episodes
 
         t0 = time.perf_counter()
-        out = mpc_episodes(ctx.config, roads, ctx.fitted)
-        log(f"bound: mpc's warm start on {len(roads.infos)} roads in {time.perf_counter() - t0:.0f} s")
+        out = mpc_episodes(ctx.config, first_roads(roads, n_mpc), ctx.fitted)
+        log(f"bound: mpc's warm start on the first {n_mpc} roads in {time.perf_counter() - t0:.0f} s")
         names.append("mpc")
-        actions.append(out["action"])
-        costs.append(out["score"])
+        pad = len(roads.infos) - n_mpc  # (the other roads: never its warm start)
+        actions.append(np.concatenate([out["action"], np.zeros((pad, *out["action"].shape[1:]), out["action"].dtype)]))
+        costs.append(np.concatenate([out["score"], np.full(pad, np.inf)]))
     if not names:
         raise ValueError("the bound's roster is empty: no tuned baselines file (run python -m train.tune_baselines)")
     costs = np.stack(costs)  # (controllers, roads)
@@ -191,22 +199,69 @@ def roster_actions(ctx, roads: Roads, log=print) -> tuple[np.ndarray, np.ndarray
     return start, costs.min(axis=0), [names[b] for b in best], names
 
 
-def compute(ctx, roads: Roads, seeds, log=print, max_iter: int = MAX_ITER) -> tuple[np.ndarray, dict]:
+def compute(
+    ctx, roads: Roads, seeds, log=print, max_iter: int = MAX_ITER, parts: Path | None = None
+) -> tuple[np.ndarray, dict]:
     """The bound's commands and its record (the kept JSON) on ``roads`` (their ``seeds``), ``ctx``
-    a :class:`train.registry.Context` (its config, tuned and fitted files)."""
+    a :class:`train.registry.Context` (its config, tuned and fitted files). The roads are optimised
+    :data:`PART_ROADS` at a time (the score's sum is separable by road: the same optimum, and each
+    part checks its own convergence); with ``parts`` (a folder) the warm start and each part are
+    kept there as they are done, so an interrupted computation resumes where it stopped."""
     from . import registry
 
     config = plain_config(ctx.config)
     _, spec, params = core.make_cached(config)
     plain = dataclasses.replace(ctx, config=config, spec=spec, params=params, shared={})
     t0 = time.perf_counter()
-    start, start_scores, start_from, roster = roster_actions(plain, roads, log)
+    warm = None if parts is None else parts / "warm_start.npz"
+    if warm is not None and warm.exists():
+        saved = np.load(warm)
+        start, start_scores = saved["actions"], saved["scores"]
+        start_from, roster = [str(x) for x in saved["start_from"]], [str(x) for x in saved["roster"]]
+    else:
+        start, start_scores, start_from, roster = roster_actions(plain, roads, log)
+        if warm is not None:
+            parts.mkdir(parents=True, exist_ok=True)
+            atomic_save(
+                lambda tmp: np.savez(
+                    tmp, actions=start, scores=start_scores, start_from=np.array(start_from), roster=np.array(roster)
+                ),
+                warm,
+            )
     log(f"bound: warm start (roster {', '.join(roster)}) mean score {start_scores.mean():.5f}")
-    opt, record = optimise(spec, params, roads, start, log, max_iter)
+    chunks, records = [], []
+    for i, lo in enumerate(range(0, len(roads.infos), PART_ROADS)):
+        hi = min(lo + PART_ROADS, len(roads.infos))
+        done = None if parts is None else (parts / f"part{i}.npz", parts / f"part{i}.json")
+        if done is not None and done[0].exists() and done[1].exists():
+            opt, record = np.load(done[0])["actions"], json.loads(done[1].read_text())
+        else:
+            log(f"bound: roads {lo}-{hi - 1} of {len(roads.infos)}")
+            opt, record = optimise(spec, params, roads_between(roads, lo, hi), start[lo:hi], log, max_iter)
+            if done is not None:
+                atomic_save(lambda tmp, opt=opt: np.savez_compressed(tmp, actions=opt), done[0])
+                atomic_save(lambda tmp, record=record: tmp.write_text(json.dumps(record) + "\n"), done[1])
+        chunks.append(opt)
+        records.append(record)
+    opt = np.concatenate(chunks)
     opt_scores = scores(spec, params, opt, roads)
     keep = opt_scores <= start_scores
     actions = np.where(keep[:, None, None], opt, start)
     final = scores(spec, params, actions, roads)
+    converged = sum(r["converged"] for r in records)
+    convergence = {
+        "optimiser": records[0]["optimiser"],
+        "criterion": records[0]["criterion"] + f", for each part of {PART_ROADS} roads",
+        "message": f"{converged} of {len(records)} parts converged"
+        + ("" if converged == len(records) else f", the others stopped at {max_iter} iterations"),
+        "converged": converged == len(records),
+        "iterations": int(sum(r["iterations"] for r in records)),
+        "evaluations": int(sum(r["evaluations"] for r in records)),
+        "window": records[0]["window"],
+        "last_improvement": float(max(r["last_improvement"] for r in records)),  # (the part that moved most)
+        "parts": records,
+        "roads_kept_at_warm_start": int((~keep).sum()),
+    }
     record = {
         "key": key(ctx.config, seeds),
         "score": SCORE_NAME,
@@ -214,7 +269,7 @@ def compute(ctx, roads: Roads, seeds, log=print, max_iter: int = MAX_ITER) -> tu
         "scores": final.tolist(),
         "mean_score": float(final.mean()),
         "warm_start": {"scores": start_scores.tolist(), "from": start_from, "mean_score": float(start_scores.mean())},
-        "convergence": {**record, "roads_kept_at_warm_start": int((~keep).sum())},
+        "convergence": convergence,
         "minutes": (time.perf_counter() - t0) / 60,
         "registry": sorted(e.name for e in registry.REGISTRY.values() if e.roster),
     }
@@ -243,10 +298,12 @@ def kept(ctx, roads: Roads, seeds, compute_missing: bool = True, log=print) -> t
         return actions, record
     if not compute_missing:
         raise ValueError(f"{npz}: no kept bound for these roads (python -m train.evaluate --bound computes it)")
-    log(f"bound: none kept for {npz.name}; computing it")
-    actions, record = compute(ctx, roads, seeds, log)
+    log(f"bound: none kept for {npz.name}; computing it (resumable: its parts in {npz.stem}.parts/)")
+    parts = npz.with_suffix(".parts")
+    actions, record = compute(ctx, roads, seeds, log, parts=parts)
     atomic_save(lambda tmp: np.savez_compressed(tmp, actions=actions), npz)
     atomic_save(lambda tmp: tmp.write_text(json.dumps(record, indent=1) + "\n"), meta)
+    shutil.rmtree(parts, ignore_errors=True)
     log(f"bound: kept {npz} ({record['minutes']:.1f} min, {record['convergence']['message']})")
     return actions, record
 

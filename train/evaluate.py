@@ -612,7 +612,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--mpc-roads",
         type=int,
-        default=9,
+        default=protocol.MPC_ROADS,
         help="run the mpc row (train.mpc: receding-horizon optimisation through the simulator, a residual on "
         "lqg_fitted) on the first N roads (default 9: every class and speed; 0: skip it)",
     )

@@ -123,23 +123,24 @@ def make_algo(name: str, env, profile: dict, seed: int, out: Path):
 
 
 def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> None:
-    """Warm start: behaviour-clone the tuned ``teacher`` controller (``train/tuned_baselines.json``)
-    into the policy's mean action and fit the value function to the teacher's discounted returns,
-    on ``episodes`` episodes of every environment. PPO then improves on the teacher."""
+    """Warm start: behaviour-clone the tuned ``teacher`` controller (the variant's tuned file,
+    ``train/tuned_baselines.json`` or the fleet's, tuned for this model and variant) into the
+    policy's mean action and fit the value function to the teacher's discounted returns, on
+    ``episodes`` episodes of every environment. PPO then improves on the teacher."""
     import torch
 
     from envs.policies import LqgPolicy, ReferencePolicy, lqg_params
 
-    from .common import RESIDUAL_ACTIONS, tuned_controllers
+    from .common import RESIDUAL_ACTIONS, tuned_controllers, variant_files
 
-    tuned = tuned_controllers()[teacher]
-    gains = tuned["gains"]  # (tuned on the score, the road-scaled cost it trains on: one objective)
     base = env.unwrapped  # the CabRide SB3 adapter under VecMonitor, the reward scaling and VecNormalize
     residual = base.config.action in RESIDUAL_ACTIONS
     if residual and teacher != "lqg":
         raise ValueError(
             f"action={base.config.action!r} imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}"
         )
+    if not residual:  # the teacher's gains: the variant's tuned file, tuned on the score for this model
+        gains = tuned_controllers(variant_files(bool(base.config.fleet))[0], base.config)[teacher]["gains"]
     if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
         policy = lambda obs: np.zeros((obs.shape[0], base.venv.core_spec.n_dampers), np.float32)  # noqa: E731
     elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes

@@ -42,6 +42,7 @@ from scipy import stats
 from .common import TUNING_SEEDS, Roads, roads_by_seed
 
 REPORTED_SEEDS = range(1000, 1100)  # the evaluation set's reported roads (100)
+MPC_ROADS = 9  # the mpc row's roads (and the bound's mpc warm start): the first of a set, every class and speed
 TUNING_ROADS = 54  # every tuned or fitted controller's roads: 6 of each of the 9 (class, speed) cells
 SCORE = "episode cost: mean cost per step / road severity's root (envs.core.episode_cost), lower is better"
 BOOTSTRAP_RESAMPLES = 10_000
@@ -56,11 +57,16 @@ def tuning_roads(config, n: int = TUNING_ROADS) -> Roads:
     return roads_by_seed(config, TUNING_SEEDS[:n])
 
 
+def roads_between(roads: Roads, lo: int, hi: int) -> Roads:
+    """Roads ``lo`` to ``hi`` (excluded) of a set."""
+    cut = lambda x: x[lo:hi]  # noqa: E731
+    trucks = None if roads.trucks is None else jax.tree_util.tree_map(cut, roads.trucks)
+    return Roads(roads.keys[lo:hi], roads.gd0[lo:hi], roads.speed[lo:hi], roads.infos[lo:hi], trucks)
+
+
 def first_roads(roads: Roads, n: int) -> Roads:
     """The first ``n`` roads of a set."""
-    cut = lambda x: x[:n]  # noqa: E731
-    trucks = None if roads.trucks is None else jax.tree_util.tree_map(cut, roads.trucks)
-    return Roads(roads.keys[:n], roads.gd0[:n], roads.speed[:n], roads.infos[:n], trucks)
+    return roads_between(roads, 0, n)
 
 
 def change(x, y) -> float:

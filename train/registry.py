@@ -92,7 +92,8 @@ class Entry:
     an oracle has ``episodes(ctx, roads, runs) -> arrays | None`` instead (``runs``: the other rows'
     episodes so far). ``law`` and ``space(ctx) -> {gain: Range}``: a tuned law's name in the
     baselines file and its tuning space (``per_group``: one value per damper group, else one for
-    all). ``roster``: a warm start of the bound."""
+    all). ``roster``: one of the fixed controllers whose commands warm start the bound
+    (:func:`train.bound.roster_actions`; a registered row is not, unless it says so)."""
 
     name: str
     kind: str
@@ -102,7 +103,7 @@ class Entry:
     law: str = ""
     space: Callable | None = None
     per_group: bool = True
-    roster: bool = True
+    roster: bool = False
 
 
 REGISTRY: dict[str, Entry] = {}
@@ -278,7 +279,9 @@ def _bound_episodes(ctx: Context, roads, runs):
 
 
 def _defaults() -> None:
-    register(Entry("passive_nominal", "reference", "the model file's passive setting", build=_passive_nominal))
+    register(
+        Entry("passive_nominal", "reference", "the model file's passive setting", build=_passive_nominal, roster=True)
+    )
     for law in policies.NAMES:
         register(
             Entry(
@@ -288,6 +291,7 @@ def _defaults() -> None:
                 build=_classical(law),
                 law=law,
                 space=SPACES[law],
+                roster=True,
             )
         )
     register(
@@ -299,6 +303,7 @@ def _defaults() -> None:
             law="lqg",
             space=_lqg_space,
             per_group=False,
+            roster=True,
         )
     )
     register(
@@ -307,6 +312,7 @@ def _defaults() -> None:
             "model-based",
             "that LQG's gain K fitted to the clipped closed loop on the score (train.fit_gain)",
             build=_lqg_fitted,
+            roster=True,
         )
     )
     register(
@@ -315,6 +321,7 @@ def _defaults() -> None:
             "model-based",
             "the tuned LQG's design with the previewed road fed forward (with preview)",
             build=_lqg_preview,
+            roster=True,
         )
     )
     register(
@@ -323,6 +330,7 @@ def _defaults() -> None:
             "model-based",
             "the preview LQ controller, K and Kw fitted on the score (train.fit_gain --preview)",
             build=_lqg_preview_fitted,
+            roster=True,
         )
     )
     register(
@@ -331,7 +339,6 @@ def _defaults() -> None:
             "oracle",
             "receding-horizon plans through the simulator from the true state (train.mpc), first --mpc-roads roads",
             episodes=_mpc_episodes,
-            roster=False,
         )
     )
     register(
@@ -340,7 +347,6 @@ def _defaults() -> None:
             "oracle",
             "each road's commands optimised knowing the road, kept per road set (train.bound)",
             episodes=_bound_episodes,
-            roster=False,
         )
     )
 

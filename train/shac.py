@@ -219,6 +219,23 @@ def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
 # --- the trainer's state and one iteration -----------------------------------------------------------
 
 
+class IterationKeys(NamedTuple):
+    """An iteration's independent random streams, split from the trainer's key: the next
+    iteration's key, the critic's minibatch order and the new episodes' reset (where the window
+    ends them)."""
+
+    next: jnp.ndarray
+    critic: jnp.ndarray
+    reset: jnp.ndarray
+
+
+def iteration_keys(key) -> IterationKeys:
+    """:class:`IterationKeys` of ``key``: one three-way split, so no stream is another's (a
+    ``fold_in(key, 1)`` beside ``split(key)`` would be ``split(key)[1]`` under JAX's partitionable
+    threefry)."""
+    return IterationKeys(*jax.random.split(key, 3))
+
+
 class TrainState(NamedTuple):
     """Everything an iteration reads and writes (a pytree; :func:`save_checkpoint` stores it less
     ``trucks``, rebuilt from ``truck_seeds``)."""
@@ -378,7 +395,7 @@ class Trainer:
         start = self.critic_input(params, ts.trucks, ts.env, ts.obs)
         states = jnp.concatenate([start[None], seen[:-1]]).reshape(-1, seen.shape[-1])
         targets = targets.reshape(-1)
-        key, k_critic = jax.random.split(ts.key)
+        key, k_critic, _ = iteration_keys(ts.key)
         m = int(s["critic_minibatches"])
         size = states.shape[0] // m
 
@@ -459,7 +476,7 @@ class Trainer:
     def step(self, ts: TrainState, stats: ObsStats) -> tuple[TrainState, Metrics]:
         """One iteration, first resetting the environments where the last window ended an episode."""
         if int(ts.iteration) > 0 and int(ts.iteration) % self.windows_per_episode == 0:
-            ts = self._reset(self.params, ts, jax.random.fold_in(ts.key, 1))
+            ts = self._reset(self.params, ts, iteration_keys(ts.key).reset)
         return self._iteration(self.params, ts, stats)
 
 

@@ -259,8 +259,12 @@ def tune_law(ctx: registry.Context, entry: registry.Entry, roads: Roads, log=pri
     return out
 
 
-def tune(config: core.CabRideConfig, n_roads: int = protocol.TUNING_ROADS, log=print, laws=None) -> dict:
-    """Every tuned law of the registry (or those named in ``laws``) on ``config``: the file's JSON."""
+def tune(
+    config: core.CabRideConfig, n_roads: int = protocol.TUNING_ROADS, log=print, laws=None, done=None, save=None
+) -> dict:
+    """Every tuned law of the registry (or those named in ``laws``) on ``config``: the file's JSON.
+    ``done``: an earlier, interrupted call's JSON (same config and roads, else a ``ValueError``),
+    whose laws are kept; ``save(result)`` after each law (the partial file a resume reads)."""
     _, spec, params = core.make_cached(config)
     roads = protocol.tuning_roads(config, n_roads)
     ctx = registry.Context(config, spec, params)
@@ -273,8 +277,19 @@ def tune(config: core.CabRideConfig, n_roads: int = protocol.TUNING_ROADS, log=p
         "groups": {name: idx for name, idx in registry.damper_groups(ctx)},
         "controllers": {},
     }
+    if done is not None:
+        same = ("model_sha256", "variant", "config", "score", "tuning_roads", "groups")
+        differ = [k for k in same if json.loads(json.dumps(result[k])) != done.get(k)]
+        if differ:
+            raise ValueError(f"--resume: the file was tuned on another {', '.join(differ)}: tune afresh")
     for entry in entries:
-        result["controllers"][entry.law] = tune_law(ctx, entry, roads, log)
+        if done is not None and entry.law in done["controllers"]:
+            result["controllers"][entry.law] = done["controllers"][entry.law]
+            log(f"{entry.law}: kept from the interrupted run")
+        else:
+            result["controllers"][entry.law] = tune_law(ctx, entry, roads, log)
+        if save is not None:
+            save(result)
     return result
 
 
@@ -294,6 +309,11 @@ def main(argv=None) -> int:
         "--env", default="CabRide-v0", help="the CabRide variant to tune on (on a fleet: the tuning set's trucks)"
     )
     parser.add_argument("--laws", default=None, help="tune only these laws (comma list; default every registered)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the laws --out already has (it is written after each law) and tune the rest",
+    )
     args = parser.parse_args(argv)
     compile_cache.enable()
     try:
@@ -305,11 +325,15 @@ def main(argv=None) -> int:
         known = {e.law for e in registry.tuned_laws()}
         if laws is not None and not set(laws) <= known:
             raise ValueError(f"--laws: unknown {sorted(set(laws) - known)} (registered: {', '.join(sorted(known))})")
-        result = tune(config, args.roads, lambda m: print(m, file=sys.stderr), laws)
+        done = json.loads(args.out.read_text()) if args.resume and args.out.exists() else None
+
+        def save(result):
+            atomic_save(lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"), args.out)
+
+        tune(config, args.roads, lambda m: print(m, file=sys.stderr), laws, done, save)
     except (ValueError, OSError) as err:
         print(f"tune_baselines: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
-    atomic_save(lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"), args.out)
     print(f"wrote {args.out} (python -m train.evaluate --baselines {args.out})")
     return 0
 
