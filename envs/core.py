@@ -1100,8 +1100,12 @@ def step(spec: EnvSpec, params: EnvParams, state: EnvState, action):
         diverged=diverged,
         history=history,
         estimate=state.estimate,
-        contact_steps=state.contact_steps + bumpstop.in_contact(sys.stop, sys.bs @ sim.x[:n] - sys.ls @ u1),
-        peak_stop_force=jnp.maximum(state.peak_stop_force, jnp.abs(stop_force)),
+        # (a diverged episode's zeroed state touches no stop: its metrics stop where it diverged)
+        contact_steps=state.contact_steps
+        + jnp.where(diverged, 0, bumpstop.in_contact(sys.stop, sys.bs @ sim.x[:n] - sys.ls @ u1)),
+        peak_stop_force=jnp.where(
+            diverged, state.peak_stop_force, jnp.maximum(state.peak_stop_force, jnp.abs(stop_force))
+        ),
         noise=_noise_step(spec, state.noise) if spec.noisy else (),
         delayed=_reading(spec, params, state) if config.latency else (),
     )

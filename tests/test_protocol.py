@@ -127,7 +127,7 @@ def test_a_kept_bound_is_read_back_not_recomputed(tuned, tmp_path, monkeypatch):
         run(tuned, tmp_path)
 
 
-def test_the_bound_is_kept_per_road_set_and_environment():
+def test_the_bound_is_kept_per_road_set_environment_and_roster():
     config = make_config(model=LINEAR, duration=DURATION)
     assert bound.name(config, SEEDS) == bound.name(
         make_config(model=LINEAR, duration=DURATION, observation="estimated", history=2), SEEDS
@@ -135,6 +135,8 @@ def test_the_bound_is_kept_per_road_set_and_environment():
     assert bound.name(config, SEEDS) != bound.name(config, SEEDS[:2])
     assert bound.name(config, SEEDS) != bound.name(make_config(model=LINEAR, duration=2 * DURATION), SEEDS)
     assert bound.name(config, SEEDS) != bound.name(make_config(duration=DURATION), SEEDS)  # another model
+    roster = {"tuned": "a", "fitted": None, "preview_fitted": None}  # (bound.roster_files: the roster's sources)
+    assert bound.name(config, SEEDS, roster) != bound.name(config, SEEDS, {**roster, "tuned": "b"})  # another roster
 
 
 def test_paired_change_is_the_ratio_of_means_with_an_independent_bootstraps_interval():

@@ -214,3 +214,28 @@ def test_errors(repo, capsys):
 def test_the_repository_tables_are_up_to_date(capsys):
     """Every table of README.md and docs/results.md is what the result files in train/results/ give."""
     assert main(["--check"]) == 0, capsys.readouterr().out
+
+
+def test_an_edited_figure_of_the_readme_fails_the_check(tmp_path, capsys):
+    """The repository's own tables: a copy of README.md, docs/results.md and the result files
+    passes ``--check``; with one figure of the README's tables edited, it fails, naming the file."""
+    import shutil
+
+    from train.report import RESULTS, ROOT, TABLES
+
+    for target in {t.target for t in TABLES}:
+        (tmp_path / target).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / target, tmp_path / target)
+    shutil.copytree(ROOT / RESULTS, tmp_path / RESULTS)
+    assert main(["--check", "--root", str(tmp_path)]) == 0, capsys.readouterr().out
+    readme = tmp_path / "README.md"
+    lines = readme.read_text(encoding="utf-8").splitlines(keepends=True)
+    start = lines.index("<!-- report:rl -->\n")
+    row = next(i for i in range(start, len(lines)) if lines[i].startswith("| tuned passive |"))
+    edited = re.sub(r"\d(?=\D*$)", lambda m: str((int(m.group()) + 1) % 10), lines[row], count=1)
+    assert edited != lines[row]
+    lines[row] = edited
+    readme.write_text("".join(lines), encoding="utf-8")
+    capsys.readouterr()
+    assert main(["--check", "--root", str(tmp_path)]) == 1
+    assert "README.md: differs from the result files" in capsys.readouterr().out

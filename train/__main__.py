@@ -9,7 +9,7 @@ warm start → learn with checkpoints and validation → the best policy. Everyt
 lies in ``--out`` (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the
 policy best on the validation roads, checked as training goes and at its end, and its observation
 statistics: the save rule of both trainers, :class:`Validation`; ``best.zip`` and
-``best_vecnormalize.pkl`` keep it as training goes), ``checkpoint.zip`` /
+``best_vecnormalize.pkl`` keep it as training goes, ``best.json`` its score and step), ``checkpoint.zip`` /
 ``checkpoint_vecnormalize.pkl`` (periodic and on Ctrl-C, written atomically: nothing is lost),
 ``progress.csv`` (SB3's log; TensorBoard too when installed), ``validation.csv``, ``run.json``
 (the settings, the best validation cost and its step) and, with a residual action,
@@ -60,7 +60,7 @@ class Validation:
 
     VALIDATIONS = 20
 
-    def __init__(self, out: Path, config, profile: dict, resume: bool):
+    def __init__(self, out: Path, config, profile: dict, resume_at: int | None = None):
         from envs import core
 
         from .common import VALIDATION_ROADS, VALIDATION_SEEDS, roads_by_seed
@@ -69,15 +69,24 @@ class Validation:
         self.every = max(1, int(profile["timesteps"]) // self.VALIDATIONS)
         _, self.spec, self.params = core.make_cached(config)
         self.roads = roads_by_seed(config, VALIDATION_SEEDS[:VALIDATION_ROADS])
-        rows = self.path.read_text().splitlines()[1:] if resume and self.path.exists() else []
-        self.offset = float(rows[-1].split(",")[1]) if rows else 0.0
         self.best, self.best_steps, self.last_steps = None, None, None
-        if rows and (out / "best.zip").exists():  # (the best of the rows so far is the kept one)
-            steps, costs = zip(*((int(r.split(",")[0]), float(r.split(",")[2])) for r in rows))
-            i = int(np.argmin(costs))
-            self.best, self.best_steps, self.last_steps = costs[i], steps[i], steps[-1]
-        if not rows:
-            self.path.write_text("env_steps,wall_s,val_cost\n")
+        rows = []
+        if resume_at is not None and self.path.exists():  # (resumed: the rows up to the checkpoint's steps)
+            for line in self.path.read_text().splitlines()[1:]:
+                try:
+                    steps, wall, cost = int(line.split(",")[0]), float(line.split(",")[1]), float(line.split(",")[2])
+                except (ValueError, IndexError):  # (a line cut short by a crash)
+                    continue
+                if steps <= resume_at:
+                    rows.append((steps, wall, cost))
+        self.path.write_text("env_steps,wall_s,val_cost\n" + "".join(f"{a},{b:.2f},{c:.6g}\n" for a, b, c in rows))
+        self.offset = rows[-1][1] if rows else 0.0
+        self.last_steps = rows[-1][0] if rows else None
+        kept = out / "best.json"
+        if rows and kept.exists() and (out / "best.zip").exists():
+            best = json.loads(kept.read_text())
+            if best["steps"] <= resume_at:  # (else a policy of the stretch after the checkpoint: not this run's now)
+                self.best, self.best_steps = best["cost"], best["steps"]
         self.t0 = time.perf_counter()
 
     def __call__(self, algo, env, steps: int) -> None:
@@ -95,6 +104,8 @@ class Validation:
             self.best, self.best_steps = cost, steps
             atomic_save(lambda p: algo.save(str(p)), self.out / "best.zip")
             atomic_save(lambda p: env.save(str(p)), self.out / "best_vecnormalize.pkl")
+            record = json.dumps({"cost": cost, "steps": steps})
+            atomic_save(lambda p: p.write_text(record + "\n"), self.out / "best.json")
 
 
 def init_from(algo, env, run: Path) -> None:
@@ -408,7 +419,7 @@ def main(argv=None) -> int:
 
     bar = not args.no_progress and sys.stderr.isatty()
     lines = PlainProgress(args.algo, profile["timesteps"], "steps")
-    validation = Validation(out, env.get_attr("config")[0], profile, resume=args.resume)
+    validation = Validation(out, env.get_attr("config")[0], profile, algo.num_timesteps if args.resume else None)
 
     class Validate(BaseCallback):  # the validation roads' cost, as train.shac logs it, for the curves
         def __init__(self):

@@ -40,6 +40,7 @@ import hashlib
 import json
 import shutil
 import time
+from collections import Counter
 from pathlib import Path
 
 import jax
@@ -49,6 +50,7 @@ from scipy import optimize
 
 from envs import core, policies
 
+from . import common, protocol
 from .common import Roads, atomic_save, model_sha256, run_episodes
 from .protocol import MPC_ROADS, first_roads, roads_between
 
@@ -76,15 +78,35 @@ def plain_config(config: core.CabRideConfig) -> core.CabRideConfig:
     )
 
 
-def key(config: core.CabRideConfig, seeds) -> dict:
-    """What a kept bound is for: the plain config, the model file's content hash and the seeds."""
+def roster_files(ctx) -> dict:
+    """The sha256 of what the roster's gains come from (``ctx``'s tuned baselines, its fitted-gain
+    files): a bound warm started from other gains is another bound."""
+
+    def sha(data: bytes) -> str:
+        return hashlib.sha256(data).hexdigest()
+
+    def file_sha(path):
+        return sha(Path(path).read_bytes()) if path is not None and Path(path).is_file() else None
+
+    tuned = None if ctx.tuned is None else sha(json.dumps(ctx.tuned, sort_keys=True).encode())
+    return {"tuned": tuned, "fitted": file_sha(ctx.fitted), "preview_fitted": file_sha(ctx.preview_fitted)}
+
+
+def key(config: core.CabRideConfig, seeds, roster: dict | None = None) -> dict:
+    """What a kept bound is for: the plain config, the model file's content hash, the seeds and the
+    roster's sources (:func:`roster_files`)."""
     plain = dataclasses.asdict(plain_config(config))
-    return {"config": plain, "model_sha256": model_sha256(config.model), "seeds": [int(s) for s in seeds]}
+    return {
+        "config": plain,
+        "model_sha256": model_sha256(config.model),
+        "seeds": [int(s) for s in seeds],
+        "roster": roster or {},
+    }
 
 
-def name(config: core.CabRideConfig, seeds) -> str:
+def name(config: core.CabRideConfig, seeds, roster: dict | None = None) -> str:
     """The kept files' stem: the seed range and the key's hash."""
-    k = key(config, seeds)
+    k = key(config, seeds, roster)
     digest = hashlib.sha256(json.dumps(k, sort_keys=True).encode()).hexdigest()[:12]
     s = k["seeds"]
     span = f"{s[0]}-{s[-1]}" if s == list(range(s[0], s[-1] + 1)) else f"{len(s)}roads"
@@ -106,6 +128,19 @@ def _rollout(spec, params, actions, roads: Roads):
     )
 
 
+def _total(spec, params, actions, arrays):
+    """The sum of the roads' scores under open-loop ``actions``; ``arrays``: the roads' keys, Gd(n0),
+    speeds and trucks."""
+    keys, gd0, speed, trucks = arrays
+    zero = jnp.zeros((), jnp.int32)
+    r = common.episodes(spec, params, policies.open_loop, actions, zero, keys, gd0, speed, per_road=True, trucks=trucks)
+    return jnp.sum(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
+
+
+# one compiled program for every part of a set (the roads are arguments, not constants)
+_value_grad = jax.jit(jax.value_and_grad(_total, argnums=2), static_argnums=0)
+
+
 def scores(spec, params, actions, roads: Roads) -> np.ndarray:
     """Per-road scores (float64 NumPy) of the open-loop ``actions`` (roads, steps, dampers)."""
     r = _rollout(spec, params, jnp.asarray(actions, jnp.float32), roads)
@@ -117,15 +152,10 @@ def optimise(spec, params, roads: Roads, start, log=print, max_iter: int = MAX_I
     convergence record (scipy's message, iterations, evaluations, the sum's relative improvement over
     the last :data:`LAST` iterations)."""
     shape = start.shape
-
-    def total(a):
-        r = _rollout(spec, params, a, roads)
-        return jnp.sum(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
-
-    value_grad = jax.jit(jax.value_and_grad(total))
+    arrays = (roads.keys, roads.gd0, roads.speed, roads.trucks)
 
     def fun(x):
-        v, g = value_grad(jnp.asarray(x.reshape(shape), jnp.float32))
+        v, g = _value_grad(spec, params, jnp.asarray(x.reshape(shape), jnp.float32), arrays)
         return float(v), np.asarray(g, np.float64).ravel()
 
     history: list[float] = []
@@ -235,9 +265,15 @@ def compute(
         done = None if parts is None else (parts / f"part{i}.npz", parts / f"part{i}.json")
         if done is not None and done[0].exists() and done[1].exists():
             opt, record = np.load(done[0])["actions"], json.loads(done[1].read_text())
+            if (record.get("roads"), opt.shape) != ([lo, hi], start[lo:hi].shape):
+                raise ValueError(
+                    f"{done[1]}: a part of roads {record.get('roads')}, shape {opt.shape}; this computation's part "
+                    f"{i} is roads [{lo}, {hi}], shape {start[lo:hi].shape}: delete {parts} to start afresh"
+                )
         else:
             log(f"bound: roads {lo}-{hi - 1} of {len(roads.infos)}")
             opt, record = optimise(spec, params, roads_between(roads, lo, hi), start[lo:hi], log, max_iter)
+            record = {"roads": [lo, hi], **record}
             if done is not None:
                 atomic_save(lambda tmp, opt=opt: np.savez_compressed(tmp, actions=opt), done[0])
                 atomic_save(lambda tmp, record=record: tmp.write_text(json.dumps(record) + "\n"), done[1])
@@ -249,11 +285,11 @@ def compute(
     actions = np.where(keep[:, None, None], opt, start)
     final = scores(spec, params, actions, roads)
     converged = sum(r["converged"] for r in records)
+    messages = [r["message"] for r in records]
     convergence = {
         "optimiser": records[0]["optimiser"],
         "criterion": records[0]["criterion"] + f", for each part of {PART_ROADS} roads",
-        "message": f"{converged} of {len(records)} parts converged"
-        + ("" if converged == len(records) else f", the others stopped at {max_iter} iterations"),
+        "message": "; ".join(f"{n} of {len(records)} parts: {m}" for m, n in Counter(messages).items()),
         "converged": converged == len(records),
         "iterations": int(sum(r["iterations"] for r in records)),
         "evaluations": int(sum(r["evaluations"] for r in records)),
@@ -263,8 +299,8 @@ def compute(
         "roads_kept_at_warm_start": int((~keep).sum()),
     }
     record = {
-        "key": key(ctx.config, seeds),
-        "score": SCORE_NAME,
+        "key": key(ctx.config, seeds, roster_files(ctx)),
+        "score": protocol.SCORE,
         "roster": roster,
         "scores": final.tolist(),
         "mean_score": float(final.mean()),
@@ -276,12 +312,10 @@ def compute(
     return actions, record
 
 
-SCORE_NAME = "envs.core.episode_cost"
-
-
-def paths(config, seeds, folder: Path | None = None) -> tuple[Path, Path]:
-    stem = name(config, seeds)
-    folder = KEPT if folder is None else Path(folder)
+def paths(ctx, seeds) -> tuple[Path, Path]:
+    """The kept bound's files for ``ctx``'s environment and roster (:func:`name`) on ``seeds``."""
+    stem = name(ctx.config, seeds, roster_files(ctx))
+    folder = KEPT if ctx.bound_dir is None else Path(ctx.bound_dir)
     return folder / f"{stem}.npz", folder / f"{stem}.json"
 
 
@@ -289,7 +323,7 @@ def kept(ctx, roads: Roads, seeds, compute_missing: bool = True, log=print) -> t
     """The kept bound of ``roads`` (their ``seeds``) for ``ctx``'s environment: read back and
     checked (its rerun scores against the recorded ones), or computed and kept where missing
     (``compute_missing``; else a ``ValueError`` naming the file)."""
-    npz, meta = paths(ctx.config, seeds, ctx.bound_dir)
+    npz, meta = paths(ctx, seeds)
     if npz.exists() and meta.exists():
         record = json.loads(meta.read_text())
         actions = np.load(npz)["actions"]
@@ -297,7 +331,7 @@ def kept(ctx, roads: Roads, seeds, compute_missing: bool = True, log=print) -> t
             raise ValueError(f"{npz}: {actions.shape[0]} roads' commands, the set has {len(seeds)}")
         return actions, record
     if not compute_missing:
-        raise ValueError(f"{npz}: no kept bound for these roads (python -m train.evaluate --bound computes it)")
+        raise ValueError(f"{npz}: no kept bound for these roads (train.evaluate computes it, without --no-bound)")
     log(f"bound: none kept for {npz.name}; computing it (resumable: its parts in {npz.stem}.parts/)")
     parts = npz.with_suffix(".parts")
     actions, record = compute(ctx, roads, seeds, log, parts=parts)
@@ -324,7 +358,7 @@ def episodes(ctx, roads: Roads, runs=None, seeds=None, log=None) -> dict:
     if not np.allclose(out["score"], record["scores"], rtol=REPRODUCE_RTOL, atol=0):
         worst = float(np.max(np.abs(out["score"] / np.asarray(record["scores"]) - 1)))
         raise ValueError(
-            f"{paths(ctx.config, seeds, ctx.bound_dir)[1]}: the kept bound no longer reproduces its scores "
+            f"{paths(ctx, seeds)[1]}: the kept bound no longer reproduces its scores "
             f"(worst road off by {worst:.2e}): the simulator changed; delete it to recompute"
         )
     out["record"] = record

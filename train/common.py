@@ -6,10 +6,12 @@ Road seeds. Every named road set has its own range, all below
 ==============  ===============  =======================================================
 set             seeds            used by
 ==============  ===============  =======================================================
-evaluation      1000 – 9999      ``python -m train.evaluate`` (default 1000–1049): held out
-tuning          10 000 – 19 999  ``python -m train.tune_baselines``
-fitting         20 000 – 29 999  ``python -m train.fit_gain``
-validation      30 000 – 39 999  ``python -m train --algo shac`` (choosing its best policy)
+evaluation      1000 – 9999      ``python -m train.evaluate`` (the reported roads 1000–1099,
+                                 :data:`train.protocol.REPORTED_SEEDS`): held out
+tuning          10 000 – 19 999  ``python -m train.tune_baselines`` and ``train.fit_gain``
+                                 (:func:`train.protocol.tuning_roads`)
+fitting         20 000 – 29 999  kept apart (the fits of before the protocol's tuning roads)
+validation      30 000 – 39 999  every development comparison; both trainers' save rule
 (random)        ≥ 100 000        every episode ``python -m train`` draws
 ==============  ===============  =======================================================
 """

@@ -22,8 +22,8 @@ Figures per row, averaged over the roads: the benchmark's **score** (:func:`envs
 :mod:`train.protocol`), the driver-seat Wk-weighted r.m.s. (m/s²), and against ``lqg_fitted`` and
 ``passive_tuned`` (``vs_lqg_fitted``, ``vs_passive_tuned``) each of their changes, the ratio of the
 means minus one (%, :func:`train.protocol.change`), with its 95 % paired bootstrap interval over
-the roads (``mpc``: on its roads); for ``policy``, ``gap_closed``: the share of the gap between
-``passive_tuned`` and the bound it closes, with its interval. Also VDV (m/s^1.75), ISO 2631-1
+the roads (``mpc``: on its roads); for every row on all the roads, ``gap_closed``: the share of
+the score's gap between ``passive_tuned`` and the bound it closes, with its interval. Also VDV (m/s^1.75), ISO 2631-1
 comfort reaction, r.m.s. and max semi-active stroke (m: the largest |stroke| of any semi-active
 mount on each road, averaged like the rest; also the largest over the roads, ``max_stroke_worst``,
 and per road class, ``max_stroke_by_class``), time over the stroke limit (s), the time in contact
@@ -257,6 +257,8 @@ def evaluate(
     config = make_config(**options) if duration is None else make_config(duration=duration, **options)
     _, spec, params = core.make_cached(config)
     defaults = variant_files(bool(config.fleet))  # (unless given: the variant's tuned and fitted files)
+    if baselines_path is not None and not Path(baselines_path).is_file():  # (given: the rows it tunes are asked for)
+        raise ValueError(f"--baselines {baselines_path}: no such file")
     baselines_path = defaults[0] if baselines_path is None else baselines_path
     fitted_path = defaults[1] if fitted_path is None else fitted_path
     preview_fitted_path = LQG_PREVIEW_FITTED if preview_fitted_path is None else preview_fitted_path
@@ -614,7 +616,8 @@ def main(argv=None) -> int:
         type=int,
         default=protocol.MPC_ROADS,
         help="run the mpc row (train.mpc: receding-horizon optimisation through the simulator, a residual on "
-        "lqg_fitted) on the first N roads (default 9: every class and speed; 0: skip it)",
+        "lqg_fitted) on the first N roads (default 9: every class and speed, the bound's mpc warm start; beyond "
+        "them the bound is only checked against it; 0: skip it)",
     )
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")

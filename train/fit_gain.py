@@ -1,6 +1,6 @@
 """Fit the LQG controller's feedback gain to the clipped closed loop, through the differentiable simulator.
 
-    python -m train.fit_gain [--iters 60] [--roads 54] [--env CabRide-v0] [--model truck48] [--out runs/lqg_fitted.json]
+    python -m train.fit_gain [--iters 200] [--roads 54] [--env CabRide-v0] [--model M] [--out runs/lqg_fitted.json]
 
 The clipped-optimal LQG (:func:`vehjax.control.lqg`) commands the force deviation
 :math:`g = -K\\hat X` (:math:`\\hat X` its Kalman filter's estimate), which the damper makes where it
@@ -35,6 +35,7 @@ the same design, together, on the same cost (``train/lqg_preview_fitted.json``, 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -93,7 +94,7 @@ def preview_loop_cost(spec, params, arrays: dict, gains: dict, roads: Roads):
     return jnp.mean(core.episode_cost(r.rewards, r.state.road, spec.config.dt))
 
 
-def fit(config, roads=TUNING_ROADS, iters=60, lr=0.01, log=print, preview=False):
+def fit(config, roads=TUNING_ROADS, iters=200, lr=0.01, log=print, preview=False):
     """Fit the gains from the design at the config's ``lqg_weights`` (stroke, force) on the first
     ``roads`` of the tuning roads (:func:`train.protocol.tuning_roads`) for ``config``: K of the
     LQG (``config`` an ``"estimated"`` / ``"lqg_residual"`` CabRideConfig), or with ``preview`` K
@@ -134,9 +135,18 @@ def fit(config, roads=TUNING_ROADS, iters=60, lr=0.01, log=print, preview=False)
     return as_numpy, {k: np.asarray(v) for k, v in start.items()}, [float(c) for c in costs]
 
 
+def _named(path: Path) -> dict:
+    """A file a fit started from, as its record keeps it: its path (relative to the repository
+    where it lies in it, so the record is the same on every clone) and its content's sha256."""
+    path = Path(path).resolve()
+    root = Path(__file__).resolve().parent.parent
+    shown = path.relative_to(root) if path.is_relative_to(root) else path
+    return {"path": str(shown), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.fit_gain", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--iters", type=int, default=60)
+    parser.add_argument("--iters", type=int, default=200, help="Adam iterations (the best iterate is kept)")
     parser.add_argument(
         "--roads",
         type=int,
@@ -222,7 +232,7 @@ def main(argv=None) -> int:
         "lqg_weights": weights,
         "cost_start": costs[0],
         "cost_best": min(costs),
-        "settings": {**{k: getattr(args, k) for k in settings}, "baselines": str(baselines)},
+        "settings": {**{k: getattr(args, k) for k in settings}, "baselines": _named(baselines)},
         "minutes": (time.perf_counter() - t0) / 60,
     }
     atomic_save(lambda tmp: tmp.write_text(json.dumps(result) + "\n"), out)

@@ -1,5 +1,4 @@
-"""Adam that keeps its best iterate: the gradient-descent loop of ``train.evaluate``'s bound and of
-``train.fit_gain``."""
+"""Adam that keeps its best iterate: the gradient-descent loop of ``train.fit_gain``."""
 
 from __future__ import annotations
 

@@ -216,12 +216,12 @@ def _c_range(ctx: Context) -> tuple[float, float]:
 
 def _coefficient(ctx):  # a damping coefficient within the dampers' range: its edges are the hardware's
     lo, hi = _c_range(ctx)
-    return Range(lo, hi, extend=False)
+    return Range(lo, hi, log=lo > 0, extend=False)  # (log10 needs a positive minimum)
 
 
 def _gain(ctx):  # a gain (N s/m) whose sky or ground force the damper makes where it can: unbounded above
     lo, hi = _c_range(ctx)
-    return Range(lo, 8 * hi)
+    return Range(lo if lo > 0 else hi / 100, 8 * hi)
 
 
 SPACES = {
@@ -232,7 +232,7 @@ SPACES = {
     "hybrid": lambda ctx: {"c_sky": _gain(ctx), "c_gnd": _gain(ctx), "alpha": Range(0.0, 1.0, log=False, extend=False)},
     # k_add (kg): the force k z̈ per the sky gain at 0.5-10 Hz (k = c / ω)
     "add": lambda ctx: {
-        "k_add": Range(_c_range(ctx)[0] / (2 * np.pi * 10), 8 * _c_range(ctx)[1] / (2 * np.pi * 0.5)),
+        "k_add": Range(_gain(ctx).lo / (2 * np.pi * 10), _gain(ctx).hi / (2 * np.pi * 0.5)),
         "c_floor": _coefficient(ctx),
     },
     # alpha (rad/s): the crossover between the skyhook and ADD regimes, 0.3-30 Hz
@@ -263,8 +263,9 @@ def _mpc_episodes(ctx: Context, roads, runs):
 
     if ctx.mpc_roads <= 0:
         return None
-    if "lqg_fitted" not in runs:
-        raise ValueError("the mpc row plans a residual on lqg_fitted: it needs the fitted gain's file (--fitted)")
+    if "lqg_fitted" not in runs:  # (it plans a residual on lqg_fitted: no fitted gain's file, no row)
+        ctx.log("mpc: no row (it plans a residual on lqg_fitted, and there is no fitted gain's file)")
+        return None
     from .protocol import first_roads
 
     return mpc_episodes(ctx.config, first_roads(roads, ctx.mpc_roads), ctx.fitted)

@@ -93,7 +93,70 @@ class Commands:
 #         (Column("score", "score"), Column("vs lqg_fitted", "score_change")),
 #         (Row("fitted LQG", ("cabride.json", "lqg_fitted")),
 #          Row("SHAC, 3 seeds", ("cabride.json", "policy"))), commands=True)
-TABLES: list[Table | Commands] = []
+SHAC, PPO = "cabride-shac.json", "cabride-ppo.json"  # CabRide-v0 on the reported roads (docs/results.md)
+CLASSICAL = (
+    Row("tuned passive", (SHAC, "passive_tuned")),
+    Row("skyhook", (SHAC, "skyhook_tuned")),
+    Row("skyhook over a passive floor", (SHAC, "skyhook_floor_tuned")),
+    Row("groundhook", (SHAC, "groundhook_tuned")),
+    Row("hybrid skyhook-groundhook", (SHAC, "hybrid_tuned")),
+    Row("ADD (acceleration-driven damper)", (SHAC, "add_tuned")),
+    Row("Mixed skyhook-ADD", (SHAC, "sh_add_tuned")),
+    Row("LQG, its weights tuned", (SHAC, "lqg_tuned")),
+    Row("LQG, its gain fitted through the simulator (`lqg_fitted`)", (SHAC, "lqg_fitted")),
+)
+LEARNED = (
+    Row("PPO (Stable-Baselines3, quick profile), a residual on `lqg_fitted`", (PPO, "policy")),
+    Row("SHAC through the simulator's gradients, quick profile, a residual on `lqg_fitted`", (SHAC, "policy")),
+)
+ORACLES = (
+    Row("`mpc`: receding horizon from the true state (first 9 roads)", (SHAC, "mpc")),
+    Row("bound: each road's commands optimised knowing the road", (SHAC, "bound")),
+)
+TABLES: list[Table | Commands] = [
+    Table(
+        "README.md",
+        "rl",
+        "controller on CabRide-v0",
+        (
+            Column("score", "score_seeds"),
+            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
+            Column("gap closed", "gap_closed"),
+            Column("Wk rms [m/s²]", "weighted_rms"),
+            Column("on the stops [s]", "stop_contact"),
+        ),
+        (CLASSICAL[0], CLASSICAL[2], CLASSICAL[6], CLASSICAL[8], *LEARNED, ORACLES[1]),
+        commands=True,
+    ),
+    Table(
+        "README.md",
+        "controls",
+        "controller",
+        (
+            Column("Wk rms [m/s²]", "weighted_rms_seeds"),
+            Column("vs tuned passive [95 % CI]", "weighted_rms_vs_passive"),
+            Column("score", "score"),
+            Column("roads", "roads"),
+        ),
+        (*CLASSICAL, LEARNED[1], *ORACLES),
+    ),
+    Table(
+        "docs/results.md",
+        "cabride",
+        "controller",
+        (
+            Column("score", "score_seeds"),
+            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
+            Column("gap closed", "gap_closed"),
+            Column("Wk rms [m/s²]", "weighted_rms_seeds"),
+            Column("Wk rms vs `lqg_fitted`", "weighted_rms_change"),
+            Column("on the stops [s]", "stop_contact"),
+            Column("roads", "roads"),
+        ),
+        (Row("passive, the model file's setting", (SHAC, "passive_nominal")), *CLASSICAL, *LEARNED, *ORACLES),
+        commands=True,
+    ),
+]
 
 
 def number(x: float | None, digits: int, sign: bool = False) -> str:
@@ -150,6 +213,7 @@ QUANTITIES = {
     "roads": lambda c: str(c["roads"]),
     "score_change": lambda c: change(c.get("vs_lqg_fitted", {}).get("score")),
     "weighted_rms_change": lambda c: change(c.get("vs_lqg_fitted", {}).get("weighted_rms")),
+    "weighted_rms_vs_passive": lambda c: change(c.get("vs_passive_tuned", {}).get("weighted_rms")),
     "gap_closed": lambda c: gap_closed(c.get("gap_closed")),
     "score_seeds": lambda c: over_seeds(c, "score", 4),
     "weighted_rms_seeds": lambda c: over_seeds(c, "weighted_rms", 4),

@@ -104,22 +104,24 @@ class Space:
         return out
 
     def extend(self, u) -> tuple[np.ndarray, list[str]]:
-        """Widen the ranges whose coordinate in ``u`` is on an extendable edge: the new ``u`` (the
-        same gains) and the widened (gain, group) names; none: nothing to extend."""
+        """Widen the ranges whose coordinate in ``u`` is on an extendable edge (each gain's range
+        once a side, whichever of its groups is there): the new ``u`` (the same gains) and the
+        widened (gain, group) names; none: nothing to extend."""
         values = {c: self.value(c[0], ui) for ui, c in zip(u, self.coords)}
-        widened = []
+        up, down, widened = set(), set(), []
         for ui, (g, group) in zip(u, self.coords):
             r = self.ranges[g]
-            if not r.extend:
-                continue
-            if ui > 1 - EDGE:
-                hi = r.hi * 10 if r.log else r.hi + (r.hi - r.lo)
-                self.ranges[g] = type(r)(r.lo, hi, r.log, r.extend)
+            if r.extend and ui > 1 - EDGE:
+                up.add(g)
                 widened.append(f"{g} ({group}) above {r.hi:g}")
-            elif ui < EDGE:
-                lo = r.lo / 10 if r.log else r.lo - (r.hi - r.lo)
-                self.ranges[g] = type(r)(lo, r.hi, r.log, r.extend)
+            elif r.extend and ui < EDGE:
+                down.add(g)
                 widened.append(f"{g} ({group}) below {r.lo:g}")
+        for g in up | down:
+            r = self.ranges[g]
+            hi = (r.hi * 10 if r.log else r.hi + (r.hi - r.lo)) if g in up else r.hi
+            lo = (r.lo / 10 if r.log else r.lo - (r.hi - r.lo)) if g in down else r.lo
+            self.ranges[g] = type(r)(lo, hi, r.log, r.extend)
         return np.array([self.coordinate(g, values[(g, group)]) for g, group in self.coords]), widened
 
     def at_edge(self, u) -> list[str]:
@@ -204,7 +206,7 @@ def search(objective: Objective, start, log) -> tuple[np.ndarray, dict]:
     record = {
         "message": f"Powell: {res.message}",
         "powell_evaluations": int(res.nfev),
-        "converged": True,
+        "converged": True,  # (the compass search's certificate below, whatever stopped Powell)
         "criterion": f"compass search to a step under {XTOL:g} of each range: no coordinate's ±step scores better "
         f"by more than {FTOL:g} (relative)",
         "polish_improvement": float(1 - f / f_powell),
@@ -226,10 +228,12 @@ def tune_law(ctx: registry.Context, entry: registry.Entry, roads: Roads, log=pri
     u = sobol[int(np.argmin(first))]
     log(f"{entry.name}: {d} coordinates, Sobol best {first.min():.5f} of {n}")
     extensions = []
-    for _ in range(MAX_EXTENSIONS + 1):
+    for round_ in range(MAX_EXTENSIONS + 1):
         u, record = search(objective, u, log)
+        if round_ == MAX_EXTENSIONS:  # (no search would follow a widening: what is on an edge stays reported)
+            break
         u_ext, widened = space.extend(u)
-        if not widened or len(extensions) == MAX_EXTENSIONS:
+        if not widened:
             break
         log(f"  on an edge: widened {', '.join(widened)}")
         extensions.extend(widened)
