@@ -210,6 +210,22 @@ def test_evaluate_json_has_every_registered_row(trained, linear_files, capsys):
         )
 
 
+def test_one_row_of_several_training_seeds_is_one_environment(trained, tmp_path):
+    """Policies of one row (a run per training seed, each with its own copy of the base gain) load
+    together; one trained on another environment is refused by name."""
+    import shutil
+
+    from train.evaluate import load_policies
+
+    runs = [shutil.copytree(trained, tmp_path / f"seed{i}") for i in range(2)]
+    assert len(load_policies([r / "policy.zip" for r in runs])) == 2
+    run = json.loads((runs[1] / "run.json").read_text())
+    run["env"]["observation"] = "sensors"
+    (runs[1] / "run.json").write_text(json.dumps(run))
+    with pytest.raises(ValueError, match="seed1/policy.zip: trained on another environment or action"):
+        load_policies([r / "policy.zip" for r in runs])
+
+
 def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     """The evaluation env takes the policy's observation history from its run.json; a run.json that
     disagrees with the policy is a one-line error, exit status 2."""
@@ -236,7 +252,8 @@ def test_privileged_observation_trains_and_evaluates(tmp_path, linear_files, cap
     """``--observation privileged`` (the diagnostic) trains (the LQG teacher reads its sensor
     blocks), is recorded in run.json and evaluated on the same observation; ``full`` is refused."""
     out = tmp_path / "priv"
-    assert train_main(TINY[:-2] + ["--observation", "privileged", "--action", "damping", "--out", str(out)]) == 0
+    args = ["--observation", "privileged", "--action", "damping", "--baselines", linear_files["baselines"]]
+    assert train_main(TINY[:-2] + [*args, "--out", str(out)]) == 0
     capsys.readouterr()  # the training's output
     run = json.loads((out / "run.json").read_text())
     assert run["env"]["observation"] == "privileged"
@@ -389,6 +406,7 @@ def test_summary_of_strokes_and_stop_contacts():
         "aw": np.ones((1, 3)),
         "stroke": stroke,
         "reward": -np.ones((1, 3)),
+        "score": np.ones(1),
         "contact_steps": np.array([[1, 2]]),
         "peak_stop_force": np.array([[1500.0, 800.0]]),
     }

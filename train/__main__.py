@@ -190,6 +190,13 @@ def main(argv=None) -> int:
         "(default: the profile's)",
     )
     parser.add_argument(
+        "--baselines",
+        type=Path,
+        default=None,
+        help="the python -m train.tune_baselines file the imitated teacher's gains and the LQG's design weights "
+        "come from, tuned for this model and variant (default the variant's shipped one)",
+    )
+    parser.add_argument(
         "--residual-scale",
         type=float,
         default=None,
@@ -341,7 +348,7 @@ def main(argv=None) -> int:
             else:  # (the variant's tuned file, tuned for this model and variant)
                 from envs.cabride import make_config
 
-                tuned = variant_files(bool(profile["env"].get("fleet")))[0]
+                tuned = args.baselines or variant_files(bool(profile["env"].get("fleet")))[0]
                 profile["env"]["lqg_weights"] = tuned_lqg_weights(tuned, make_config(**profile["env"]))
         except (ValueError, KeyError, TypeError) as err:  # (a file without the weights, another model's)
             print(f"train: error: {'--lqg-gain ' if gain else ''}{err}", file=sys.stderr)
@@ -374,14 +381,19 @@ def main(argv=None) -> int:
                 print(f"train: error: --init-from {args.init_from}: {err}", file=sys.stderr)
                 return 2
         elif profile.get("imitate") and args.algo == "ppo":
-            imitate(
-                algo,
-                env,
-                profile["imitate"],
-                profile["imitate_episodes"],
-                profile["gamma"],
-                log=lambda m: print(m, file=sys.stderr),
-            )
+            try:
+                imitate(
+                    algo,
+                    env,
+                    profile["imitate"],
+                    profile["imitate_episodes"],
+                    profile["gamma"],
+                    log=lambda m: print(m, file=sys.stderr),
+                    baselines=args.baselines,
+                )
+            except ValueError as err:  # (a tuned file of another model or variant)
+                print(f"train: error: {err}", file=sys.stderr)
+                return 2
     formats = ["csv"]
     try:
         import tensorboard  # noqa: F401

@@ -224,9 +224,25 @@ def load_policies(paths) -> list[LearnedPolicy]:
     trained on different environments or actions."""
     learned = [LearnedPolicy(p) for p in paths]
     for other, path in zip(learned[1:], paths[1:]):
-        if (other.env_options, other.action_options) != (learned[0].env_options, learned[0].action_options):
+        if (other.env_options, _meaning(other.action_options)) != (
+            learned[0].env_options,
+            _meaning(learned[0].action_options),
+        ):
             raise ValueError(f"{path}: trained on another environment or action than {paths[0]} (one row, one env)")
     return learned
+
+
+def _meaning(action_options: dict) -> dict:
+    """What a policy's action options mean: its base gain by the gains its file holds (each run
+    keeps its own copy of the file), the rest as they are."""
+    out = dict(action_options)
+    if out.get("lqg_gain"):
+        try:
+            saved = json.loads(Path(out["lqg_gain"]).read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{out['lqg_gain']}: not a train.fit_gain gain file ({err})") from None
+        out["lqg_gain"] = {k: saved.get(k) for k in ("K", "Kw")}
+    return out
 
 
 def evaluate(
@@ -245,6 +261,8 @@ def evaluate(
 ):
     """The rows of the module docstring on the roads of ``seeds``. Returns ``(result, runs, (spec,
     params, controllers))``: the JSON-able result, each row's episode arrays and what ran them."""
+    if policy_paths is None:
+        policy_paths = ()
     if isinstance(policy_paths, (str, Path)):
         policy_paths = [policy_paths]
     policy_paths = [Path(p) for p in policy_paths]

@@ -122,9 +122,9 @@ def make_algo(name: str, env, profile: dict, seed: int, out: Path):
     )
 
 
-def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> None:
+def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print, baselines=None) -> None:
     """Warm start: behaviour-clone the tuned ``teacher`` controller (the variant's tuned file,
-    ``train/tuned_baselines.json`` or the fleet's, tuned for this model and variant) into the
+    ``train/tuned_baselines.json`` or the fleet's, or ``baselines``: tuned for this model and variant) into the
     policy's mean action and fit the value function to the teacher's discounted returns, on
     ``episodes`` episodes of every environment. PPO then improves on the teacher."""
     import torch
@@ -140,7 +140,8 @@ def imitate(algo, env, teacher: str, episodes: int, gamma: float, log=print) -> 
             f"action={base.config.action!r} imitates the LQG it adds to (imitate='lqg'), got imitate={teacher!r}"
         )
     if not residual:  # the teacher's gains: the variant's tuned file, tuned on the score for this model
-        gains = tuned_controllers(variant_files(bool(base.config.fleet))[0], base.config)[teacher]["gains"]
+        path = baselines or variant_files(bool(base.config.fleet))[0]
+        gains = tuned_controllers(path, base.config)[teacher]["gains"]
     if residual:  # the environment adds the LQG command: the teacher's residual is zero (this fits the value function)
         policy = lambda obs: np.zeros((obs.shape[0], base.venv.core_spec.n_dampers), np.float32)  # noqa: E731
     elif teacher == "lqg":  # its Kalman filter has a state: one per environment, reset with the episodes
