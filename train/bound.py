@@ -50,7 +50,7 @@ from scipy import optimize
 
 from envs import core, policies
 
-from . import common, protocol
+from . import common, protocol, registry
 from .common import Roads, atomic_save, model_sha256, run_episodes
 from .protocol import MPC_ROADS, first_roads, roads_between
 
@@ -196,9 +196,6 @@ def roster_actions(ctx, roads: Roads, log=print) -> tuple[np.ndarray, np.ndarray
     """The warm start: per road, the applied commands of the lowest-score roster controller
     (``ctx`` a :class:`train.registry.Context` on the plain config). Returns the commands (roads,
     steps, dampers), each road's warm-start score and controller, and the roster's names."""
-    from . import registry
-    from .evaluate import run
-
     names, actions, costs = [], [], []
     for entry in registry.REGISTRY.values():
         if not entry.roster or entry.build is None:
@@ -206,16 +203,14 @@ def roster_actions(ctx, roads: Roads, log=print) -> tuple[np.ndarray, np.ndarray
         controller = entry.build(ctx)
         if controller is None:
             continue
-        out = run(controller, roads)
+        out = registry.run(controller, roads)
         names.append(entry.name)
         actions.append(out["action"])
         costs.append(out["score"])
     n_mpc = min(MPC_ROADS, len(roads.infos))  # (the mpc row's roads: it takes ~20 s a road)
     if ctx.fitted is not None and Path(ctx.fitted).exists() and n_mpc:
-        from .evaluate import mpc_episodes
-
         t0 = time.perf_counter()
-        out = mpc_episodes(ctx.config, first_roads(roads, n_mpc), ctx.fitted)
+        out = registry.mpc_episodes(ctx.config, first_roads(roads, n_mpc), ctx.fitted)
         log(f"bound: mpc's warm start on the first {n_mpc} roads in {time.perf_counter() - t0:.0f} s")
         names.append("mpc")
         pad = len(roads.infos) - n_mpc  # (the other roads: never its warm start)
@@ -237,8 +232,6 @@ def compute(
     :data:`PART_ROADS` at a time (the score's sum is separable by road: the same optimum, and each
     part checks its own convergence); with ``parts`` (a folder) the warm start and each part are
     kept there as they are done, so an interrupted computation resumes where it stopped."""
-    from . import registry
-
     config = plain_config(ctx.config)
     _, spec, params = core.make_cached(config)
     plain = dataclasses.replace(ctx, config=config, spec=spec, params=params, shared={})
@@ -346,15 +339,13 @@ def episodes(ctx, roads: Roads, runs=None, seeds=None, log=None) -> dict:
     """The ``bound`` row's episodes (:func:`train.evaluate.run`'s arrays and the kept record under
     ``"record"``): the kept bound's commands rerun on ``roads``, their scores checked against the
     kept ones."""
-    from .evaluate import run
-    from .registry import Controller
-
     log = ctx.log if log is None else log
     seeds = [int(i["road_seed"]) for i in roads.infos] if seeds is None else seeds
     actions, record = kept(ctx, roads, seeds, log=log)
     config = plain_config(ctx.config)
     _, spec, params = core.make_cached(config)
-    out = run(Controller(spec, params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32)), roads, True)
+    controller = registry.Controller(spec, params, policies.open_loop, jnp.asarray(actions), jnp.zeros((), jnp.int32))
+    out = registry.run(controller, roads, True)
     if not np.allclose(out["score"], record["scores"], rtol=REPRODUCE_RTOL, atol=0):
         worst = float(np.max(np.abs(out["score"] / np.asarray(record["scores"]) - 1)))
         raise ValueError(
@@ -363,3 +354,18 @@ def episodes(ctx, roads: Roads, runs=None, seeds=None, log=None) -> dict:
         )
     out["record"] = record
     return out
+
+
+def _row(ctx, roads: Roads, runs) -> dict | None:
+    """The registry's ``bound`` row: the kept bound's episodes, where the evaluation asks for it."""
+    return episodes(ctx, roads, runs) if ctx.with_bound else None
+
+
+registry.register(
+    registry.Entry(
+        "bound",
+        "oracle",
+        "each road's commands optimised knowing the road, kept per road set (train.bound)",
+        episodes=_row,
+    )
+)

@@ -60,22 +60,20 @@ from envs import core, policies
 from envs.cabride import make_config
 from vehjax import comfort, compile_cache
 
-from . import mpc, protocol, registry
+from . import bound as _bound  # noqa: F401 - (importing train.bound registers the bound's row)
+from . import protocol, registry
 from .common import (
     ENV_OPTIONS,
     EVALUATION_SEEDS,
     LQG_PREVIEW_FITTED,
-    Roads,
     atomic_save,
-    fitted_weights,
     roads_by_seed,
-    run_episodes,
     seeds_in,
     tuned_controllers,
     variant,
     variant_files,
 )
-from .registry import Controller
+from .registry import Controller, episode_arrays, mpc_episodes, run  # noqa: F401 - (evaluate's API too)
 from .sb3_policy import from_sb3
 
 REFERENCES = ("lqg_fitted", "passive_tuned")  # the rows every other is compared with (vs_<name>)
@@ -96,41 +94,6 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds: need at least one non-negative seed, got '{text}'")
     return seeds
-
-
-def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
-    """One episode per road under ``controller``: per-step weighted seat accelerations, strokes,
-    rewards, raw vertical seat accelerations and the actions as applied, (roads, steps, ...) NumPy.
-    ``per_road``: the policy's parameters have a leading road axis."""
-    c = controller
-    r = run_episodes(
-        c.spec,
-        c.params,
-        c.policy,
-        c.policy_params,
-        c.policy_state,
-        roads.keys,
-        roads.gd0,
-        roads.speed,
-        per_road=per_road,
-        trucks=roads.trucks,
-    )
-    return _arrays(r, c.spec.config.dt)
-
-
-def _arrays(r: core.Rollout, dt: float) -> dict:
-    info = r.info
-    out = {
-        "score": core.episode_cost(r.rewards, r.state.road, dt),
-        "aw": info.weighted_acceleration,
-        "stroke": info.strokes,
-        "reward": r.rewards,
-        "az": info.seat_acceleration[..., 2],
-        "action": info.action,
-        "contact_steps": r.state.contact_steps,  # (roads, n_stops)
-        "peak_stop_force": r.state.peak_stop_force,
-    }
-    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def weighted_rms(aw):
@@ -401,17 +364,6 @@ def _seed_text(seeds) -> str:
     if seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 1:
         return f"{seeds[0]}-{seeds[-1]}"
     return ",".join(map(str, seeds))
-
-
-def mpc_episodes(config, roads: Roads, fitted_path, settings: mpc.MpcSettings = mpc.DEFAULT) -> dict:
-    """The ``mpc`` row's episodes (:mod:`train.mpc`): a residual on the fitted LQG (``lqg_fitted``:
-    the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes, under
-    ``settings`` (:class:`train.mpc.MpcSettings`)."""
-    weights = fitted_weights(fitted_path)
-    options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
-    _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
-    r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, settings, roads.trucks)
-    return _arrays(r, spec.config.dt)
 
 
 PAYLOAD_BANDS = {"empty": (0.0, 1 / 3), "part": (1 / 3, 2 / 3), "laden": (2 / 3, 1.0)}  # of the fleet's maximum

@@ -4,8 +4,9 @@
 An :class:`Entry` says how to build the row's policy (:attr:`Entry.build`, from a
 :class:`Context`: the environment and the tuned and fitted files), where its gains come from
 (:attr:`Entry.source`) and, for a tuned law, its tuning space (:attr:`Entry.space`: each gain's
-range, searched per group of dampers, :func:`damper_groups`). Oracle entries (``mpc``, ``bound``)
-produce their episodes themselves (:attr:`Entry.episodes`). Adding a controller is one
+range, searched per group of dampers, :func:`damper_groups`). Oracle entries (``mpc``; ``bound``,
+which :mod:`train.bound` registers as it is imported) produce their episodes themselves
+(:attr:`Entry.episodes`). Adding a controller is one
 :func:`register` call::
 
     from train import registry
@@ -25,6 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import core, policies
+
+from . import mpc
+from .common import Roads, fitted_weights, run_episodes
 
 
 class Controller(NamedTuple):
@@ -162,6 +166,54 @@ def _preview_controller(ctx: Context, arrays: dict) -> Controller:
     )
 
 
+def run(controller: Controller, roads: Roads, per_road: bool = False) -> dict:
+    """One episode per road under ``controller``: per-step weighted seat accelerations, strokes,
+    rewards, raw vertical seat accelerations and the actions as applied, (roads, steps, ...) NumPy.
+    ``per_road``: the policy's parameters have a leading road axis."""
+    c = controller
+    r = run_episodes(
+        c.spec,
+        c.params,
+        c.policy,
+        c.policy_params,
+        c.policy_state,
+        roads.keys,
+        roads.gd0,
+        roads.speed,
+        per_road=per_road,
+        trucks=roads.trucks,
+    )
+    return episode_arrays(r, c.spec.config.dt)
+
+
+def episode_arrays(r: core.Rollout, dt: float) -> dict:
+    """A batched rollout's per-road arrays (NumPy): the score, the weighted seat acceleration, the
+    strokes, rewards, vertical seat acceleration, applied actions and the stops' figures."""
+    info = r.info
+    out = {
+        "score": core.episode_cost(r.rewards, r.state.road, dt),
+        "aw": info.weighted_acceleration,
+        "stroke": info.strokes,
+        "reward": r.rewards,
+        "az": info.seat_acceleration[..., 2],
+        "action": info.action,
+        "contact_steps": r.state.contact_steps,  # (roads, n_stops)
+        "peak_stop_force": r.state.peak_stop_force,
+    }
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def mpc_episodes(config, roads: Roads, fitted_path, settings: mpc.MpcSettings = mpc.DEFAULT) -> dict:
+    """The ``mpc`` row's episodes (:mod:`train.mpc`): a residual on the fitted LQG (``lqg_fitted``:
+    the gain of ``fitted_path``, its design's filter) in the environment ``config`` describes, under
+    ``settings`` (:class:`train.mpc.MpcSettings`)."""
+    weights = fitted_weights(fitted_path)
+    options = dict(observation="estimated", action="lqg_residual", lqg_gain=str(fitted_path), lqg_weights=weights)
+    _, spec, params = core.make_cached(dataclasses.replace(config, history=0, **options))
+    r = mpc.run_episodes(spec, params, roads.keys, roads.gd0, roads.speed, settings, roads.trucks)
+    return episode_arrays(r, spec.config.dt)
+
+
 def fitted_arrays(spec, params, path, preview: bool = False) -> dict:
     """The LQG's arrays (with ``preview`` the preview LQ controller's) of the design a ``python -m
     train.fit_gain`` file was fitted from, its fitted gains (``K``; with ``preview`` and ``Kw``) in
@@ -259,8 +311,6 @@ def _lqg_space(ctx):
 
 
 def _mpc_episodes(ctx: Context, roads, runs):
-    from .evaluate import mpc_episodes
-
     if ctx.mpc_roads <= 0:
         return None
     if "lqg_fitted" not in runs:  # (it plans a residual on lqg_fitted: no fitted gain's file, no row)
@@ -269,14 +319,6 @@ def _mpc_episodes(ctx: Context, roads, runs):
     from .protocol import first_roads
 
     return mpc_episodes(ctx.config, first_roads(roads, ctx.mpc_roads), ctx.fitted)
-
-
-def _bound_episodes(ctx: Context, roads, runs):
-    from . import bound
-
-    if not ctx.with_bound:
-        return None
-    return bound.episodes(ctx, roads, runs)
 
 
 def _defaults() -> None:
@@ -340,14 +382,6 @@ def _defaults() -> None:
             "oracle",
             "receding-horizon plans through the simulator from the true state (train.mpc), first --mpc-roads roads",
             episodes=_mpc_episodes,
-        )
-    )
-    register(
-        Entry(
-            "bound",
-            "oracle",
-            "each road's commands optimised knowing the road, kept per road set (train.bound)",
-            episodes=_bound_episodes,
         )
     )
 

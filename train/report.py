@@ -103,15 +103,15 @@ CLASSICAL = (
     Row("ADD (acceleration-driven damper)", (SHAC, "add_tuned")),
     Row("Mixed skyhook-ADD", (SHAC, "sh_add_tuned")),
     Row("LQG, its weights tuned", (SHAC, "lqg_tuned")),
-    Row("LQG, its gain fitted through the simulator (`lqg_fitted`)", (SHAC, "lqg_fitted")),
+    Row("LQG, gain fitted through the simulator (`lqg_fitted`)", (SHAC, "lqg_fitted")),
 )
 LEARNED = (
-    Row("PPO (Stable-Baselines3, quick profile), a residual on `lqg_fitted`", (PPO, "policy")),
-    Row("SHAC through the simulator's gradients, quick profile, a residual on `lqg_fitted`", (SHAC, "policy")),
+    Row("PPO (SB3, quick profile), a residual on `lqg_fitted`", (PPO, "policy")),
+    Row("SHAC (quick profile), a residual on `lqg_fitted`", (SHAC, "policy")),
 )
 ORACLES = (
-    Row("`mpc`: receding horizon from the true state (first 9 roads)", (SHAC, "mpc")),
-    Row("bound: each road's commands optimised knowing the road", (SHAC, "bound")),
+    Row("`mpc`: receding horizon from the true state", (SHAC, "mpc")),
+    Row("bound: each road's commands optimised, the road known", (SHAC, "bound")),
 )
 TABLES: list[Table | Commands] = [
     Table(
@@ -126,7 +126,6 @@ TABLES: list[Table | Commands] = [
             Column("on the stops [s]", "stop_contact"),
         ),
         (CLASSICAL[0], CLASSICAL[2], CLASSICAL[6], CLASSICAL[8], *LEARNED, ORACLES[1]),
-        commands=True,
     ),
     Table(
         "README.md",

@@ -13,7 +13,8 @@ import numpy as np
 from envs import VARIANTS, core, policies
 from envs.cabride import make_config
 from train.common import LQG_FITTED_FLEET, fitted_weights, roads_by_seed
-from train.evaluate import Controller, fitted_arrays, parse_seeds, run, summarise
+from train.evaluate import Controller, parse_seeds, run, summarise
+from train.registry import fitted_arrays
 
 
 def mean_rms(spec, params, controller, config, seeds) -> float:
