@@ -21,6 +21,16 @@ import tomli_w
 import vehjax
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fresh_compilations_per_module():
+    """Each test module's compiled programs are dropped after it (``jax.clear_caches``): a worker
+    that runs many modules otherwise holds every program it compiled, and two full runs of the
+    suite on 2 workers each lost a worker inside XLA's compiler late in the run (a segfault, an
+    abort) in a module that passes alone."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture
 def x64():
     """Run the test body with JAX float64 enabled (the library never flips it globally)."""
