@@ -89,9 +89,15 @@ def paired_change(x, y, confidence: float = 0.95) -> dict:
     point = change(x, y)
     if len(x) < 2:
         return {"change": point, "ci95": [point, point]}
+    return {"change": point, "ci95": _paired_interval((x, y), _ratio_change, confidence)}
+
+
+def _paired_interval(samples, statistic, confidence: float) -> list[float]:
+    """The percentile interval of ``statistic`` over a paired bootstrap of the roads (every
+    sample resampled together), :data:`BOOTSTRAP_RESAMPLES` draws from :data:`BOOTSTRAP_SEED`."""
     res = stats.bootstrap(
-        (x, y),
-        _ratio_change,
+        samples,
+        statistic,
         paired=True,
         vectorized=True,
         n_resamples=BOOTSTRAP_RESAMPLES,
@@ -99,7 +105,7 @@ def paired_change(x, y, confidence: float = 0.95) -> dict:
         method="percentile",
         random_state=np.random.default_rng(BOOTSTRAP_SEED),
     )
-    return {"change": point, "ci95": [float(res.confidence_interval.low), float(res.confidence_interval.high)]}
+    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
 
 
 def _gap(x, ref, bound, axis=-1):
@@ -117,14 +123,4 @@ def gap_closed(x, ref, bound, confidence: float = 0.95) -> dict | None:
     point = float(_gap(x, ref, bound))
     if len(x) < 2:
         return {"value": point, "ci95": [point, point]}
-    res = stats.bootstrap(
-        (x, ref, bound),
-        _gap,
-        paired=True,
-        vectorized=True,
-        n_resamples=BOOTSTRAP_RESAMPLES,
-        confidence_level=confidence,
-        method="percentile",
-        random_state=np.random.default_rng(BOOTSTRAP_SEED),
-    )
-    return {"value": point, "ci95": [float(res.confidence_interval.low), float(res.confidence_interval.high)]}
+    return {"value": point, "ci95": _paired_interval((x, ref, bound), _gap, confidence)}
