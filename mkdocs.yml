@@ -28,8 +28,15 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
   - pymdownx.superfences
-extra_javascript:
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+extra_javascript:  # the math, rendered with no network (docs/katex/render.js)
+  - katex/katex.min.js
+  - katex/contrib/auto-render.min.js
+  - katex/render.js
+extra_css:
+  - katex/katex.min.css
+exclude_docs: |  # not pages: the API reference's Griffe extension, the benchmarks' scripts and results
+  griffe_rest.py
+  bench/
 plugins:
   - search
   - mkdocstrings:
