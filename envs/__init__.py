@@ -12,7 +12,10 @@
 >>> vec = gym.make_vec("CabRideFleet-v0", num_envs=256)    # one jitted, vmapped step for all 256
 """
 
-from gymnasium.envs.registration import register, registry
+from vehjax.extras import needs_extra
+
+with needs_extra("train", "the CabRide environments need gymnasium"):
+    from gymnasium.envs.registration import register, registry
 
 from . import core
 from .cabride import CabRideEnv, CabRideVectorEnv

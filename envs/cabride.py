@@ -29,14 +29,18 @@ below it are left to named sets (``train.common``: evaluation, tuning, fitting),
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
+import sys
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from vehjax import compile_cache
@@ -183,9 +187,31 @@ def _info_dict(info: core.StepInfo, state: core.EnvState, dt: float) -> dict:
     }
 
 
+_IMPORTED_IN = os.getpid()  # a process that did not import this module is a fork of one that did
+FORKED = (
+    "a CabRide environment in a forked process: JAX, running in the parent, cannot run after os.fork() "
+    "and the process would hang. Use gym.make_vec(ID, num_envs=N) (CabRide's own vector env: one "
+    "jitted, vmapped step for all, the fastest), or async with vector_kwargs={'context': 'spawn'}"
+)
+
+
+def _workers_will_fork() -> bool:
+    """Whether this environment is Gymnasium's ``AsyncVectorEnv``'s first, made in the parent
+    before its workers start, and they start by forking (its ``context``, default the platform's)."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code is AsyncVectorEnv.__init__.__code__:
+            return multiprocessing.get_context(frame.f_locals.get("context")).get_start_method() == "fork"
+        frame = frame.f_back
+    return False
+
+
 def _build(env, kwargs: dict) -> None:
     """The two shells' common part: ``config``, ``model``, ``core_spec``, ``params``,
-    ``truck_params`` and the fleet's trucks, with JAX's compilation cache on."""
+    ``truck_params`` and the fleet's trucks, with JAX's compilation cache on. Where the process is
+    a fork, or its async vector env's workers would be, a one-line error (:data:`FORKED`), not a hang."""
+    if os.getpid() != _IMPORTED_IN or _workers_will_fork():
+        raise RuntimeError(FORKED)
     env.config = make_config(**kwargs)
     compile_cache.enable()  # a second process starts in seconds (vehjax.compile_cache)
     env.model, env.core_spec, env.params = core.make_cached(env.config)
@@ -209,7 +235,20 @@ class CabRideEnv(gym.Env):
         self.render_mode = render_mode
         self._sampler = EpisodeSampler(self.config)
         self._state = None
+        self._ended = False
         self._renderer = None
+        self._spec = None
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The registration's spec with ``max_episode_steps`` this instance's episode length
+        (``config.n_steps``, 1000 for the 10 s default): the environment truncates its own episodes,
+        so ``gym.make`` adds no TimeLimit, and the spec says how long they are whatever ``duration``."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value: EnvSpec | None) -> None:
+        self._spec = None if value is None else dataclasses.replace(value, max_episode_steps=self.config.n_steps)
 
     @property
     def state(self) -> core.EnvState | None:
@@ -222,6 +261,7 @@ class CabRideEnv(gym.Env):
         if self._trucks is not None:
             info["vehicle"], self.truck_params = self._trucks.one(info["truck_seed"])
         obs, self._state = _reset(self.core_spec, self.truck_params, key, gd0, speed)
+        self._ended = False
         if self.render_mode == "human":
             self.render()
         return np.array(obs), info
@@ -229,8 +269,11 @@ class CabRideEnv(gym.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended:  # (Gymnasium leaves a step past the end undefined; the vector env autoresets)
+            raise RuntimeError(f"the episode ended (truncated after {self.config.n_steps} steps): call reset()")
         a = jnp.asarray(check_action(action, self.core_spec.n_dampers))
         obs, self._state, reward, truncated, info = _step(self.core_spec, self.truck_params, self._state, a)
+        self._ended = bool(truncated)
         if self.render_mode == "human":
             self.render()
         return np.array(obs), float(reward), False, bool(truncated), _info_dict(info, self._state, self.config.dt)

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vehjax.extras import needs_extra
+
 FRAME_WIDTH, FRAME_HEIGHT = 1280, 720
 EXAGGERATION = 10.0  # displacements and rotations are drawn this many times larger
 
@@ -27,8 +29,9 @@ def _box_size(mass, inertia):
 
 class Renderer:
     def __init__(self, model, spec, params):
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
+        with needs_extra("plot", "rendering needs matplotlib"):
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
 
         self.model, self.spec = model, spec
         topo, p = model.topology, model.params
@@ -140,7 +143,7 @@ class Renderer:
 def main(argv=None) -> int:
     """``python -m envs.render [OUT.png]``: one frame of an episode (default: the README's, truck48
     on class C at 60 km/h, road seed 1, skyhook at c_sky 5.4 kN s/m, t = 2.5 s). Exit status 2 on
-    a bad argument, before anything runs."""
+    a bad argument or without the ``plot`` extra, before anything runs."""
     import argparse
 
     parser = argparse.ArgumentParser(
@@ -152,15 +155,18 @@ def main(argv=None) -> int:
     parser.add_argument("--speed", type=float, default=60.0, help="km/h (default %(default)s)")
     parser.add_argument("--road-seed", type=int, default=1, help="(default %(default)s)")
     args = parser.parse_args(argv)
-    from PIL import Image
-
+    try:
+        with needs_extra("plot", "rendering needs matplotlib"):
+            import matplotlib.image
+            from PIL import Image
+    except ImportError as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
     if Path(args.out).suffix.lower() not in Image.registered_extensions():
         parser.error(f"{args.out}: not an image file name (.png, .jpg, …)")
     if not Path(args.out).resolve().parent.is_dir():
         parser.error(f"{args.out}: no such directory")
 
     import gymnasium as gym
-    import matplotlib.image
 
     from .policies import ReferencePolicy
 

@@ -7,19 +7,33 @@ holds the last observation of the ended episode and ``infos[i]["TimeLimit.trunca
 (CabRide episodes only truncate). Works under ``VecMonitor`` and ``VecNormalize``. Seeds:
 ``seed(s)`` then ``reset()`` seeds sub-env i with s + i, like ``DummyVecEnv`` of ``CabRideEnv``.
 Observations and rewards are writable NumPy arrays (torch refuses read-only ones).
+
+Threads: torch's intra-op threads and JAX's compete for the same cores, and an SB3 algorithm's
+small networks gain nothing from more than one, so the adapter sets ``torch.set_num_threads``
+to ``torch_threads`` (default 1, as ``python -m train`` does; None leaves torch as it is).
+docs/training.md has the measured step times.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from vehjax.extras import needs_extra
 
 from .cabride import CabRideVectorEnv, check_action
 
+with needs_extra("train", "the SB3 adapter needs stable_baselines3"):
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
 
 class CabRideVecEnv(VecEnv):
-    def __init__(self, num_envs: int = 1, **env_kwargs):
+    def __init__(self, num_envs: int = 1, torch_threads: int | None = 1, **env_kwargs):
+        if torch_threads is not None:
+            with needs_extra("train", "the SB3 adapter needs torch"):
+                import torch
+
+            torch.set_num_threads(torch_threads)
         self.venv = CabRideVectorEnv(num_envs=num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions = None

@@ -1,7 +1,11 @@
 """Shared fixtures: float64 for analysis tests, model builders, loaded presets."""
 
 import os
+import sysconfig
 
+# tests run console scripts (``vehjax``) by name: they are found where this interpreter's install
+# scheme puts them (a virtual environment's bin/), as its activation would, activated or not
+os.environ["PATH"] = os.pathsep.join([sysconfig.get_path("scripts"), os.environ.get("PATH", os.defpath)])
 # the suite compiles afresh (no persistent compilation cache: its workers would write one entry at
 # once; tests/test_cli.py and the bench's start rows turn it on where it is the subject)
 os.environ.setdefault("VEHJAX_COMPILE_CACHE", "0")

@@ -27,7 +27,8 @@ def test_matrices_json_matches_assemble(capsys):
 
 def test_modes_json_schema_and_order(capsys):
     out = run_json(capsys, ["modes", "truck48", "--json"])
-    assert set(out) == {"dofs", "natural_frequency_hz", "mode_shapes", "damped_frequency_hz", "damping_ratio", "energy"}
+    keys = {"dofs", "mode", "natural_frequency_hz", "mode_shapes", "damped_frequency_hz", "damping_ratio", "energy"}
+    assert set(out) == keys and out["mode"] == list(range(1, 49))
     f = np.array(out["natural_frequency_hz"])
     assert len(f) == 48 and np.all(np.diff(f) >= 0)
     assert np.array(out["mode_shapes"]).shape == (48, 48) and np.array(out["energy"]).shape == (48, 48)
@@ -39,6 +40,19 @@ def test_modes_table(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split()[:4] == ["mode", "f_n", "[Hz]", "f_d"]
     assert len(lines) == 7 and "% cab." in lines[1]
+    result = vehjax.modes(vehjax.load_model("cab6"))
+    for n in range(1, 7):  # one numbering: the table's mode n is the API's describe(n)
+        assert lines[n].split()[0] == str(n) and lines[n].endswith(result.describe(n))
+
+
+def test_eom_json_gives_each_rows_text_and_latex(capsys):
+    assert main(["eom", "cab6", "--dof", "cab.z", "--dof", "cab.roll"]) == 0
+    text = capsys.readouterr().out.splitlines()
+    assert main(["eom", "cab6", "--dof", "cab.z", "--dof", "cab.roll", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["symbolic"] is False and [e["dof"] for e in out["equations"]] == ["cab.z", "cab.roll"]
+    assert [e["text"] for e in out["equations"]] == text
+    assert all(e["latex"].startswith("\\begin{align*}") for e in out["equations"])
 
 
 def test_model_file_path(tmp_path, capsys):

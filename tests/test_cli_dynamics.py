@@ -188,3 +188,100 @@ def test_plots_are_written(tmp_path, capsys):
     assert f"wrote {tmp_path / 's.png'}" in capsys.readouterr().err
     for name in ("f.png", "s.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _linear_truck(tmp_path) -> Path:
+    """truck48 without its bump stops: the linear model the frequency domain describes."""
+    text = Path(vehjax.__file__).parent.joinpath("presets", "truck48.toml").read_text()
+    path = tmp_path / "truck48_linear.toml"
+    path.write_text("\n".join(line for line in text.splitlines() if not line.startswith("bump_stop =")))
+    return path
+
+
+@pytest.mark.slow
+def test_psd_weighted_rms_matches_a_long_simulation(tmp_path, capsys):
+    """`vehjax psd`'s Wk r.m.s. (S_y = H S_u Hᴴ, the isotropic tracks and wheelbase delays) against
+    the time-domain r.m.s. of the linear truck over 12 roads of 300 s (3600 s), generated with the
+    same track width and sampling: the time-domain estimate's standard error is about 0.5 %.
+    (The tyres keep the seat's response below 12.5 Hz, where the 100 Hz discrete Wk filter is
+    within 0.5 % of the standard's; vehjax.comfort.)"""
+    import jax
+    import jax.numpy as jnp
+
+    from vehjax import comfort, road
+    from vehjax.simulate import SimConfig, simulate
+
+    path = _linear_truck(tmp_path)
+    width, dt, n, speed = 1.5, 0.01, 30000, 60.0
+    args = ["psd", str(path), "--road", "C", "--speed", str(speed), "--to", "driver_seat.az", "--to", "cab.z"]
+    assert main([*args, "--track-width", str(width), "--dt", str(dt), "--json"]) == 0
+    captured = capsys.readouterr()
+    report, seat = json.loads(captured.out), json.loads(captured.out)["channels"][0]
+    assert (
+        seat["channel"] == "driver_seat.az" and seat["weighting"] == "Wk" and report["channels"][1]["weighting"] is None
+    )
+    model = vehjax.load_model(path)
+    assert not model.topology.bump_stops
+    x, y = model.road_channel_positions()
+    with jax.enable_x64(True):
+        keys = jax.random.split(jax.random.PRNGKey(3), 12)
+        options = road.Iso8608Options(track_width=width)
+        roads = np.asarray(road.iso8608_channels_batch(keys, "C", speed / 3.6, dt, n, x, y, options=options))
+    filt = comfort.design_discrete("Wk", dt)
+    mean_squares = []
+    for u in roads:
+        names, out = simulate(model, u, config=SimConfig(dt=dt, damper_lag=0.0))
+        with jax.enable_x64(True):
+            aw = np.asarray(comfort.filter_signal(filt, jnp.asarray(out[:, names.index("driver_seat.az")])))
+        mean_squares.append(np.mean(aw[1000:] ** 2))  # after the 5 m fade-in and the start
+    rms_time = float(np.sqrt(np.mean(mean_squares)))
+    assert abs(seat["weighted_rms"] / rms_time - 1) < 0.03, (seat["weighted_rms"], rms_time)
+    # the track width is the road's: narrower tracks, more coherent, less roll input, another figure
+    assert main([*args, "--dt", str(dt), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["channels"][0]["weighted_rms"] != pytest.approx(seat["weighted_rms"])
+
+
+def test_psd_table_and_errors(tmp_path, capsys):
+    assert main(["psd", "truck48", "--road", "C", "--to", "driver_seat.az", "--to", "cab_FL.strokez"]) == 0
+    out = capsys.readouterr()
+    lines = out.out.splitlines()
+    assert lines[0].startswith("# preset:truck48: ISO 8608 class C, 60 km/h, tracks 1.8 m apart")
+    seat, stroke = lines[2].split(), lines[3].split()
+    assert seat[0] == "driver_seat.az" and seat[2] == "Wk" and stroke[2:4] == ["-", "-"]
+    assert "free-stroke system" in out.err
+    for bad, message in (
+        (["--to", "driver_seat.qq"], "driver_seat.qq"),
+        (["--to", "driver_seat.az", "--road", "Z"], "unknown ISO 8608 road class"),
+        (["--to", "driver_seat.az", "--freqs", "0:2:0.5"], "start above 0 Hz"),
+        (["--to", "driver_seat.az", "--track-width", "0"], "must be > 0"),
+    ):
+        assert main(["psd", "truck48", "--road", "C", *bad]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert main(["psd", "cabframe12", "--road", "C", "--to", "driver_seat.az"]) == 2
+    assert "no road channels" in capsys.readouterr().err
+
+
+def test_simulate_track_width_default_unchanged(capsys):
+    """--track-width's default is the road module's 1.8 m: the figures of every earlier run stand."""
+    args = ["simulate", "truck48", "--road", "C", "--duration", "3", "--outputs", "driver_seat.az", "--json"]
+    runs = []
+    for extra in ([], ["--track-width", "1.8"], ["--track-width", "0.6"]):
+        assert main([*args, *extra]) == 0
+        runs.append(json.loads(capsys.readouterr().out)["comfort"][0]["weighted_rms"])
+    assert runs[0] == runs[1] != runs[2]
+
+
+def test_files_are_written_when_stdout_closes(tmp_path):
+    """`vehjax simulate ... --plot run.png --out run.csv --json | head -c 10`: the reader goes away
+    before the summary is printed, and the files asked for are written all the same."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("matplotlib")
+    png, csv = tmp_path / "run.png", tmp_path / "run.csv"
+    cmd = [sys.executable, "-m", "vehjax", "simulate", "truck48", "--road", "B", "--duration", "2"]
+    proc = subprocess.Popen([*cmd, "--plot", str(png), "--out", str(csv), "--json"], stdout=subprocess.PIPE)
+    proc.stdout.close()  # before anything is printed
+    assert proc.wait(timeout=300) == 141
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and csv.stat().st_size > 0

@@ -273,7 +273,7 @@ def test_lqg_preview_residual_adds_to_the_preview_lq_command(tmp_path):
     plain = gym.make("CabRidePreview-v0", observation="estimated", fleet="", **SHORT)
     obs_plain, _ = plain.reset(seed=7)
     rewards, rewards_plain = [], []
-    for _ in range(spec.config.n_steps):
+    for _ in range(spec.config.n_steps - 1):  # (the episode's last step is the residual's, below)
         expected = np.clip(np.asarray(law(jnp.asarray(obs), env.unwrapped.state)), -1, 1)
         obs, r, *_ = env.step(np.zeros(spec.n_dampers, np.float32))
         np.testing.assert_allclose(obs[spec.frame_size : spec.frame_size + spec.n_dampers], expected, atol=2e-4)
@@ -344,6 +344,40 @@ def test_reset_and_step_are_deterministic():
     np.testing.assert_array_equal(rollout(e, 1, actions, opts)[0], rollout(e, 2, actions, opts)[0])
 
 
+def test_episode_length_in_the_spec_and_no_step_past_the_end():
+    assert gym.make("CabRide-v0").spec.max_episode_steps == 1000  # 10 s at 100 Hz
+    e = gym.make("CabRide-v0", **SHORT)
+    assert e.spec.max_episode_steps == 50 and e.spec.kwargs["duration"] == 0.5
+    e.reset(seed=0)
+    truncated = [e.step(e.action_space.sample())[3] for _ in range(50)]
+    assert truncated == [False] * 49 + [True]
+    with pytest.raises(RuntimeError, match=r"the episode ended \(truncated after 50 steps\): call reset\(\)"):
+        e.step(e.action_space.sample())
+    e.reset(seed=1)
+    assert not e.step(e.action_space.sample())[3]
+
+
+def test_async_vector_env_refuses_to_fork_in_one_line():
+    """Gymnasium's async vector env forks its workers by default, and JAX cannot run after a fork
+    (the workers hang): the first environment, made in the parent, says so before anything forks."""
+    with pytest.raises(RuntimeError, match="forked process") as err:
+        gym.make_vec("CabRide-v0", num_envs=2, vectorization_mode="async", **SHORT)
+    assert "\n" not in str(err.value) and "vector_kwargs={'context': 'spawn'}" in str(err.value)
+
+
+@pytest.mark.slow
+def test_async_vector_env_with_spawned_workers_steps():
+    """The error's advice works: spawned workers import JAX afresh (about 25 s on two cores)."""
+    spawn = {"context": "spawn"}
+    vec = gym.make_vec("CabRide-v0", num_envs=2, vectorization_mode="async", vector_kwargs=spawn, **SHORT)
+    try:
+        vec.reset(seed=0)
+        obs, reward, _, truncated, _ = vec.step(np.zeros((2, 4), np.float32))
+    finally:
+        vec.close()
+    assert obs.shape == (2, 29) and np.isfinite(reward).all() and not truncated.any()
+
+
 def test_vector_env_equals_single_envs():
     n = 3
     vec = gym.make_vec("CabRide-v0", num_envs=n, **SHORT)
@@ -386,6 +420,21 @@ def test_sb3_adapter_runs_ppo_under_monitor_and_normalize(tmp_path):
         obs, rew, done, infos = raw.step(np.zeros((2, 4), np.float32))
     assert done.all() and infos[0]["TimeLimit.truncated"] and infos[0]["terminal_observation"].shape == (29,)
     assert not np.allclose(obs, infos[0]["terminal_observation"])  # the returned obs is the new episode's
+
+
+def test_sb3_adapter_leaves_jax_its_cores():
+    """torch's threads set to one by the adapter (None: left as they are), as python -m train does."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        CabRideVecEnv(num_envs=1, torch_threads=None, **SHORT)
+        assert torch.get_num_threads() == 2
+        CabRideVecEnv(num_envs=1, **SHORT)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_sb3_adapter_matches_vector_env():

@@ -55,10 +55,13 @@ def test_a_degenerate_space_gets_one_basis_whatever_the_solver_returned(presets,
     np.testing.assert_allclose(again, truck.mode_shapes, atol=1e-9)
     np.testing.assert_allclose(again.T @ M @ again, np.eye(48), atol=1e-9)
     np.testing.assert_allclose(K @ again[:, :5], 0.0, atol=1e-6)
-    assert [truck.describe(j, 1).split(" % ")[1] for j in range(1, 5)] == [
+    assert [truck.describe(n, 1).split(" % ")[1] for n in range(2, 6)] == [  # modes 2-5, numbered from 1
         f"wheel_{w}.pitch" for w in ("FL", "FR", "RL", "RR")
     ]
-    assert truck.describe(1) == "100 % wheel_FL.pitch"  # shares under 0.5 % left out
+    assert truck.describe(2) == "100 % wheel_FL.pitch"  # shares under 0.5 % left out
+    for bad in (0, 49):
+        with pytest.raises(ValueError, match="numbered 1 to 48"):
+            truck.describe(bad)
 
 
 def dominant_frequency(result, dof):

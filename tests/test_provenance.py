@@ -160,11 +160,12 @@ def test_a_tuned_file_for_another_variant_is_a_one_line_error():
     assert common.tuned_lqg_weights() == [gains["stroke_weight"], gains["force_weight"]]
 
 
-def test_a_run_folder_is_self_contained(tmp_path):
+def test_a_run_folder_is_self_contained(tmp_path, monkeypatch):
     """The trainer's run folder keeps a copy of the base gain (run.json names it relative to the
     run): refitting the file it was trained on, here overwriting it with another K, leaves the
     policy's evaluation environment (its LQG's K) as it was; moving the folder keeps it too.
-    run.json files of before (an absolute path) keep working."""
+    run.json files of before (an absolute path) keep working; a gain file that is not there is
+    named as missing."""
     K = np.asarray(json.loads(LQG_FITTED.read_text())["K"])
     original = _gain_file(tmp_path / "fitted.json", make_config(model=LINEAR), K)
     env = {"model": LINEAR, **ESTIMATED, "lqg_gain": str(original), "lqg_weights": [3.0, 0.4]}
@@ -190,10 +191,17 @@ def test_a_run_folder_is_self_contained(tmp_path):
     np.testing.assert_array_equal(evaluation_K(moved), before)
     # a run.json of before: its gain by an absolute path (the refit file, now) and cwd-relative paths, as they were
     old = {**env, "lqg_gain": str(original)}
-    assert (
-        resolve_run_gain(moved, old) == old
-        and resolve_run_gain(moved, {**env, "lqg_gain": "x.json"})["lqg_gain"] == "x.json"
-    )
+    assert resolve_run_gain(moved, old) == old
+    (tmp_path / "x.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    assert resolve_run_gain(moved, {**env, "lqg_gain": "x.json"})["lqg_gain"] == "x.json"
+    # a gain file that is not there (an old run's path on another machine, the folder's copy left behind) is missing
+    with pytest.raises(ValueError, match=f"^y.json: missing \\(the base gain file that {moved}/run.json names\\)$"):
+        resolve_run_gain(moved, {**env, "lqg_gain": "y.json"})
+    (moved / BASE_GAIN).rename(tmp_path / "kept.json")
+    with pytest.raises(ValueError, match=f"^{moved}/{BASE_GAIN}: missing"):
+        resolve_run_gain(moved, kept)
+    (tmp_path / "kept.json").rename(moved / BASE_GAIN)
     assert resolve_run_gain(moved, {"action": "damping"}) == {"action": "damping"}
     assert keep_base_gain(tmp_path / "plain", {"action": "damping"}) == {"action": "damping"}
     np.testing.assert_allclose(np.asarray(core.make(make_config(**old))[1].lqg["K"]), 1.5 * K, rtol=1e-6)
@@ -207,6 +215,7 @@ def test_the_evaluation_reads_the_runs_own_copy(tmp_path):
     from stable_baselines3 import PPO
 
     from train.evaluate import LearnedPolicy
+    from train.policy_files import policy_arrays
 
     class Box(gym.Env):
         observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
@@ -214,7 +223,8 @@ def test_the_evaluation_reads_the_runs_own_copy(tmp_path):
 
     run = tmp_path / "run"
     run.mkdir()
-    PPO("MlpPolicy", Box(), n_steps=8, batch_size=8, device="cpu").save(str(run / "policy.zip"))
+    algo = PPO("MlpPolicy", Box(), n_steps=8, batch_size=8, device="cpu")
+    np.savez(run / "policy.npz", **policy_arrays(algo.policy))  # (the data-only file train.evaluate reads)
     original = tmp_path / "fitted.json"
     original.write_text("{}")
     env = keep_base_gain(run, {"action": "lqg_residual", "lqg_gain": str(original), "lqg_weights": [3.0, 0.4]})

@@ -6,7 +6,8 @@ Markers (HTML comments, invisible on the page) before a fenced block:
 - ``<!-- readme-test -->`` on a ``python`` block: it runs; a ``<!-- readme-output -->`` ``text``
   block right after it is what it must print.
 - ``<!-- readme-console -->`` on a ``console`` block: each ``$ command`` line runs in a shell at
-  the repository's root, and what it prints on stdout must be the lines below it, a line ``…``
+  the repository's root, and what a terminal shows, what it prints on stdout and then on stderr
+  (the notes the commands print after their results), must be the lines below it, a line ``…``
   standing for any lines (``tests/test_wheel.py`` runs the README's from a wheel's install).
 """
 
@@ -81,7 +82,7 @@ def run_console(code: str, cwd=ROOT, env=None) -> None:
     for command, expected in console_commands(code):
         proc = subprocess.run(command, shell=True, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, f"{command}: {proc.stderr}"
-        got = "".join(line.rstrip() + "\n" for line in proc.stdout.splitlines())
+        got = "".join(line.rstrip() + "\n" for line in (proc.stdout + proc.stderr).splitlines())
         assert matches(got, expected), f"{command}:\n{got}\nexpected:\n{expected}"
 
 

@@ -205,6 +205,7 @@ def test_sb3_policy_in_jax_acts_as_sb3_predict(algo_name, tmp_path):
     from stable_baselines3.common.vec_env import VecNormalize
 
     from envs.sb3 import CabRideVecEnv
+    from train import policy_files
     from train.evaluate import Controller, run
     from train.sb3_policy import from_sb3
 
@@ -222,6 +223,14 @@ def test_sb3_policy_in_jax_acts_as_sb3_predict(algo_name, tmp_path):
     for p in out.parameters():  # larger weights than the initialisation's, so the clip is exercised
         p.data.mul_(100.0)
     policy, pparams = from_sb3(algo, venv)
+    # its data-only files (train.policy_files, SB3's pickles gone) give the same JAX policy, to the bit
+    policy_files.save(algo, venv, tmp_path / "policy.zip")
+    (tmp_path / "policy.zip").unlink()
+    (tmp_path / "vecnormalize.pkl").unlink()
+    loaded, lparams = from_sb3(*policy_files.load(tmp_path / "policy.zip"))
+    assert loaded is policy
+    for a, b in zip(jax.tree_util.tree_leaves(lparams), jax.tree_util.tree_leaves(pparams), strict=True):
+        np.testing.assert_array_equal(a, b)
     obs = rng.normal(size=(64, spec.obs_size)).astype(np.float32) * 2
     want = algo.predict(venv.normalize_obs(obs), deterministic=True)[0]
     got = np.asarray(jax.vmap(lambda o: policy(pparams, o, (), None)[0])(jnp.asarray(obs)))

@@ -137,11 +137,11 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     env.unwrapped.config = SimpleNamespace(action="lqg_residual", observation="estimated")
     with pytest.raises(ValueError, match="trained with action='lqg_preview_residual', this environment has 'lqg_res"):
         init_from(fresh, env, tmp_path)
-    # the README's SB3 code, on this run (its run.json as python -m train --algo shac writes it)
+    # the README's SB3 code, on this run (its run.json's environment as python -m train --algo shac writes it)
     from test_readme import ROOT, blocks
 
-    (tmp_path / "run.json").write_text(json.dumps({"settings_env": config}))
-    (snippet,) = [b["code"] for b in blocks(ROOT / "README.md") if "PPO.load(" in b["code"]]
+    (tmp_path / "run.json").write_text(json.dumps({"env": config}))
+    (snippet,) = [b["code"] for b in blocks(ROOT / "README.md") if "train.policy_files" in b["code"]]
     scope = {}
     exec(snippet.replace('"runs/shac/', f'"{tmp_path}/'), scope)
     raw = jnp.asarray(scope["env"].get_original_obs()[0])  # the reset's observation, before normalising
@@ -286,5 +286,13 @@ def test_init_from_a_run_then_the_critic_warms_up_alone(trainer, config, tmp_pat
     (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), "residual_scale": 2.0}}))
     # train.evaluate runs a policy with the residual's gain it was trained with
     assert LearnedPolicy(tmp_path / "policy.zip").controller(cfg).spec.config.residual_scale == 2.0
-    with pytest.raises(ValueError, match="no policy.zip there"):
+    with pytest.raises(ValueError, match="nothing/policy.npz: missing, and so is policy.zip"):
         shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path / "nothing")))
+    # the start is read from the data-only files; where only SB3's pickled ones are, only if trusted
+    (tmp_path / "run.json").write_text(json.dumps({"env": dataclasses.asdict(cfg)}))
+    (tmp_path / "policy.npz").unlink()
+    with pytest.raises(ValueError, match=f"--init-from {tmp_path}: {tmp_path}/policy.zip: refused: .*--trust-pickle"):
+        shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path)))
+    trusted = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path), trust_pickle=True)).start
+    for a, b in zip(jax.tree_util.tree_leaves(trusted), jax.tree_util.tree_leaves(started.start)):
+        np.testing.assert_array_equal(a, b)

@@ -123,6 +123,10 @@ def test_training_writes_everything(trained, linear_files):
         "best.zip",
         "best_vecnormalize.pkl",
         "run.json",
+        "policy.npz",  # the data-only files train.evaluate and --init-from read (train.policy_files)
+        "vecnormalize.npz",
+        "best.npz",
+        "best_vecnormalize.npz",
     ):
         assert (trained / name).exists(), name
     run = json.loads((trained / "run.json").read_text())
@@ -231,7 +235,7 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     disagrees with the policy is a one-line error, exit status 2."""
     import shutil
 
-    for name in ("policy.zip", "vecnormalize.pkl"):
+    for name in ("policy.npz", "vecnormalize.npz", "base_gain.json"):
         shutil.copy(trained / name, tmp_path / name)
     run = json.loads((trained / "run.json").read_text())
     run["env"]["history"] = 0
@@ -245,6 +249,105 @@ def test_evaluate_names_an_observation_mismatch(trained, tmp_path, capsys):
     assert evaluate_main([str(tmp_path / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("evaluate: error:") and "run.json: not valid JSON" in err and "\n" not in err
+
+
+def test_a_moved_run_folder_loads_with_the_readme_code_and_evaluates(trained, tmp_path, capsys):
+    """A run folder copied to another directory loads with the README's SB3 code, whose action is
+    the evaluation's policy's, and evaluates to the validation cost its training recorded; a file
+    it needs that is not there is an error that says it is missing."""
+    import shutil
+
+    from test_readme import ROOT, blocks
+
+    from envs.cabride import make_config
+    from train.common import VALIDATION_ROADS, VALIDATION_SEEDS, roads_by_seed, validation_cost
+    from train.evaluate import LearnedPolicy
+
+    (tmp_path / "elsewhere").mkdir()
+    moved = shutil.copytree(trained, tmp_path / "copy").rename(tmp_path / "elsewhere" / "run")
+    (snippet,) = [b["code"] for b in blocks(ROOT / "README.md") if "train.policy_files" in b["code"]]
+    scope = {}
+    exec(snippet.replace('"runs/shac', f'"{moved}'), scope)
+    learned = LearnedPolicy(moved / "policy.zip")
+    raw = jnp.asarray(scope["env"].get_original_obs()[0])  # the reset's observation, before normalising
+    np.testing.assert_allclose(scope["action"][0], learned.policy(learned.policy_params, raw, (), None)[0], atol=1e-5)
+    c = learned.controller(make_config(**scope["options"]))
+    roads = roads_by_seed(c.spec.config, VALIDATION_SEEDS[:VALIDATION_ROADS])
+    best = json.loads((moved / "run.json").read_text())["best_cost"]
+    assert validation_cost(c.spec, c.params, c.policy, c.policy_params, roads) == pytest.approx(best, rel=1e-4)
+    capsys.readouterr()
+    (moved / "base_gain.json").unlink()
+    assert evaluate_main([str(moved / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"evaluate: error: {moved}/base_gain.json: missing (the base gain file that {moved}/run.json names)\n"
+    (moved / "policy.npz").unlink()
+    (moved / "policy.zip").unlink()
+    assert evaluate_main([str(moved / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
+    assert capsys.readouterr().err == f"evaluate: error: {moved}/policy.npz: missing, and so is policy.zip\n"
+
+
+class Touch:
+    """Unpickled, it creates the file ``path``: what a rigged pickle can do (any call at all)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __reduce__(self):
+        return Path.touch, (self.path,)
+
+
+def test_a_policy_someone_sent_is_evaluated_without_unpickling_it(trained, tmp_path, capsys):
+    """A run folder whose vecnormalize.pkl and policy.zip run code when unpickled (each creates a
+    marker file; the zip through a cloudpickled entry of its ``data``, as SB3's ``PPO.load`` reads
+    it) evaluates from its data-only files, running neither; where only a pickle is there it is
+    refused in one line naming the file and --trust-pickle; trusted, the pickle runs (the rigging
+    works)."""
+    import base64
+    import pickle
+    import shutil
+    import zipfile
+
+    import jax
+
+    from envs.cabride import make_config
+    from train.common import roads_by_seed
+    from train.evaluate import LearnedPolicy
+
+    sent = shutil.copytree(trained, tmp_path / "sent")
+    ran = {name: tmp_path / f"{name}.ran" for name in ("vecnormalize.pkl", "policy.zip")}
+    (sent / "vecnormalize.pkl").write_bytes(pickle.dumps(Touch(ran["vecnormalize.pkl"])))
+    with zipfile.ZipFile(trained / "policy.zip") as z:
+        entries = {name: z.read(name) for name in z.namelist()}
+    data = json.loads(entries["data"])
+    data["observation_space"][":serialized:"] = base64.b64encode(pickle.dumps(Touch(ran["policy.zip"]))).decode()
+    with zipfile.ZipFile(sent / "policy.zip", "w") as z:
+        for name, content in {**entries, "data": json.dumps(data)}.items():
+            z.writestr(name, content)
+    learned = LearnedPolicy(sent / "policy.zip")
+    original = LearnedPolicy(trained / "policy.zip")
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(learned.policy_params), leaves(original.policy_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    c = learned.controller(make_config(duration=0.5, **learned.env_options))
+    assert np.all(np.isfinite(registry.run(c, roads_by_seed(c.spec.config, [1000]))["score"]))
+    assert not any(path.exists() for path in ran.values())
+    capsys.readouterr()
+    (sent / "vecnormalize.npz").unlink()  # the statistics only as the pickle
+    assert evaluate_main([str(sent / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"evaluate: error: {sent}/vecnormalize.pkl: refused: ") and err.count("\n") == 1
+    assert "--trust-pickle" in err and not ran["vecnormalize.pkl"].exists()
+    with pytest.raises(AttributeError):  # (what it unpickles to is no VecNormalize)
+        LearnedPolicy(sent / "policy.zip", trust_pickle=True)
+    assert ran["vecnormalize.pkl"].exists()
+    (sent / "policy.npz").unlink()  # the policy only as SB3's zip
+    assert evaluate_main([str(sent / "policy.zip"), "--seeds", "1000", "--no-bound"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"evaluate: error: {sent}/policy.zip: refused: ") and err.count("\n") == 1
+    assert not ran["policy.zip"].exists()
+    assert evaluate_main([str(sent / "policy.zip"), "--seeds", "1000", "--no-bound", "--trust-pickle"]) == 2
+    assert capsys.readouterr().err == f"evaluate: error: {sent}/policy.zip: not a PPO or SAC policy file\n"
+    assert ran["policy.zip"].exists()
 
 
 @pytest.mark.slow

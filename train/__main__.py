@@ -8,8 +8,10 @@ training reward of :func:`envs.core.episode_road_scale`, VecNormalize) → algor
 warm start → learn with checkpoints and validation → the best policy. Everything a run writes
 lies in ``--out`` (default ``runs/<timestamp>``): ``policy.zip`` and ``vecnormalize.pkl`` (the
 policy best on the validation roads, checked as training goes and at its end, and its observation
-statistics: the save rule of both trainers, :class:`Validation`; ``best.zip`` and
-``best_vecnormalize.pkl`` keep it as training goes, ``best.json`` its score and step), ``checkpoint.zip`` /
+statistics: the save rule of both trainers, :class:`Validation`), the same as data-only
+``policy.npz`` and ``vecnormalize.npz`` (:mod:`train.policy_files`: what ``train.evaluate`` and
+``--init-from`` read), ``best.*`` and ``best_vecnormalize.*`` (keeping it as training goes,
+``best.json`` its score and step), ``checkpoint.zip`` /
 ``checkpoint_vecnormalize.pkl`` (periodic and on Ctrl-C, written atomically: nothing is lost),
 ``progress.csv`` (SB3's log; TensorBoard too when installed), ``validation.csv``, ``run.json``
 (the settings, the best validation cost and its step) and, with a residual action,
@@ -44,7 +46,9 @@ from pathlib import Path
 import numpy as np
 
 from vehjax import compile_cache
+from vehjax.extras import needs_extra
 
+from . import policy_files
 from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save, trained_ppo
 from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
@@ -55,8 +59,8 @@ class Validation:
     :data:`train.common.VALIDATION_ROADS`, as SHAC's quick profile), every ``timesteps /
     VALIDATIONS`` steps and at the end; ``wall_s`` counts from the run's start (a resumed run
     continues the file's clock). The save rule of both trainers: the best policy so far on these
-    roads is kept (``best.zip``, ``best_vecnormalize.pkl``, atomically) and is the run's
-    ``policy.zip``, as ``train.shac`` saves its best-on-validation actor."""
+    roads is kept (``best.zip``, ``best_vecnormalize.pkl`` and their data-only ``.npz``,
+    atomically) and is the run's ``policy.zip``, as ``train.shac`` saves its best-on-validation actor."""
 
     VALIDATIONS = 20
 
@@ -102,26 +106,23 @@ class Validation:
         self.last_steps = steps
         if self.best is None or cost < self.best:
             self.best, self.best_steps = cost, steps
-            atomic_save(lambda p: algo.save(str(p)), self.out / "best.zip")
-            atomic_save(lambda p: env.save(str(p)), self.out / "best_vecnormalize.pkl")
+            policy_files.save(algo, env, self.out / "best.zip")
             record = json.dumps({"cost": cost, "steps": steps})
             atomic_save(lambda p: p.write_text(record + "\n"), self.out / "best.json")
 
 
-def init_from(algo, env, run: Path) -> None:
-    """Copy a run's policy (``run/policy.zip``: networks, log std) and observation statistics
-    (``run/vecnormalize.pkl``) into ``algo`` and ``env``; ValueError where they do not fit."""
-    import pickle
-
+def init_from(algo, env, run: Path, trust_pickle: bool = False) -> None:
+    """Copy a run's policy (networks, log std) and observation statistics into ``algo`` and
+    ``env``, read as :func:`train.common.trained_ppo` reads them (SB3's pickled files only with
+    ``trust_pickle``); ValueError where they do not fit."""
     here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config: what its actions mean)
-    source = trained_ppo(run, here, env.observation_space.shape)
+    policy, norm = trained_ppo(run, here, env.observation_space.shape, trust_pickle)
     try:
-        algo.policy.load_state_dict(source.policy.state_dict())
+        algo.policy.load_state_dict(policy.state_dict())
     except RuntimeError as err:
         raise ValueError(f"its networks differ from the profile's ({str(err).splitlines()[0]})") from None
-    norm = run / "vecnormalize.pkl"
-    if norm.exists():
-        env.obs_rms = pickle.loads(norm.read_bytes()).obs_rms
+    if norm is not None:
+        env.obs_rms = norm.obs_rms
 
 
 def _same(key: str, saved, given) -> bool:
@@ -234,8 +235,14 @@ def main(argv=None) -> int:
         "--init-from",
         type=Path,
         default=None,
-        help="start PPO from a run's policy.zip and vecnormalize.pkl (e.g. python -m train --algo shac's) instead of "
-        "the imitation; the networks and the observation must match",
+        help="start PPO from a run's policy and observation statistics (policy.npz, vecnormalize.npz; e.g. python -m "
+        "train --algo shac's) instead of the imitation; the networks and the observation must match",
+    )
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="--init-from a run's pickled policy.zip and vecnormalize.pkl where it has no data-only files (a run "
+        "of before them): unpickling runs any code a file holds (docs/training.md)",
     )
     parser.add_argument(
         "--no-progress", action="store_true", help="no progress bar (plain lines, as when stderr is not a terminal)"
@@ -354,10 +361,11 @@ def main(argv=None) -> int:
             print(f"train: error: {'--lqg-gain ' if gain else ''}{err}", file=sys.stderr)
             return 2
 
-    import torch
-    from stable_baselines3 import PPO, SAC
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.logger import configure
+    with needs_extra("train", "training needs stable_baselines3"):
+        import torch
+        from stable_baselines3 import PPO, SAC
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.logger import configure
 
     # more threads spin against the JAX environment on a small CPU (docs/performance.md)
     torch.set_num_threads(1)
@@ -376,7 +384,7 @@ def main(argv=None) -> int:
         algo = make_algo(args.algo, env, profile, args.seed, out)
         if args.init_from is not None:
             try:
-                init_from(algo, env, args.init_from)
+                init_from(algo, env, args.init_from, args.trust_pickle)
             except ValueError as err:
                 print(f"train: error: --init-from {args.init_from}: {err}", file=sys.stderr)
                 return 2
@@ -474,9 +482,10 @@ def main(argv=None) -> int:
     save_checkpoint()
     validation(algo, env, algo.num_timesteps)  # (the last policy competes too)
     # the saved policy is the best on the validation roads (one save rule with train.shac)
-    for kept, name in (("best.zip", "policy.zip"), ("best_vecnormalize.pkl", "vecnormalize.pkl")):
-        data = (out / kept).read_bytes()
-        atomic_save(lambda p, data=data: p.write_bytes(data), out / name)
+    for kept, name in zip(policy_files.files(out / "best.zip"), policy_files.files(out / "policy.zip")):
+        if kept.exists():  # (a run resumed from before the data-only files may have only the pickled best)
+            data = kept.read_bytes()
+            atomic_save(lambda p, data=data: p.write_bytes(data), name)
     minutes = (time.perf_counter() - t0) / 60
     print(
         f"trained {algo.num_timesteps} steps in {minutes:.1f} min; best validation cost {validation.best:.4f} "

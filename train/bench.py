@@ -18,13 +18,16 @@ import time
 from envs import bench as env_bench
 from vehjax import bench
 from vehjax.bench import Row, Settings, slowdown, target_rows
+from vehjax.extras import needs_extra
 
 
 def bench_learn(s: Settings) -> list[Row]:
     if s.quick:  # (it trains: minutes of compiling and learning, not for the quick mode's tests)
         return []
     import jax
-    import torch
+
+    with needs_extra("train", "the training benchmark needs torch"):
+        import torch
 
     from . import shac
     from .common import LQG_FITTED, fitted_weights

@@ -33,6 +33,7 @@ import numpy as np
 from envs import core
 from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler, Trucks
 from envs.core import check_provenance, model_sha256, provenance  # noqa: F401 - train's too (one definition)
+from vehjax.extras import needs_extra
 
 HERE = Path(__file__).parent
 TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baselines
@@ -176,11 +177,16 @@ def resolve_run_gain(run: Path, env: dict) -> dict:
     """``env`` (a ``run.json``'s CabRide kwargs, of the run folder ``run``) with its ``lqg_gain`` as
     a path from here: the run's copy (:func:`keep_base_gain`; a relative path) in the run folder;
     an absolute path, or a relative one not in the folder (a ``run.json`` of before runs kept
-    their gain: relative to the working directory), as it is."""
+    their gain: relative to the working directory), as it is. A ValueError saying the file is
+    missing where it is not there (a folder moved without it, or an old run's path elsewhere)."""
     gain = env.get("lqg_gain")
-    if not gain or Path(gain).is_absolute() or not (gain == BASE_GAIN or (Path(run) / gain).exists()):
+    if not gain:
         return env
-    return {**env, "lqg_gain": str(Path(run) / gain)}
+    own = not Path(gain).is_absolute() and (gain == BASE_GAIN or (Path(run) / gain).exists())
+    path = Path(run) / gain if own else Path(gain)
+    if not path.exists():
+        raise ValueError(f"{path}: missing (the base gain file that {Path(run) / 'run.json'} names)")
+    return {**env, "lqg_gain": str(path)} if own else env
 
 
 def check_trained_like(run: Path, config) -> None:
@@ -200,24 +206,26 @@ def check_trained_like(run: Path, config) -> None:
             raise ValueError(f"it was trained with {key}={trained[key]!r}, this environment has {here!r}")
 
 
-def trained_ppo(run: Path, config, obs_shape: tuple):
-    """A run's ``policy.zip`` as an SB3 ``PPO``, to start training from (``--init-from``); ValueError
-    where there is none, where it is no PPO policy, where it was trained with another action,
-    observation or residual scale than ``config`` (:func:`check_trained_like`; ``None``: not a
-    CabRide environment, unchecked) or observes another shape than ``obs_shape``."""
-    from stable_baselines3 import PPO
+def trained_ppo(run: Path, config, obs_shape: tuple, trust_pickle: bool = False):
+    """A run's PPO policy (an SB3 ``ActorCriticPolicy``) and its VecNormalize (or None), to start
+    training from (``--init-from``), read as :func:`train.policy_files.load` reads them (the
+    pickled ``policy.zip`` only with ``trust_pickle``); ValueError where there is none, where it is
+    no PPO policy, where it was trained with another action, observation or residual scale than
+    ``config`` (:func:`check_trained_like`; ``None``: not a CabRide environment, unchecked) or
+    observes another shape than ``obs_shape``."""
+    with needs_extra("train", "loading a PPO policy needs stable_baselines3"):
+        from stable_baselines3.common.policies import ActorCriticPolicy
 
-    if not (run / "policy.zip").exists():
-        raise ValueError("no policy.zip there")
+    from .policy_files import load
+
+    policy, norm = load(run / "policy.zip", trust_pickle)
+    if type(policy) is not ActorCriticPolicy:
+        raise ValueError(f"its policy is not a PPO policy (a {type(policy).__name__})")
     if config is not None:
         check_trained_like(run, config)
-    try:
-        algo = PPO.load(str(run / "policy.zip"), device="cpu")
-    except Exception as err:  # noqa: BLE001 - a SAC file, another format, a damaged zip
-        raise ValueError(f"policy.zip is not a PPO policy ({type(err).__name__})") from None
-    if algo.observation_space.shape != tuple(obs_shape):
-        raise ValueError(f"it observes {algo.observation_space.shape}, this environment gives {tuple(obs_shape)}")
-    return algo
+    if policy.observation_space.shape != tuple(obs_shape):
+        raise ValueError(f"it observes {policy.observation_space.shape}, this environment gives {tuple(obs_shape)}")
+    return policy, norm
 
 
 def fitted_weights(path) -> tuple[float, float]:

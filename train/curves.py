@@ -47,8 +47,11 @@ def read_curve(run: Path) -> Curve:
 
 def figure(curves: list[Curve], out: Path, title: str | None = None) -> None:
     """The curves against environment steps and wall time, side by side, written to ``out``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from vehjax.extras import needs_extra
+
+    with needs_extra("plot", "plotting needs matplotlib"):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 4), layout="constrained")
     FigureCanvasAgg(fig)

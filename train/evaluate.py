@@ -9,7 +9,8 @@ default). On every road each controller drives the same episode, all of them pur
 in :func:`envs.core.rollout` (one compiled scan per controller).
 
 The rows: ``policy``, when POLICY files are given (each a ``DIR/policy.zip`` of ``python -m
-train``, an SB3 policy with its VecNormalize statistics run in JAX by
+train``, an SB3 policy with its VecNormalize statistics, read from their data-only files,
+``--trust-pickle`` for SB3's pickled ones: :mod:`train.policy_files`, run in JAX by
 :func:`train.sb3_policy.from_sb3`, in an environment with the options of the ``run.json`` beside
 it; several files, one per training seed, of one environment: the row is their mean per road, with
 each seed's figures and their range), then every entry of :data:`train.registry.REGISTRY` in its
@@ -46,7 +47,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import pickle
 import shlex
 import sys
 import time
@@ -59,6 +59,7 @@ import numpy as np
 from envs import core, policies
 from envs.cabride import make_config
 from vehjax import comfort, compile_cache
+from vehjax.extras import needs_extra
 
 from . import bound as _bound  # noqa: F401 - (importing train.bound registers the bound's row)
 from . import protocol, registry
@@ -73,6 +74,7 @@ from .common import (
     variant,
     variant_files,
 )
+from .policy_files import load
 from .registry import Controller, episode_arrays, mpc_episodes, run  # noqa: F401 - (evaluate's API too)
 from .sb3_policy import from_sb3
 
@@ -122,28 +124,14 @@ def summarise(run, limits, dt):
 
 class LearnedPolicy:
     """An SB3 policy file with the observation normalisation it was trained with and the
-    environment options it was trained on (``run.json`` beside it), as a pure JAX policy."""
+    environment options it was trained on (``run.json`` beside it), as a pure JAX policy; its
+    data-only files, the pickled ones only with ``trust_pickle`` (:func:`train.policy_files.load`)."""
 
-    def __init__(self, path: Path):
-        from stable_baselines3 import PPO, SAC
-
+    def __init__(self, path: Path, trust_pickle: bool = False):
         path = Path(path)
-        if not path.exists():
-            raise ValueError(f"{path}: no such policy file")
-        algo = None
-        for cls in (PPO, SAC):
-            try:
-                algo = cls.load(str(path), device="cpu")
-                break
-            except Exception:  # noqa: BLE001 - try the other algorithm's format
-                continue
-        if algo is None:
-            raise ValueError(f"{path}: not a PPO or SAC policy file")
-        self.algo = algo
-        name = "vecnormalize.pkl" if path.name == "policy.zip" else path.stem + "_vecnormalize.pkl"
-        norm = path.with_name(name)
-        self.norm = pickle.loads(norm.read_bytes()) if norm.exists() else None
-        self.policy, self.policy_params = from_sb3(algo, self.norm)
+        with needs_extra("train", "evaluating a policy file needs stable_baselines3"):
+            self.sb3_policy, self.norm = load(path, trust_pickle)
+        self.policy, self.policy_params = from_sb3(self.sb3_policy, self.norm)
         # the observation options it was trained with (run.json of python -m train), for the evaluation env
         run = path.with_name("run.json")
         try:
@@ -174,7 +162,7 @@ class LearnedPolicy:
 
     def check(self, spec) -> None:
         """A clear error when the policy's observation does not match the environment's."""
-        shape = tuple(self.algo.observation_space.shape)
+        shape = tuple(self.sb3_policy.observation_space.shape)
         if shape != (spec.obs_size,):
             raise ValueError(
                 f"policy observes {shape}, the evaluation environment gives ({spec.obs_size},) "
@@ -182,10 +170,10 @@ class LearnedPolicy:
             )
 
 
-def load_policies(paths) -> list[LearnedPolicy]:
+def load_policies(paths, trust_pickle: bool = False) -> list[LearnedPolicy]:
     """The policy files of one row (one per training seed): a ``ValueError`` where they were
     trained on different environments or actions."""
-    learned = [LearnedPolicy(p) for p in paths]
+    learned = [LearnedPolicy(p, trust_pickle) for p in paths]
     for other, path in zip(learned[1:], paths[1:]):
         if (other.env_options, _meaning(other.action_options)) != (
             learned[0].env_options,
@@ -221,15 +209,17 @@ def evaluate(
     preview_fitted_path=None,
     bound: bool = True,
     bound_dir=None,
+    trust_pickle: bool = False,
 ):
-    """The rows of the module docstring on the roads of ``seeds``. Returns ``(result, runs, (spec,
-    params, controllers))``: the JSON-able result, each row's episode arrays and what ran them."""
+    """The rows of the module docstring on the roads of ``seeds`` (``trust_pickle``: a policy may be
+    read from SB3's pickled files, :class:`LearnedPolicy`). Returns ``(result, runs, (spec, params,
+    controllers))``: the JSON-able result, each row's episode arrays and what ran them."""
     if policy_paths is None:
         policy_paths = ()
     if isinstance(policy_paths, (str, Path)):
         policy_paths = [policy_paths]
     policy_paths = [Path(p) for p in policy_paths]
-    learned = load_policies(policy_paths)
+    learned = load_policies(policy_paths, trust_pickle)
     options = {} if not learned else dict(learned[0].env_options)  # observation history: same dynamics and reward
     if env_id is not None:  # a variant's truck, sensors and preview instead of the policy's own
         options = {**{k: v for k, v in options.items() if k not in ENV_OPTIONS}, **variant(env_id)}
@@ -471,9 +461,11 @@ PSD_COLOURS = {"passive_tuned": "C0", "skyhook_tuned": "C1", "lqg_fitted": "C2",
 
 def plots(result, runs, ctx, out: Path, policy_path) -> None:
     """PSD per controller with |Wk|², time trace over a bump, the policy run's validation curve."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
     from scipy.signal import welch
+
+    with needs_extra("plot", "plotting needs matplotlib"):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
     spec, params, acts = ctx  # the controllers evaluate() ran (its baselines file, its loaded policy)
     dt = spec.config.dt
@@ -592,6 +584,12 @@ def main(argv=None) -> int:
     parser.add_argument("--plots", type=Path, default=None, help="directory for psd.png, bump.png, training.png")
     parser.add_argument("--duration", type=float, default=None, help="episode length in s (default 10)")
     parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="read a policy from SB3's pickled policy.zip and vecnormalize.pkl where it has no data-only policy.npz "
+        "and vecnormalize.npz (a run of before them): unpickling runs any code a file holds (docs/training.md)",
+    )
+    parser.add_argument(
         "--env",
         default=None,
         help="evaluate on this CabRide variant (default: the one the policy was trained on, else CabRide-v0); on a "
@@ -617,6 +615,7 @@ def main(argv=None) -> int:
             mpc_roads=args.mpc_roads,
             bound=not args.no_bound,
             bound_dir=args.bound_dir,
+            trust_pickle=args.trust_pickle,
         )
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)

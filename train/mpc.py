@@ -43,10 +43,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from envs import core
 from vehjax import simulate
+from vehjax.extras import needs_extra
+
+with needs_extra("train", "the MPC controller needs optax"):
+    import optax
 
 
 class MpcSettings(NamedTuple):

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-import optax
+
+from vehjax.extras import needs_extra
+
+with needs_extra("train", "gradient fitting needs optax"):
+    import optax
 
 
 def adam_keep_best(value_and_grad, x, iters: int, lr, eps: float, log=None):

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vehjax.extras import needs_extra
+
 PROFILES = {
     # minutes on a 2-core CPU: see the README for the measured time and result
     # both: a residual on the LQG whose gain python -m train.fit_gain fitted (train/lqg_fitted.json)
@@ -73,7 +75,8 @@ def _road_scaled_reward_class():
 
 
 def make_env(profile: dict, seed: int, norm_path: Path | None = None):
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    with needs_extra("train", "PPO and SAC training needs stable_baselines3"):
+        from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from envs.sb3 import CabRideVecEnv
 

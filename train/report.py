@@ -134,7 +134,6 @@ TABLES: list[Table | Commands] = [
         (
             Column("Wk rms [m/s²]", "weighted_rms_seeds"),
             Column("vs tuned passive [95 % CI]", "weighted_rms_vs_passive"),
-            Column("score", "score"),
             Column("roads", "roads"),
         ),
         (*CLASSICAL, LEARNED[1], *ORACLES),

@@ -1,7 +1,8 @@
 """A Stable-Baselines3 policy as a pure JAX policy, to run inside :func:`envs.core.rollout`.
 
 ``from_sb3(algo, vecnormalize)`` reads the weights of an SB3 ``PPO`` or ``SAC`` with an
-``MlpPolicy`` (and the observation statistics of its ``VecNormalize``, if any) and returns
+``MlpPolicy``, or of the policy alone (``algo.policy``, as :func:`train.policy_files.load` gives
+it), and the observation statistics of its ``VecNormalize``, if any, and returns
 ``(policy, policy_params)``: ``policy(policy_params, obs, state, key) -> (action, state)`` computes
 what ``algo.predict(vecnormalize.normalize_obs(obs), deterministic=True)`` does:
 
@@ -47,21 +48,24 @@ def _check_flatten(extractor, name: str) -> None:
 
 
 def from_sb3(algo, vecnormalize=None):
-    """``(policy, policy_params)`` of an SB3 PPO or SAC ``MlpPolicy`` (see the module docstring)."""
-    from stable_baselines3 import PPO, SAC
+    """``(policy, policy_params)`` of an SB3 PPO or SAC ``MlpPolicy``, the algorithm or its policy
+    (see the module docstring)."""
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
 
-    space = algo.action_space
+    pol = algo.policy if isinstance(algo, BaseAlgorithm) else algo
+    space = pol.action_space
     low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
-    if isinstance(algo, PPO):
-        pol = algo.policy
+    if isinstance(pol, ActorCriticPolicy):
         _check_flatten(pol.features_extractor, "PPO")
         if pol.squash_output or getattr(pol, "use_sde", False):
             raise ValueError("cannot run a PPO policy with gSDE or squashed output in JAX")
         hidden, act = _mlp(pol.mlp_extractor.policy_net)
         out = _mlp([pol.action_net])[0][0]
         squash = False
-    elif isinstance(algo, SAC):
-        actor = algo.policy.actor
+    elif isinstance(pol, SACPolicy):
+        actor = pol.actor
         _check_flatten(actor.features_extractor, "SAC")
         if getattr(actor, "use_sde", False):
             raise ValueError("cannot run a SAC policy with gSDE in JAX")
@@ -69,8 +73,8 @@ def from_sb3(algo, vecnormalize=None):
         out = _mlp([actor.mu])[0][0]
         squash = True
     else:
-        raise ValueError(f"cannot run a {type(algo).__name__} policy in JAX (PPO or SAC)")
-    n_obs = int(np.prod(algo.observation_space.shape))
+        raise ValueError(f"cannot run a {type(pol).__name__} in JAX (PPO's or SAC's policy)")
+    n_obs = int(np.prod(pol.observation_space.shape))
     mean, scale, clip = np.zeros(n_obs), np.ones(n_obs), np.inf
     if vecnormalize is not None and vecnormalize.norm_obs:
         rms = vecnormalize.obs_rms

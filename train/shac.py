@@ -46,8 +46,9 @@ is kept: the saved policy.
 
 Saved (all in ``--out``): ``policy.zip``, a Stable-Baselines3 ``PPO`` with the same networks
 (the critic as its value net), and ``vecnormalize.pkl`` with the observation statistics, so
-``PPO.load``, ``python -m train.evaluate DIR/policy.zip`` and PPO fine-tuning
-(``python -m train --init-from DIR``) take it unchanged; ``checkpoint.npz`` (atomic, every
+``PPO.load`` takes it unchanged, and the same as data-only ``policy.npz`` and
+``vecnormalize.npz`` (:mod:`train.policy_files`), which ``python -m train.evaluate
+DIR/policy.zip`` and PPO fine-tuning (``python -m train --init-from DIR``) read; ``checkpoint.npz`` (atomic, every
 ``CHECKPOINT_EVERY`` iterations and on Ctrl-C; ``--resume`` continues bit for bit);
 ``progress.csv``; ``run.json``; ``base_gain.json``, the residual's gain file, copied (run.json
 names the copy, relative to the run: :func:`train.common.keep_base_gain`).
@@ -68,13 +69,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from envs import core
 from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
 from vehjax import compile_cache
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
+from vehjax.extras import needs_extra
 
 from .common import (
     VALIDATION_ROADS,
@@ -90,6 +91,9 @@ from .common import (
     validation_cost,
     variant,
 )
+
+with needs_extra("train", "SHAC training needs optax"):
+    import optax
 
 PROFILES = {
     # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores
@@ -184,32 +188,31 @@ def td_lambda(rewards, next_values, gamma: float, lam: float):
     return targets
 
 
-def load_start(run: Path, spec: core.EnvSpec) -> tuple[list, ObsStats]:
-    """The actor (:func:`mlp` layers) and observation statistics of a run's ``policy.zip`` and
-    ``vecnormalize.pkl`` (an SB3 ``PPO`` ``MlpPolicy`` of tanh layers: this trainer's, or PPO's
-    with the same observation), to start training from; ValueError where it does not fit
+def load_start(run: Path, spec: core.EnvSpec, trust_pickle: bool = False) -> tuple[list, ObsStats]:
+    """The actor (:func:`mlp` layers) and observation statistics of a run's policy and its
+    VecNormalize (an SB3 ``PPO`` ``MlpPolicy`` of tanh layers: this trainer's, or PPO's with the
+    same observation; their data-only files, SB3's pickled ones only with ``trust_pickle``:
+    :func:`train.common.trained_ppo`), to start training from; ValueError where it does not fit
     ``spec``'s environment (its action, observation or residual scale, by name; the observation's
     size; the normalisation)."""
-    import pickle
-
-    import torch
+    with needs_extra("train", "--init-from needs torch"):
+        import torch
 
     from .sb3_policy import from_sb3
 
     try:
-        algo = trained_ppo(run, spec.config, (spec.obs_size,))
+        policy, norm = trained_ppo(run, spec.config, (spec.obs_size,), trust_pickle)
     except ValueError as err:
         raise ValueError(f"--init-from {run}: {err}") from None
-    norm = pickle.loads((run / "vecnormalize.pkl").read_bytes()) if (run / "vecnormalize.pkl").exists() else None
     norm = norm if norm is not None and norm.norm_obs else None  # (as from_sb3 reads it)
     if norm is not None and (norm.clip_obs, norm.epsilon) != (OBS_CLIP, OBS_EPS):
         raise ValueError(
             f"--init-from {run}: its VecNormalize clips at {norm.clip_obs}, ε {norm.epsilon} "
             f"(here {OBS_CLIP}, {OBS_EPS})"
         )
-    if algo.policy.activation_fn is not torch.nn.Tanh:
+    if policy.activation_fn is not torch.nn.Tanh:
         raise ValueError(f"--init-from {run}: its network is not an MLP of tanh layers")
-    _, p = from_sb3(algo, norm)  # (its checks: an MlpPolicy of Linear layers, no gSDE or squashing)
+    _, p = from_sb3(policy, norm)  # (its checks: an MlpPolicy of Linear layers, no gSDE or squashing)
     n = spec.obs_size
     mean, var = (norm.obs_rms.mean, norm.obs_rms.var) if norm is not None else (np.zeros(n), np.ones(n))
     stats = ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(var, jnp.float32))
@@ -302,7 +305,7 @@ class Trainer:
             raise ValueError(f"critic_obs must be 'observation' or 'privileged', got {kind!r}")
         self.start = None
         if settings.get("init_from") and not resume:  # the start defines the network (resumed: the run's)
-            self.start = load_start(Path(settings["init_from"]), self.spec)
+            self.start = load_start(Path(settings["init_from"]), self.spec, settings.get("trust_pickle", False))
             self.settings["net"] = tuple(int(W.shape[1]) for W, _ in self.start[0][:-1])
         privileged = dataclasses.replace(self.spec.config, observation="privileged")
         self.critic_spec = dataclasses.replace(self.spec, config=privileged) if kind == "privileged" else None
@@ -517,18 +520,17 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
     """``policy.zip`` (an SB3 ``PPO`` ``MlpPolicy`` with these networks: the actor as its policy
     net and action net, the critic as its value net; ``critic=None``, for a privileged critic
     whose input is not the observation, leaves SB3's initial value net) and ``vecnormalize.pkl``
-    (``stats``)."""
-    import gymnasium as gym
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    (``stats``), and the same as data-only files (:func:`train.policy_files.save`)."""
+    with needs_extra("train", "saving policy.zip needs stable_baselines3"):
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.vec_env import VecNormalize
 
     from envs.cabride import spaces_of
 
-    class Spaces(gym.Env):  # the environment's spaces, for SB3's constructors (never stepped)
-        observation_space, action_space = spaces_of(spec)
+    from . import policy_files
 
-    venv = DummyVecEnv([Spaces])
+    venv = policy_files.spaces_venv(*spaces_of(spec))
     net = list(net)
     algo = PPO(
         "MlpPolicy",
@@ -549,14 +551,13 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
         copy([*linear(pol.mlp_extractor.policy_net), pol.action_net], actor)
         if critic is not None:
             copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
-    atomic_save(lambda p: algo.save(str(p)), out / "policy.zip")
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=OBS_CLIP, gamma=gamma, epsilon=OBS_EPS)
     norm.obs_rms.mean = np.asarray(stats.mean, np.float64)
     norm.obs_rms.var = np.asarray(stats.var, np.float64)
     norm.obs_rms.count = float(
         count
     )  # the samples they were measured on: fine-tuning updates them as VecNormalize does
-    atomic_save(lambda p: norm.save(str(p)), out / "vecnormalize.pkl")
+    policy_files.save(algo, norm, out / "policy.zip")
 
 
 # --- the command -------------------------------------------------------------------------------------
@@ -670,8 +671,14 @@ def parse(argv=None) -> argparse.Namespace:
         "--init-from",
         type=Path,
         default=None,
-        help="start from a run's policy.zip and vecnormalize.pkl instead of "
+        help="start from a run's policy and observation statistics (policy.npz, vecnormalize.npz) instead of "
         "the zero residual; its network replaces the profile's",
+    )
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="--init-from a run's pickled policy.zip and vecnormalize.pkl where it has no data-only files (a run "
+        "of before them): unpickling runs any code a file holds (docs/training.md)",
     )
     parser.add_argument(
         "--critic-warmup",
@@ -698,6 +705,8 @@ def settings_from(args) -> tuple[dict, dict]:
         s["critic_obs"] = args.critic_obs
     if args.init_from is not None:
         s["init_from"] = str(args.init_from)
+    if args.trust_pickle:
+        s["trust_pickle"] = True
     if args.critic_warmup is not None:
         s["critic_warmup"] = args.critic_warmup
     if args.timesteps is not None:
@@ -752,7 +761,8 @@ def main(argv=None) -> int:
     (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
     bar, lines = None, PlainProgress("shac", int(settings["iterations"]), "iterations")
     if not args.no_progress and sys.stderr.isatty():
-        from tqdm import tqdm
+        with needs_extra("train", "the progress bar needs tqdm"):
+            from tqdm import tqdm
 
         bar = tqdm(total=int(settings["iterations"]), unit="it", desc="shac")
 

@@ -19,6 +19,7 @@ from .data import DataError, FrfMeasurements
 from .model import ModelError
 from .modelfile import load_model
 from .modes import modes
+from .road import DEFAULT_TRACK_WIDTH
 
 
 def _matrices(args) -> int:
@@ -42,11 +43,11 @@ def modes_table(result) -> str:
     for j, fn in enumerate(result.natural_frequency_hz):
         if result.rigid[j]:
             fd = zeta = "-"
-            label = "rigid-body mode: " + result.describe(j)
+            label = "rigid-body mode: " + result.describe(j + 1)
         else:
             fd = f"{result.damped_frequency_hz[j]:.3f}"
             zeta = f"{100 * result.damping_ratio[j]:.1f}"
-            label = result.describe(j)
+            label = result.describe(j + 1)
         lines.append(f"{j + 1:>4}  {fn:>9.3f}  {fd:>9}  {zeta:>8}  {label}")
     return "\n".join(lines)
 
@@ -64,7 +65,9 @@ def _linear_note(model, what: str) -> None:
 def _modes(args) -> int:
     model = load_model(args.model)
     result = modes(model)
-    print(json.dumps(result.to_dict()) if args.json else modes_table(result))
+    # one write: where a pipe's reader stops early (`| head`), a second write (print's own newline,
+    # unbuffered) could meet the closed pipe and lose the note that follows on stderr
+    sys.stdout.write((json.dumps(result.to_dict()) if args.json else modes_table(result)) + "\n")
     _linear_note(model, "modes")
     return 0
 
@@ -75,7 +78,12 @@ def _eom(args) -> int:
     model = load_model(args.model)
     eom.select(model.dofs, args.dof)  # a bad --dof fails before the symbolic assembly
     eqs = eom.symbolic(model) if args.symbolic else eom.numeric(model)
-    print(eom.to_latex(eqs, args.dof) if args.latex else eom.to_text(eqs, args.dof))
+    if args.json:
+        rows = [eqs.dofs[i] for i in eom.select(eqs.dofs, args.dof)]
+        equations = [{"dof": d, "text": eom.to_text(eqs, [d]), "latex": eom.to_latex(eqs, [d])} for d in rows]
+        print(json.dumps({"model": model.source, "symbolic": args.symbolic, "equations": equations}))
+    else:
+        print(eom.to_latex(eqs, args.dof) if args.latex else eom.to_text(eqs, args.dof))
     return 0
 
 
@@ -115,6 +123,63 @@ def _frf(args) -> int:
         for fi, h in zip(f, H):
             print(f"{fi:10.4f}  {abs(h):12.6g}  {np.degrees(np.angle(h)):11.2f}  {h.real:12.6g}  {h.imag:12.6g}")
     _linear_note(model, "FRFs")  # after the result: a bad input's error stays one line
+    return 0
+
+
+WEIGHTING_OF_AXIS = {"az": "Wk", "ax": "Wd", "ay": "Wd"}  # ISO 2631-1, seated: vertical Wk, horizontal Wd
+
+
+def _psd(args) -> int:
+    import jax
+
+    from . import comfort, frf
+    from . import road as road_mod
+
+    model = load_model(args.model)
+    if not model.topology.road_channels:
+        raise ValueError(f"{model.source}: the model has no road channels (no mount with 'road'); nothing to drive")
+    if not (args.speed > 0 and args.track_width > 0 and (args.dt is None or args.dt > 0)):
+        raise ValueError("--speed, --track-width and --dt must be > 0")
+    gd0 = float(road_mod.iso8608_gd0(args.road))
+    f = parse_freqs(args.freqs)
+    if f[0] <= 0:
+        raise ValueError("--freqs: start above 0 Hz (a rigid-body mode responds without bound at 0 Hz)")
+    outputs = list(dict.fromkeys(args.target))
+    frf.frf(model, ["road." + model.topology.road_channels[0]], outputs, f[:1])  # a bad --to fails here, in one line
+    S = frf.road_response(model, outputs, args.speed / 3.6, gd0, f, dt=args.dt, track_width=args.track_width)
+    channels = []
+    for j, name in enumerate(outputs):
+        w = WEIGHTING_OF_AXIS.get(name.rsplit(".", 1)[-1])
+        rms = float(np.sqrt(np.trapezoid(S[:, j], f)))
+        with jax.enable_x64(True):
+            weighted = None if w is None else float(comfort.weighted_rms_from_psd(f, S[:, j], w))
+        reaction = None if weighted is None else comfort.comfort_reaction(weighted)
+        channels.append({"channel": name, "rms": rms, "weighting": w, "weighted_rms": weighted, "comfort": reaction})
+    band = f"{f[0]:g}-{f[-1]:g} Hz"
+    sampled = "" if args.dt is None else f", sampled at dt = {args.dt:g} s"
+    road = f"ISO 8608 class {args.road}, {args.speed:g} km/h, tracks {args.track_width:g} m apart{sampled}"
+    if args.plot:
+        from .plot import psd_figure
+
+        psd_figure(f, {c["channel"]: S[:, j] for j, c in enumerate(channels)}, f"{model.source}: {road}", args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    if args.json:
+        report = {
+            "model": model.source,
+            "road": {"class": args.road, "gd0_m3": gd0, "speed_kmh": args.speed, "track_width_m": args.track_width},
+            "dt": args.dt,
+            "f_hz": f.tolist(),
+            "channels": [{**c, "psd": S[:, j].tolist()} for j, c in enumerate(channels)],
+        }
+        print(json.dumps(report))
+    else:
+        print(f"# {model.source}: {road}; response PSD over {band} (one-sided, SI units² per Hz)")
+        print(f"{'channel':<24} {'rms':>12} {'weighting':>9} {'weighted rms':>13}  ISO 2631-1 comfort")
+        for c in channels:
+            weighted = "-" if c["weighted_rms"] is None else f"{c['weighted_rms']:.4f}"
+            weighting, reaction = c["weighting"] or "-", c["comfort"] or "-"
+            print(f"{c['channel']:<24} {c['rms']:12.5g} {weighting:>9} {weighted:>13}  {reaction}")
+    _linear_note(model, "PSDs")
     return 0
 
 
@@ -183,7 +248,16 @@ def _simulate(args) -> int:
         x, y = model.road_channel_positions()
         with jax.enable_x64(True):
             u = np.asarray(
-                road_mod.iso8608_channels(jax.random.PRNGKey(args.seed), args.road, args.speed / 3.6, dt, n, x, y)
+                road_mod.iso8608_channels(
+                    jax.random.PRNGKey(args.seed),
+                    args.road,
+                    args.speed / 3.6,
+                    dt,
+                    n,
+                    x,
+                    y,
+                    options=road_mod.Iso8608Options(track_width=args.track_width),
+                )
             )
         t = dt * np.arange(n + 1)
         source = f"ISO 8608 class {args.road}, {args.speed:g} km/h, seed {args.seed}"
@@ -224,6 +298,21 @@ def _simulate(args) -> int:
                 aw = np.asarray(comfort.filter_signal(filt, y[:, names.index(name)]))
             rms = float(np.sqrt(np.mean(aw**2)))
             summary.append((name, rms, float(np.asarray(comfort.vdv(aw, dt))), comfort.comfort_reaction(rms), aw))
+    if args.plot:
+        from .plot import time_figure
+
+        if not summary:
+            raise ValueError("--plot: no point acceleration (<point>.az) among the outputs to plot")
+        pick = next((s for s in summary if s[0] == "driver_seat.az"), summary[0])
+        name, rms, v, label, aw = pick
+        damper_strokes = [f"{topo.mount_names[s.mount]}.stroke{'xyz'[s.axis]}" for s in topo.semi_active]
+        strokes = {n: y[:, names.index(n)] for n in damper_strokes if n in names}
+        title = (
+            f"{model.source}: {source}, {args.controller}\n"
+            f"{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
+        )
+        time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
+        print(f"wrote {args.plot}", file=sys.stderr)
     if args.json:
         report = {
             "model": model.source,
@@ -248,21 +337,6 @@ def _simulate(args) -> int:
                     f"{st['mount']:<24} {st['contact_s']:12.2f} {100 * st['contact_fraction']:12.1f} "
                     f"{1e3 * st['max_penetration']:21.1f} {1e-3 * st['peak_force']:16.2f}"
                 )
-    if args.plot:
-        from .plot import time_figure
-
-        if not summary:
-            raise ValueError("--plot: no point acceleration (<point>.az) among the outputs to plot")
-        pick = next((s for s in summary if s[0] == "driver_seat.az"), summary[0])
-        name, rms, v, label, aw = pick
-        damper_strokes = [f"{topo.mount_names[s.mount]}.stroke{'xyz'[s.axis]}" for s in topo.semi_active]
-        strokes = {n: y[:, names.index(n)] for n in damper_strokes if n in names}
-        title = (
-            f"{model.source}: {source}, {args.controller}\n"
-            f"{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
-        )
-        time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
-        print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
 
@@ -323,6 +397,12 @@ def _version() -> str:
     return f"vehjax {__version__} (jax {jax.__version__}, Python {sys.version.split()[0]})"
 
 
+TRACK_HELP = (
+    "m between the road's two wheel tracks, for their isotropic coherence (default 1.8); a tyre with "
+    "y > 0 rides the left track, y < 0 the right, y = 0 their mean, whatever the model's axle tracks"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vehjax", description="Vehicle rigid-body ride dynamics in JAX.")
     parser.add_argument("--version", action="version", version=_version())
@@ -345,7 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="masses, inertias, mount positions, stiffness and damping as symbols (needs sympy)",
     )
-    p.add_argument("--latex", action="store_true", help="print a LaTeX align* environment (amsmath)")
+    form = p.add_mutually_exclusive_group()
+    form.add_argument("--latex", action="store_true", help="print a LaTeX align* environment (amsmath)")
+    form.add_argument(
+        "--json", action="store_true", help='print {"model", "symbolic", "equations": [{"dof", "text", "latex"}]}'
+    )
     p.add_argument(
         "--dof", action="append", metavar="BODY.DOF", help="print only this DOF's row, e.g. cab.z (repeatable)"
     )
@@ -371,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=60.0, help="km/h (with --road; default 60)")
     p.add_argument("--duration", type=float, default=20.0, help="s (with --road; default 20)")
     p.add_argument("--dt", type=float, default=0.01, help="time step in s (with --road; default 0.01)")
+    p.add_argument("--track-width", type=float, default=DEFAULT_TRACK_WIDTH, help=TRACK_HELP)
     p.add_argument("--seed", type=int, default=1, help="road and noise seed (default 1)")
     p.add_argument(
         "--controller", choices=sorted(BY_NAME), default="passive", help="semi-active damper control (default passive)"
@@ -384,6 +469,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="write time traces and PSD with the ISO weighting")
     p.add_argument("--json", action="store_true", help="print the comfort and bump-stop summary as JSON")
     p.set_defaults(run=_simulate)
+
+    p = sub.add_parser("psd", help="response PSDs on an ISO 8608 road and their ISO 2631-1 weighted r.m.s.")
+    p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
+    p.add_argument("--road", metavar="CLASS", required=True, help="ISO 8608 road class A-H")
+    p.add_argument("--speed", type=float, default=60.0, help="km/h (default 60)")
+    p.add_argument(
+        "--to", dest="target", action="append", required=True, help="output channel, e.g. driver_seat.az (repeatable)"
+    )
+    p.add_argument("--track-width", type=float, default=DEFAULT_TRACK_WIDTH, help=TRACK_HELP)
+    p.add_argument(
+        "--dt",
+        type=float,
+        help="band-limit the road below the sampling Nyquist 1/(2 v dt) as `vehjax simulate --dt` generates it "
+        "(default: the whole ISO band, 0.01-10 cycles/m)",
+    )
+    p.add_argument("--freqs", default="0.05:80:0.01", help="START:STOP:STEP in Hz (default 0.05:80:0.01)")
+    p.add_argument("--json", action="store_true", help='print {"road", "f_hz", "channels": [{"psd", ...}]} as JSON')
+    p.add_argument("--plot", metavar="FILE.png", help="write the PSDs with the ISO 2631-1 weighting")
+    p.set_defaults(run=_psd)
 
     p = sub.add_parser("fit", help="fit mount/body parameters to measured responses (system identification)")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file (its values are the starting point)")

@@ -35,6 +35,7 @@ import unicodedata
 
 import numpy as np
 
+from .extras import needs_extra
 from .model import AXES, DOF_SUFFIXES, Model
 
 # A numeric entry at most this fraction of its matrix's largest entry is round-off (e.g. the
@@ -50,10 +51,8 @@ _SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 
 def _sympy():
-    try:
+    with needs_extra("symbolic", "symbolic equations need sympy"):
         import sympy
-    except ImportError:
-        raise ImportError("symbolic equations need sympy: pip install 'vehjax[symbolic]'") from None
     return sympy
 
 

@@ -82,9 +82,13 @@ class ModalResult:
         """(n, n_bodies) kinetic-energy share of each body per mode."""
         return self.energy.reshape(len(self.natural_frequency_hz), -1, 6).sum(axis=-1)
 
-    def describe(self, j: int, top: int = 2) -> str:
+    def describe(self, mode: int, top: int = 2) -> str:
         """``"71 % cab.pitch, 20 % cab.x"``: the (at most ``top``) DOFs holding most kinetic energy in
-        mode j, those under 0.5 % left out after the first."""
+        mode number ``mode``, those under 0.5 % left out after the first. Modes are numbered from 1,
+        the lowest, as ``vehjax modes`` prints them (the arrays' row ``mode - 1``)."""
+        if not 1 <= mode <= len(self.natural_frequency_hz):
+            raise ValueError(f"mode {mode}: the modes are numbered 1 to {len(self.natural_frequency_hz)}")
+        j = mode - 1
         order = np.argsort(-self.energy[j], kind="stable")[:top]
         order = [i for n, i in enumerate(order) if n == 0 or self.energy[j, i] >= 0.005]
         return ", ".join(f"{100 * self.energy[j, i]:.0f} % {self.dofs[i]}" for i in order)
@@ -93,6 +97,7 @@ class ModalResult:
         """The JSON form of ``vehjax modes --json``."""
         return {
             "dofs": list(self.dofs),
+            "mode": list(range(1, len(self.natural_frequency_hz) + 1)),  # the numbers describe() and the table use
             "natural_frequency_hz": self.natural_frequency_hz.tolist(),
             "mode_shapes": self.mode_shapes.tolist(),
             "damped_frequency_hz": self.damped_frequency_hz.tolist(),

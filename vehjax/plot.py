@@ -1,5 +1,5 @@
 """Plots an engineer expects (matplotlib, the ``plot`` extra): FRF magnitude in dB with phase,
-acceleration PSD with the ISO 2631 weighting, time traces with the comfort figure in the title.
+response and acceleration PSDs with the ISO 2631 weighting, time traces with the comfort figure in the title.
 
 Figures are drawn on the Agg canvas and written to a file; no global matplotlib state is changed.
 """
@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .extras import needs_extra
+
 
 def _figure(rows: int, height: float = 3.0):
     """An Agg figure with ``rows`` stacked axes."""
-    try:
+    with needs_extra("plot", "plotting needs matplotlib"):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise ImportError("plotting needs matplotlib: pip install 'vehjax[plot]'") from None
     fig = Figure(figsize=(8, height * rows), layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.subplots(rows, 1, squeeze=False)[:, 0]
@@ -23,7 +23,11 @@ def _figure(rows: int, height: float = 3.0):
 
 def _unit(channel: str) -> str:
     kind = channel.rsplit(".", 1)[-1]
-    return {"a": "m/s²", "v": "m/s", "d": "m"}.get(kind[:1], "m" if kind.startswith("stroke") else "")
+    if kind in ("x", "y", "z") or kind.startswith("stroke"):  # a body's translation, a mount's stroke
+        return "m"
+    if kind in ("roll", "pitch", "yaw"):
+        return "rad"
+    return {"a": "m/s²", "v": "m/s", "d": "m"}.get(kind[:1], "") if len(kind) == 2 else ""
 
 
 def frf_figure(f_hz, H, source: str, target: str, path) -> None:
@@ -40,6 +44,28 @@ def frf_figure(f_hz, H, source: str, target: str, path) -> None:
     ax_ph.set_ylabel("phase [deg]")
     ax_ph.set_xlabel("frequency [Hz]")
     ax_ph.grid(True, which="both", alpha=0.3)
+    fig.savefig(path, dpi=110)
+
+
+def psd_figure(f_hz, psds: dict, title: str, path) -> None:
+    """Response PSDs (one-sided, SI units² per Hz) on log axes, with the ISO 2631-1 weightings'
+    |W|² (Wk, Wd) on a second axis."""
+    from .comfort import weighting as iso_weighting
+
+    fig, (ax,) = _figure(1, 4.0)
+    for name, S in psds.items():
+        S = np.asarray(S, dtype=float)
+        ax.loglog(f_hz, np.where(S > 0, S, np.nan), lw=0.9, label=f"{name} [{_unit(name) or '-'}]")  # 0 off the band
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("PSD [units²/Hz]")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    tw = ax.twinx()
+    for w, style in (("Wk", "--"), ("Wd", ":")):
+        tw.loglog(f_hz, np.abs(np.asarray(iso_weighting(w, f_hz))) ** 2, color="C3", lw=0.8, ls=style, label=f"|{w}|²")
+    tw.set_ylabel("|W(f)|²", color="C3")
+    lines = ax.get_lines() + tw.get_lines()
+    ax.legend(lines, [line.get_label() for line in lines], loc="lower left", fontsize=8)
     fig.savefig(path, dpi=110)
 
 
