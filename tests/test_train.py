@@ -296,6 +296,34 @@ class Touch:
         return Path.touch, (self.path,)
 
 
+def test_an_old_run_gets_its_data_only_files_from_its_trusted_pickles(trained, tmp_path, capsys):
+    """python -m train.policy_files --trust-pickle: a run made before the data-only files gets them,
+    and evaluates from them to the bit as from the files it was saved with; never without the flag."""
+    import shutil
+
+    import jax
+
+    from train import policy_files
+    from train.evaluate import LearnedPolicy
+
+    old = shutil.copytree(trained, tmp_path / "old")
+    for name in ("policy.npz", "vecnormalize.npz"):
+        (old / name).unlink()
+    with pytest.raises(SystemExit) as exit_:
+        policy_files.main([str(old / "policy.zip")])
+    assert exit_.value.code == 2 and "--trust-pickle" in capsys.readouterr().err
+    assert policy_files.main([str(old / "policy.zip"), "--trust-pickle"]) == 0
+    assert capsys.readouterr().out.count(".npz") == 2
+    leaves = jax.tree_util.tree_leaves
+    converted, original = LearnedPolicy(old / "policy.zip"), LearnedPolicy(trained / "policy.zip")
+    for a, b in zip(leaves(converted.policy_params), leaves(original.policy_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert policy_files.main([str(old / "policy.zip"), "--trust-pickle"]) == 0
+    assert capsys.readouterr().out.endswith("nothing missing\n")
+    assert policy_files.main([str(tmp_path / "none" / "policy.zip"), "--trust-pickle"]) == 2
+    assert "missing" in capsys.readouterr().err
+
+
 def test_a_policy_someone_sent_is_evaluated_without_unpickling_it(trained, tmp_path, capsys):
     """A run folder whose vecnormalize.pkl and policy.zip run code when unpickled (each creates a
     marker file; the zip through a cloudpickled entry of its ``data``, as SB3's ``PPO.load`` reads

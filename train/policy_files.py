@@ -15,11 +15,19 @@ and ``.npz`` beside ``policy``, ``DIR/NAME_vecnormalize.*`` beside any other NAM
 entry of the policy's torch ``state_dict``. ``NAME_vecnormalize.npz``: ``obs_mean``, ``obs_var``,
 ``obs_count``, ``ret_mean``, ``ret_var``, ``ret_count`` and the settings ``norm_obs``,
 ``norm_reward``, ``clip_obs``, ``clip_reward``, ``gamma``, ``epsilon``.
+
+    python -m train.policy_files --trust-pickle DIR/policy.zip ...
+
+writes the data-only files of runs made before them, from their pickles (which it runs: only runs
+you trust), where they are missing; the policy read back from them is checked to act as the
+pickled one did.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 import zipfile
 from pathlib import Path
 from typing import NamedTuple
@@ -229,3 +237,48 @@ def load(path, trust_pickle: bool = False, venv=None):
         return policy, None
     venv = spaces_venv(policy.observation_space, policy.action_space) if venv is None else venv
     return policy, _vecnormalize(chosen, venv) if chosen == f.norm else VecNormalize.load(str(chosen), venv)
+
+
+def convert(path) -> list[Path]:
+    """Write the data-only files of the policy ``path`` names from its pickled ones (trusted: this
+    runs them) where they are missing; the files written. The policy read back from them gives
+    the pickled policy's action on its observation space's samples (else a ValueError, and none
+    kept)."""
+    with needs_extra("train", "converting a policy needs torch"):
+        import torch
+
+    f = files(path)
+    policy, norm = load(f.zip, trust_pickle=True)
+    arrays = {f.npz: policy_arrays(policy), **({f.norm: vecnormalize_arrays(norm)} if norm is not None else {})}
+    missing = {p: a for p, a in arrays.items() if not p.exists()}
+    for p, a in missing.items():
+        atomic_save(lambda tmp, a=a: np.savez(tmp, **a), p)
+    back, _ = load(f.npz)
+    obs = torch.as_tensor(np.stack([policy.observation_space.sample() for _ in range(8)]))
+    with torch.no_grad():
+        same = torch.equal(policy._predict(obs, deterministic=True), back._predict(obs, deterministic=True))
+    if not same:
+        for p in missing:
+            p.unlink()
+        raise ValueError(f"{f.npz}: read back, the policy acts otherwise than {f.zip.name}; not written")
+    return list(missing)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line (module docstring); exit status 2 and one line for a file it cannot convert."""
+    parser = argparse.ArgumentParser(prog="python -m train.policy_files", description=convert.__doc__.split(";")[0])
+    parser.add_argument("policies", nargs="+", metavar="DIR/NAME.zip", help="SB3 policy files to convert")
+    parser.add_argument("--trust-pickle", action="store_true", required=True, help="they run: only files you trust")
+    args = parser.parse_args(argv)
+    try:
+        for path in args.policies:
+            written = convert(path)
+            print(f"{path}: wrote {', '.join(map(str, written))}" if written else f"{path}: nothing missing")
+    except (ValueError, OSError) as err:
+        print(f"policy_files: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
