@@ -21,6 +21,7 @@ nav:
   - Results: results.md
   - Equations of motion: eom.md
   - Paper notes: paper-notes.md
+  - Changelog: changelog.md
   - API reference: api.md
 markdown_extensions:
   - tables
