@@ -185,7 +185,7 @@ CALLS = [  # (package hidden, module:function whose call reaches its import, its
     ("matplotlib", "envs.render:Renderer", lambda t: (None, None, None), "rendering"),
     ("matplotlib", "train.curves:figure", lambda t: ([], t / "c.png"), "plotting"),
     ("matplotlib", "train.evaluate:plots", lambda t: (None, None, None, t, None), "plotting"),
-    ("stable_baselines3", "train.common:trained_ppo", lambda t: (t, None, (1,)), "loading a PPO policy"),
+    ("stable_baselines3", "train.policy_files:trained_ppo", lambda t: (t, None, (1,)), "loading a PPO policy"),
     ("stable_baselines3", "train.evaluate:LearnedPolicy", lambda t: (t / "p.zip",), "evaluating a policy file"),
     ("stable_baselines3", "train.ppo:make_env", lambda t: ({}, 0), "PPO and SAC training"),
     ("stable_baselines3", "train.shac:save_sb3", lambda t: (t, *[None] * 4, 0.99, None, 0), "saving policy.zip"),

@@ -49,7 +49,7 @@ from vehjax import compile_cache
 from vehjax.extras import needs_extra
 
 from . import policy_files
-from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save, trained_ppo
+from .common import RESIDUAL_ACTIONS, PlainProgress, atomic_save
 from .ppo import CHECKPOINT_EVERY, PROFILES, imitate, make_algo, make_env
 
 
@@ -113,10 +113,10 @@ class Validation:
 
 def init_from(algo, env, run: Path, trust_pickle: bool = False) -> None:
     """Copy a run's policy (networks, log std) and observation statistics into ``algo`` and
-    ``env``, read as :func:`train.common.trained_ppo` reads them (SB3's pickled files only with
+    ``env``, read as :func:`train.policy_files.trained_ppo` reads them (SB3's pickled files only with
     ``trust_pickle``); ValueError where they do not fit."""
     here = getattr(env.unwrapped, "config", None)  # (the CabRide adapter's config: what its actions mean)
-    policy, norm = trained_ppo(run, here, env.observation_space.shape, trust_pickle)
+    policy, norm = policy_files.trained_ppo(run, here, env.observation_space.shape, trust_pickle)
     try:
         algo.policy.load_state_dict(policy.state_dict())
     except RuntimeError as err:

@@ -33,7 +33,6 @@ import numpy as np
 from envs import core
 from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler, Trucks
 from envs.core import check_provenance, model_sha256, provenance  # noqa: F401 - train's too (one definition)
-from vehjax.extras import needs_extra
 
 HERE = Path(__file__).parent
 TUNED_BASELINES = HERE / "tuned_baselines.json"  # python -m train.tune_baselines
@@ -204,28 +203,6 @@ def check_trained_like(run: Path, config) -> None:
         if key in trained and trained[key] != getattr(config, key):
             here = getattr(config, key)
             raise ValueError(f"it was trained with {key}={trained[key]!r}, this environment has {here!r}")
-
-
-def trained_ppo(run: Path, config, obs_shape: tuple, trust_pickle: bool = False):
-    """A run's PPO policy (an SB3 ``ActorCriticPolicy``) and its VecNormalize (or None), to start
-    training from (``--init-from``), read as :func:`train.policy_files.load` reads them (the
-    pickled ``policy.zip`` only with ``trust_pickle``); ValueError where there is none, where it is
-    no PPO policy, where it was trained with another action, observation or residual scale than
-    ``config`` (:func:`check_trained_like`; ``None``: not a CabRide environment, unchecked) or
-    observes another shape than ``obs_shape``."""
-    with needs_extra("train", "loading a PPO policy needs stable_baselines3"):
-        from stable_baselines3.common.policies import ActorCriticPolicy
-
-    from .policy_files import load
-
-    policy, norm = load(run / "policy.zip", trust_pickle)
-    if type(policy) is not ActorCriticPolicy:
-        raise ValueError(f"its policy is not a PPO policy (a {type(policy).__name__})")
-    if config is not None:
-        check_trained_like(run, config)
-    if policy.observation_space.shape != tuple(obs_shape):
-        raise ValueError(f"it observes {policy.observation_space.shape}, this environment gives {tuple(obs_shape)}")
-    return policy, norm
 
 
 def fitted_weights(path) -> tuple[float, float]:

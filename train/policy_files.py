@@ -36,7 +36,7 @@ import numpy as np
 
 from vehjax.extras import needs_extra
 
-from .common import atomic_save
+from .common import atomic_save, check_trained_like
 
 WEIGHTS = "weights/"  # the prefix of the state dict's entries in NAME.npz
 SETTINGS = (  # the constructor settings of SB3's policies that NAME.npz keeps (those a policy has)
@@ -237,6 +237,26 @@ def load(path, trust_pickle: bool = False, venv=None):
         return policy, None
     venv = spaces_venv(policy.observation_space, policy.action_space) if venv is None else venv
     return policy, _vecnormalize(chosen, venv) if chosen == f.norm else VecNormalize.load(str(chosen), venv)
+
+
+def trained_ppo(run: Path, config, obs_shape: tuple, trust_pickle: bool = False):
+    """A run's PPO policy (an SB3 ``ActorCriticPolicy``) and its VecNormalize (or None), to start
+    training from (``--init-from``), read as :func:`load` reads them (the
+    pickled ``policy.zip`` only with ``trust_pickle``); ValueError where there is none, where it is
+    no PPO policy, where it was trained with another action, observation or residual scale than
+    ``config`` (:func:`check_trained_like`; ``None``: not a CabRide environment, unchecked) or
+    observes another shape than ``obs_shape``."""
+    with needs_extra("train", "loading a PPO policy needs stable_baselines3"):
+        from stable_baselines3.common.policies import ActorCriticPolicy
+
+    policy, norm = load(run / "policy.zip", trust_pickle)
+    if type(policy) is not ActorCriticPolicy:
+        raise ValueError(f"its policy is not a PPO policy (a {type(policy).__name__})")
+    if config is not None:
+        check_trained_like(run, config)
+    if policy.observation_space.shape != tuple(obs_shape):
+        raise ValueError(f"it observes {policy.observation_space.shape}, this environment gives {tuple(obs_shape)}")
+    return policy, norm
 
 
 def convert(path) -> list[Path]:

@@ -87,7 +87,6 @@ from .common import (
     keep_base_gain,
     resolve_run_gain,
     roads_by_seed,
-    trained_ppo,
     validation_cost,
     variant,
 )
@@ -192,12 +191,13 @@ def load_start(run: Path, spec: core.EnvSpec, trust_pickle: bool = False) -> tup
     """The actor (:func:`mlp` layers) and observation statistics of a run's policy and its
     VecNormalize (an SB3 ``PPO`` ``MlpPolicy`` of tanh layers: this trainer's, or PPO's with the
     same observation; their data-only files, SB3's pickled ones only with ``trust_pickle``:
-    :func:`train.common.trained_ppo`), to start training from; ValueError where it does not fit
+    :func:`train.policy_files.trained_ppo`), to start training from; ValueError where it does not fit
     ``spec``'s environment (its action, observation or residual scale, by name; the observation's
     size; the normalisation)."""
     with needs_extra("train", "--init-from needs torch"):
         import torch
 
+    from .policy_files import trained_ppo
     from .sb3_policy import from_sb3
 
     try:
