@@ -4,6 +4,7 @@ and ``--check`` failing when a figure in them differs."""
 import json
 import re
 
+import numpy as np
 import pytest
 
 from train import report
@@ -239,3 +240,16 @@ def test_an_edited_figure_of_the_readme_fails_the_check(tmp_path, capsys):
     capsys.readouterr()
     assert main(["--check", "--root", str(tmp_path)]) == 1
     assert "README.md: differs from the result files" in capsys.readouterr().out
+
+
+def test_each_result_files_bound_is_under_every_row_on_every_road():
+    """The kept bound of each saved result file is at or under every controller's score on each
+    of its roads (the learned rows' per-road means over their seeds; ``mpc`` on its first roads)."""
+    files = sorted((report.ROOT / "train" / "results").glob("*.json"))
+    assert files
+    for path in files:
+        controllers = json.loads(path.read_text())["controllers"]
+        bound = np.array(controllers["bound"]["per_road"]["score"])
+        for name, c in controllers.items():
+            score = np.array(c["per_road"]["score"])
+            assert np.all(bound[: len(score)] <= score), (path.name, name)

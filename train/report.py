@@ -94,24 +94,42 @@ class Commands:
 #         (Row("fitted LQG", ("cabride.json", "lqg_fitted")),
 #          Row("SHAC, 3 seeds", ("cabride.json", "policy"))), commands=True)
 SHAC, PPO = "cabride-shac.json", "cabride-ppo.json"  # CabRide-v0 on the reported roads (docs/results.md)
-CLASSICAL = (
-    Row("tuned passive", (SHAC, "passive_tuned")),
-    Row("skyhook", (SHAC, "skyhook_tuned")),
-    Row("skyhook over a passive floor", (SHAC, "skyhook_floor_tuned")),
-    Row("groundhook", (SHAC, "groundhook_tuned")),
-    Row("hybrid skyhook-groundhook", (SHAC, "hybrid_tuned")),
-    Row("ADD (acceleration-driven damper)", (SHAC, "add_tuned")),
-    Row("Mixed skyhook-ADD", (SHAC, "sh_add_tuned")),
-    Row("LQG, its weights tuned", (SHAC, "lqg_tuned")),
-    Row("LQG, gain fitted through the simulator (`lqg_fitted`)", (SHAC, "lqg_fitted")),
-)
+FLEET = "cabride-fleet-shac.json"  # CabRideFleet-v0 on the reported roads, SHAC's quick profile
+
+
+def classical(file: str) -> tuple[Row, ...]:
+    """The registry's classical rows, tuned passive to the fitted LQG, of the result file ``file``."""
+    return (
+        Row("tuned passive", (file, "passive_tuned")),
+        Row("skyhook", (file, "skyhook_tuned")),
+        Row("skyhook over a passive floor", (file, "skyhook_floor_tuned")),
+        Row("groundhook", (file, "groundhook_tuned")),
+        Row("hybrid skyhook-groundhook", (file, "hybrid_tuned")),
+        Row("ADD (acceleration-driven damper)", (file, "add_tuned")),
+        Row("Mixed skyhook-ADD", (file, "sh_add_tuned")),
+        Row("LQG, its weights tuned", (file, "lqg_tuned")),
+        Row("LQG, gain fitted in the loop (`lqg_fitted`)", (file, "lqg_fitted")),
+    )
+
+
+def oracles(file: str) -> tuple[Row, ...]:
+    """The ``mpc`` and bound rows of the result file ``file``."""
+    return (
+        Row("`mpc` from the true state", (file, "mpc")),
+        Row("bound: each road's commands optimised", (file, "bound")),
+    )
+
+
+def variant(label: str, file: str) -> Row:
+    """A row of the variants table: ``file``'s fitted LQG, SHAC (its score, change and gap closed) and bound."""
+    return Row(label, ((file, "lqg_fitted"), (file, "policy"), (file, "policy"), (file, "policy"), (file, "bound")))
+
+
+SHAC_ROW = "SHAC, quick profile"
+CLASSICAL, ORACLES = classical(SHAC), oracles(SHAC)
 LEARNED = (
-    Row("PPO (SB3, quick profile), a residual on `lqg_fitted`", (PPO, "policy")),
-    Row("SHAC (quick profile), a residual on `lqg_fitted`", (SHAC, "policy")),
-)
-ORACLES = (
-    Row("`mpc`: receding horizon from the true state", (SHAC, "mpc")),
-    Row("bound: each road's commands optimised, the road known", (SHAC, "bound")),
+    Row("PPO (SB3), quick profile", (PPO, "policy")),
+    Row(SHAC_ROW, (SHAC, "policy")),
 )
 TABLES: list[Table | Commands] = [
     Table(
@@ -134,9 +152,21 @@ TABLES: list[Table | Commands] = [
         (
             Column("Wk rms [m/s²]", "weighted_rms_seeds"),
             Column("vs tuned passive [95 % CI]", "weighted_rms_vs_passive"),
-            Column("roads", "roads"),
         ),
         (*CLASSICAL, LEARNED[1], *ORACLES),
+    ),
+    Table(
+        "README.md",
+        "variants",
+        "variant",
+        (
+            Column("`lqg_fitted`", "score"),
+            Column("SHAC, quick profile", "score_seeds"),
+            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
+            Column("gap closed", "gap_closed"),
+            Column("bound", "score"),
+        ),
+        (variant("`CabRide-v0`", SHAC), variant("`CabRideFleet-v0`", FLEET)),
     ),
     Table(
         "docs/results.md",
@@ -152,6 +182,27 @@ TABLES: list[Table | Commands] = [
             Column("roads", "roads"),
         ),
         (Row("passive, the model file's setting", (SHAC, "passive_nominal")), *CLASSICAL, *LEARNED, *ORACLES),
+        commands=True,
+    ),
+    Table(
+        "docs/results.md",
+        "fleet",
+        "controller",
+        (
+            Column("score", "score_seeds"),
+            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
+            Column("gap closed", "gap_closed"),
+            Column("Wk rms [m/s²]", "weighted_rms_seeds"),
+            Column("Wk rms vs `lqg_fitted`", "weighted_rms_change"),
+            Column("on the stops [s]", "stop_contact"),
+            Column("roads", "roads"),
+        ),
+        (
+            Row("passive, the model file's setting", (FLEET, "passive_nominal")),
+            *classical(FLEET),
+            Row(SHAC_ROW, (FLEET, "policy")),
+            *oracles(FLEET),
+        ),
         commands=True,
     ),
 ]
