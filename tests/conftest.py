@@ -132,6 +132,25 @@ def linear_truck48(tmp_path_factory) -> str:
     return str(path)
 
 
+def seat_weighted_rms(model, roads, dt: float, skip: int = 1000) -> float:
+    """The time-domain oracle of a PSD's figure: the driver seat's Wk r.m.s. over the road
+    channels ``roads`` (n_roads, n_steps + 1, n_road), the passive model simulated without damper
+    lag, the mean square over the roads after the first ``skip`` samples (the fade-in)."""
+    import jax.numpy as jnp
+
+    from vehjax import comfort
+    from vehjax.simulate import SimConfig, simulate
+
+    filt = comfort.design_discrete("Wk", dt)
+    mean_squares = []
+    for u in roads:
+        names, out = simulate(model, u, config=SimConfig(dt=dt, damper_lag=0.0))
+        with jax.enable_x64(True):
+            aw = np.asarray(comfort.filter_signal(filt, jnp.asarray(out[:, names.index("driver_seat.az")])))
+        mean_squares.append(np.mean(aw[skip:] ** 2))
+    return float(np.sqrt(np.mean(mean_squares)))
+
+
 def step_loop(spec, params, act, roads):
     """An oracle for the one rollout (``envs.core.rollout``): the episodes of ``roads``
     (``train.common.Roads``) stepped in a Python loop over the jitted, vmapped ``core.step``, the

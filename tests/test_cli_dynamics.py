@@ -190,28 +190,19 @@ def test_plots_are_written(tmp_path, capsys):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def _linear_truck(tmp_path) -> Path:
-    """truck48 without its bump stops: the linear model the frequency domain describes."""
-    text = Path(vehjax.__file__).parent.joinpath("presets", "truck48.toml").read_text()
-    path = tmp_path / "truck48_linear.toml"
-    path.write_text("\n".join(line for line in text.splitlines() if not line.startswith("bump_stop =")))
-    return path
-
-
 @pytest.mark.slow
-def test_psd_weighted_rms_matches_a_long_simulation(tmp_path, capsys):
+def test_psd_weighted_rms_matches_a_long_simulation(linear_truck48, capsys):
     """`vehjax psd`'s Wk r.m.s. (S_y = H S_u Hᴴ, the isotropic tracks and wheelbase delays) against
     the time-domain r.m.s. of the linear truck over 12 roads of 300 s (3600 s), generated with the
     same track width and sampling: the time-domain estimate's standard error is about 0.5 %.
     (The tyres keep the seat's response below 12.5 Hz, where the 100 Hz discrete Wk filter is
     within 0.5 % of the standard's; vehjax.comfort.)"""
     import jax
-    import jax.numpy as jnp
+    from conftest import seat_weighted_rms
 
-    from vehjax import comfort, road
-    from vehjax.simulate import SimConfig, simulate
+    from vehjax import road
 
-    path = _linear_truck(tmp_path)
+    path = linear_truck48
     width, dt, n, speed = 1.5, 0.01, 30000, 60.0
     args = ["psd", str(path), "--road", "C", "--speed", str(speed), "--to", "driver_seat.az", "--to", "cab.z"]
     assert main([*args, "--track-width", str(width), "--dt", str(dt), "--json"]) == 0
@@ -227,14 +218,7 @@ def test_psd_weighted_rms_matches_a_long_simulation(tmp_path, capsys):
         keys = jax.random.split(jax.random.PRNGKey(3), 12)
         options = road.Iso8608Options(track_width=width)
         roads = np.asarray(road.iso8608_channels_batch(keys, "C", speed / 3.6, dt, n, x, y, options=options))
-    filt = comfort.design_discrete("Wk", dt)
-    mean_squares = []
-    for u in roads:
-        names, out = simulate(model, u, config=SimConfig(dt=dt, damper_lag=0.0))
-        with jax.enable_x64(True):
-            aw = np.asarray(comfort.filter_signal(filt, jnp.asarray(out[:, names.index("driver_seat.az")])))
-        mean_squares.append(np.mean(aw[1000:] ** 2))  # after the 5 m fade-in and the start
-    rms_time = float(np.sqrt(np.mean(mean_squares)))
+    rms_time = seat_weighted_rms(model, roads, dt)  # after the 5 m fade-in and the start
     assert abs(seat["weighted_rms"] / rms_time - 1) < 0.03, (seat["weighted_rms"], rms_time)
     # the track width is the road's: narrower tracks, more coherent, less roll input, another figure
     assert main([*args, "--dt", str(dt), "--json"]) == 0

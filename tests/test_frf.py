@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import body, model_from, mount
+from conftest import body, model_from, mount, seat_weighted_rms
 from scipy import signal
 
 import vehjax
-from vehjax import comfort, frf, road
+from vehjax import frf, road
 from vehjax.assembly import as_jax
 from vehjax.simulate import SimConfig, simulate
 
@@ -113,14 +113,7 @@ def test_psd_weighted_rms_matches_long_time_domain_run(presets):
     with jax.enable_x64(True):
         keys = jax.random.split(jax.random.PRNGKey(11), 3)
         roads = np.asarray(road.iso8608_channels_batch(keys, "C", v, dt, n, x, y))
-    filt = comfort.design_discrete("Wk", dt)
-    ms = []
-    for u in roads:
-        names, out = simulate(model, u, config=SimConfig(dt=dt, damper_lag=0.0))
-        with jax.enable_x64(True):
-            aw = np.asarray(comfort.filter_signal(filt, jnp.asarray(out[:, names.index("driver_seat.az")])))
-        ms.append(np.mean(aw[1000:] ** 2))  # skip the fade-in
-    rms_time = np.sqrt(np.mean(ms))
+    rms_time = seat_weighted_rms(model, roads, dt)  # after the fade-in
     rms_psd = frf.road_weighted_rms(model, "driver_seat.az", v, "C", dt=dt)
     print(f"weighted rms: time {rms_time:.4f}, psd {rms_psd:.4f}")
     assert abs(rms_time / rms_psd - 1) < 0.05, (rms_time, rms_psd)

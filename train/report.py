@@ -127,6 +127,15 @@ def variant(label: str, file: str) -> Row:
 
 SHAC_ROW = "SHAC, quick profile"
 CLASSICAL, ORACLES = classical(SHAC), oracles(SHAC)
+RESULTS_COLUMNS = (  # a variant's full table in docs/results.md
+    Column("score", "score_seeds"),
+    Column("vs `lqg_fitted` [95 % CI]", "score_change"),
+    Column("gap closed", "gap_closed"),
+    Column("Wk rms [m/s²]", "weighted_rms_seeds"),
+    Column("Wk rms vs `lqg_fitted`", "weighted_rms_change"),
+    Column("on the stops [s]", "stop_contact"),
+    Column("roads", "roads"),
+)
 LEARNED = (
     Row("PPO (SB3), quick profile", (PPO, "policy")),
     Row(SHAC_ROW, (SHAC, "policy")),
@@ -172,15 +181,7 @@ TABLES: list[Table | Commands] = [
         "docs/results.md",
         "cabride",
         "controller",
-        (
-            Column("score", "score_seeds"),
-            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
-            Column("gap closed", "gap_closed"),
-            Column("Wk rms [m/s²]", "weighted_rms_seeds"),
-            Column("Wk rms vs `lqg_fitted`", "weighted_rms_change"),
-            Column("on the stops [s]", "stop_contact"),
-            Column("roads", "roads"),
-        ),
+        RESULTS_COLUMNS,
         (Row("passive, the model file's setting", (SHAC, "passive_nominal")), *CLASSICAL, *LEARNED, *ORACLES),
         commands=True,
     ),
@@ -188,15 +189,7 @@ TABLES: list[Table | Commands] = [
         "docs/results.md",
         "fleet",
         "controller",
-        (
-            Column("score", "score_seeds"),
-            Column("vs `lqg_fitted` [95 % CI]", "score_change"),
-            Column("gap closed", "gap_closed"),
-            Column("Wk rms [m/s²]", "weighted_rms_seeds"),
-            Column("Wk rms vs `lqg_fitted`", "weighted_rms_change"),
-            Column("on the stops [s]", "stop_contact"),
-            Column("roads", "roads"),
-        ),
+        RESULTS_COLUMNS,
         (
             Row("passive, the model file's setting", (FLEET, "passive_nominal")),
             *classical(FLEET),
