@@ -83,7 +83,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_import_cycles():
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
-    assert graph["envs.core"] >= {"vehjax.simulate"}, "the walker finds no imports: it is broken"
+    assert graph["envs.core._dynamics"] >= {"vehjax.simulate"}, "the walker finds no imports: it is broken"
     assert _cycles(graph) == []
 
 

@@ -1,0 +1,40 @@
+"""A fleet's trucks: drawing one and building its arrays (the :data:`TRUCK_FIELDS` of
+:class:`EnvParams`), pure and jittable, for the shells' resets."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from vehjax import fleet as fleet_mod
+
+from ._spec import EnvParams, EnvSpec, model_arrays
+
+TRUCK_FIELDS = ("sys", "disc", "mats", "seat_rows", "stroke_limits")  # the EnvParams a fleet's truck sets
+
+
+FLEET_AXES = EnvParams(**{f: (0 if f in TRUCK_FIELDS else None) for f in EnvParams._fields})  # vmap: a truck each
+
+
+def truck_arrays(spec: EnvSpec, nominal: fleet_mod.Nominal, values) -> dict:
+    """Pure: the :data:`TRUCK_FIELDS` of :class:`EnvParams` for the fleet truck of drawn ``values``
+    (:func:`vehjax.fleet.draw`, ``spec.fleet.names`` order) from the model's
+    :func:`vehjax.fleet.nominal` arrays: its system, discretisation, step matrices, seat rows and
+    stroke limits, computed in the precision of ``nominal`` (the shells use float32: the
+    discretisation agrees with :func:`make`'s float64 within 1e-4 relative, tests/test_fleet.py), cast
+    to float32. ``params._replace(**arrays)`` is that truck's environment; the other
+    fields (the reward's ``a_ref``, the filters, the LQG design) stay the nominal truck's: a
+    controller knows the truck type, not the truck."""
+    model_params = fleet_mod.truck_params(spec.fleet, spec.topology, nominal, values)
+    return model_arrays(spec.topology, spec.seat_index, spec.config, model_params)
+
+
+def truck_key(seed):
+    """The PRNG key of truck seed ``seed`` (a stream apart from the road seeds' keys)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), 0x7275636B)
+
+
+def draw_truck(spec: EnvSpec, nominal: fleet_mod.Nominal, key) -> tuple[jnp.ndarray, dict]:
+    """Pure: ``(values, arrays)`` of the fleet truck of PRNG ``key`` (:func:`truck_arrays`)."""
+    values = fleet_mod.draw(spec.fleet, key)
+    return values, truck_arrays(spec, nominal, values)
