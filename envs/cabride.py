@@ -49,8 +49,7 @@ from vehjax import road as road_mod
 
 from . import core
 
-RESERVED_ROAD_SEEDS = 100_000  # road seeds below this are never drawn at random
-MAX_SEED = 2**31 - 1
+RESERVED_ROAD_SEEDS, MAX_SEED = core.RESERVED_ROAD_SEEDS, core.MAX_SEED  # (the draw rule's, envs.core)
 
 
 def make_config(**kwargs) -> core.CabRideConfig:
@@ -85,12 +84,27 @@ def check_action(action, n: int) -> np.ndarray:
 
 
 class EpisodeSampler:
-    """Draws each episode's road class, speed and road key from a NumPy generator (or options)."""
+    """Draws each episode's road class, speed, road seed and (on a fleet) truck seed by the one
+    draw rule (:func:`envs.core.draw_episodes`, which SHAC's reset uses too), from a JAX key that
+    the environment's NumPy generator draws; ``options`` fix any of them."""
 
     OPTIONS = ("road_class", "speed", "road_seed", "truck_seed")
 
     def __init__(self, config: core.CabRideConfig):
         self.config = config
+
+    def draws(self, key, n: int) -> list[dict]:
+        """The infos (class, speed km/h, road seed; on a fleet the truck seed) of ``n`` random
+        episodes from PRNG ``key``: the episodes SHAC's reset draws from that key."""
+        d = jax.device_get(_draw_episodes(self.config, key, n))
+        infos = [
+            {"road_class": self.config.road_classes[int(c)], "speed_kmh": float(v), "road_seed": int(s)}
+            for c, v, s in zip(d.road_class, d.speed_kmh, d.road_seed)
+        ]
+        if self.config.fleet:
+            for info, truck in zip(infos, d.truck_seed):
+                info["truck_seed"] = int(truck)
+        return infos
 
     def draw(self, rng: np.random.Generator, options: dict | None = None):
         """``(key, gd0, speed_m_s, info)`` for one episode."""
@@ -100,30 +114,22 @@ class EpisodeSampler:
             raise ValueError(
                 f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: {', '.join(self.OPTIONS)})"
             )
-        cls = self.config.road_classes[int(rng.integers(len(self.config.road_classes)))]
-        speed = float(rng.uniform(*self.config.speed_range))
-        seed = _random_seed(rng)
-        truck = _random_seed(rng) if self.config.fleet else None  # drawn after the road's: no fleet, the same roads
-        cls = options.get("road_class", cls)
-        gd0 = road_mod.iso8608_gd0(cls)
-        speed = float(options.get("speed", speed))
+        if "truck_seed" in options and not self.config.fleet:
+            raise ValueError("reset option truck_seed needs a fleet (fleet='default' or a fleet file)")
+        (info,) = self.draws(jax.random.PRNGKey(int(rng.integers(core.MAX_SEED))), 1)
+        info = {**info, **{k: options[k] for k in ("road_class", "road_seed", "truck_seed") if k in options}}
+        info["speed_kmh"] = speed = float(options.get("speed", info["speed_kmh"]))
+        gd0 = road_mod.iso8608_gd0(info["road_class"])
         lo, hi = self.config.speed_range
         if not lo <= speed <= hi:
             raise ValueError(f"reset option speed = {speed} km/h is outside speed_range [{lo}, {hi}]")
-        seed = int(options.get("road_seed", seed))
-        info = {"road_class": cls, "speed_kmh": speed, "road_seed": seed}
-        if self.config.fleet:
-            info["truck_seed"] = int(options.get("truck_seed", truck))
-        elif "truck_seed" in options:
-            raise ValueError("reset option truck_seed needs a fleet (fleet='default' or a fleet file)")
-        return np.asarray(jax.random.PRNGKey(seed)), float(gd0), speed * core.KMH, info
+        for k in ("road_seed", "truck_seed"):
+            if k in info:
+                info[k] = int(info[k])
+        return np.asarray(jax.random.PRNGKey(info["road_seed"])), float(gd0), speed * core.KMH, info
 
 
-def _random_seed(rng: np.random.Generator) -> int:
-    seed = int(rng.integers(MAX_SEED))
-    if seed < RESERVED_ROAD_SEEDS:  # (one draw in 21 000 lands here: the named sets' seeds are never drawn)
-        seed += RESERVED_ROAD_SEEDS
-    return seed
+_draw_episodes = jax.jit(core.draw_episodes, static_argnums=(0, 2))
 
 
 class Trucks:

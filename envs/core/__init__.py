@@ -137,10 +137,11 @@ from outside (:func:`register_observation`, :func:`register_action`), with no ed
 
 The package's modules, one idea each: ``_config`` (the settings and their validation), ``_spec``
 (the static spec, the arrays and :func:`make`), ``_provenance`` (which truck and variant a saved
-file fits), ``_fleet`` (a fleet truck's arrays), ``_kinds`` (the registries), ``_sensors`` (the
-sensors, their noise and the preview), ``_estimator`` (the Kalman filter), ``_observations`` and
-``_actions`` (the built-in kinds), ``_objective`` (reward and training objective) and
-``_dynamics`` (reset, step, rollout). Import from ``envs.core`` itself.
+file fits), ``_fleet`` (a fleet truck's arrays), ``_kinds`` (the registries), ``_roads`` (the road
+protocol and the random episodes' draw rule), ``_sensors`` (the sensors, their noise and the
+preview), ``_estimator`` (the Kalman filter), ``_observations`` and ``_actions`` (the built-in
+kinds), ``_objective`` (reward and training objective) and ``_dynamics`` (reset, step, rollout).
+Import from ``envs.core`` itself.
 """
 
 from __future__ import annotations
@@ -152,7 +153,6 @@ from ._actions import (
 from ._config import (
     ACC_SCALE,
     DIVERGED,
-    KMH,
     MEMS_BIAS,
     MEMS_NOISE_DENSITY,
     NOISE_FIELDS,
@@ -209,6 +209,18 @@ from ._provenance import (
     model_sha256,
     provenance,
 )
+from ._roads import (
+    DEFAULT_ROAD,
+    KMH,
+    MAX_SEED,
+    RESERVED_ROAD_SEEDS,
+    EpisodeDraws,
+    Event,
+    Road,
+    draw_episodes,
+    parse_road,
+    road_channels,
+)
 from ._sensors import (
     preview,
     road_ahead_slopes,
@@ -229,6 +241,15 @@ from ._spec import (
 )
 
 __all__ = [
+    "DEFAULT_ROAD",
+    "MAX_SEED",
+    "RESERVED_ROAD_SEEDS",
+    "EpisodeDraws",
+    "Event",
+    "Road",
+    "draw_episodes",
+    "parse_road",
+    "road_channels",
     "ACC_SCALE",
     "ACTIONS",
     "ActionKind",

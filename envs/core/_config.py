@@ -14,9 +14,7 @@ import vehjax
 from vehjax import road as road_mod
 
 from ._kinds import ACTIONS, OBSERVATIONS
-
-KMH = 1 / 3.6
-
+from ._roads import DEFAULT_ROAD, parse_road
 
 SPEED_SCALE = 25.0  # m/s
 
@@ -63,6 +61,7 @@ class CabRideConfig:
     model: str = "truck48"
     road_classes: tuple[str, ...] = ("B", "C", "D")
     speed_range: tuple[float, float] = (30.0, 90.0)  # km/h
+    road: str = DEFAULT_ROAD  # a road spec (envs.core's road protocol): "iso8608", "measured('f.csv')", events
     duration: float = 10.0  # s
     dt: float = 0.01  # s, control step
     damper_lag: float = 0.015  # s
@@ -175,6 +174,7 @@ def validate(config: CabRideConfig, model: vehjax.Model) -> None:
         raise ValueError(f"history must be an integer >= 0 (previous steps in the observation), got {history!r}")
     for c in config.road_classes:
         road_mod.iso8608_gd0(c)  # raises a clear error for a bad class
+    parse_road(config.road)  # a one-line error naming a bad term
     lo, hi = config.speed_range
     if not 0 < lo <= hi:
         raise ValueError(f"speed_range must satisfy 0 < min <= max (km/h), got {config.speed_range}")

@@ -7,37 +7,27 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vehjax import bumpstop, comfort
-from vehjax import road as road_mod
 from vehjax.simulate import initial_state, stop_forces
 from vehjax.simulate import step as sim_step
 
 from ._actions import action_to_damping, damping_to_action, preview_slopes
-from ._config import DIVERGED, KMH
+from ._config import DIVERGED
 from ._estimator import estimate_init, estimate_update
 from ._kinds import ACTIONS
 from ._objective import reward
 from ._observations import observation, signals
+from ._roads import road_channels
 from ._sensors import noise_init, noise_step, reading
 from ._spec import EnvParams, EnvSpec, EnvState, sim_config
 
 
 def reset(spec: EnvSpec, params: EnvParams, key, gd0, speed):
-    """Pure: a new episode on the ISO 8608 road of ``key`` and Gd(n0) = ``gd0`` (m³) at ``speed``
-    (m/s), from rest. Returns ``(obs, state)``."""
-    config = spec.config
-    road = road_mod.iso8608_channels(
-        key,
-        gd0,
-        speed,
-        config.dt,
-        spec.road_steps,
-        np.asarray(spec.x_tyre),
-        np.asarray(spec.y_tyre),
-        max_speed=config.speed_range[1] * KMH,
-    )
+    """Pure: a new episode on the road of its draw (road ``key``, Gd(n0) = ``gd0`` m³ of its class,
+    ``speed`` m/s) by the config's road spec (:func:`road_channels`: ISO 8608 by default), from
+    rest. Returns ``(obs, state)``."""
+    road = road_channels(spec, params, key, gd0, speed)
     return reset_with_road(spec, params, road, speed, jax.random.fold_in(key, 1))
 
 

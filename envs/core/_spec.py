@@ -29,9 +29,10 @@ from vehjax.simulate import (
     step_matrices,
 )
 
-from ._config import KMH, NOISE_FIELDS, CabRideConfig, RewardWeights, validate
+from ._config import NOISE_FIELDS, CabRideConfig, RewardWeights, validate
 from ._kinds import ACTIONS, OBSERVATIONS
 from ._provenance import load_lqg_gain
+from ._roads import KMH, load_measured, parse_road
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +141,7 @@ class EnvParams(NamedTuple):
     lqg: dict  # when the step estimates: vehjax.control.lqg_design's arrays (its Kalman filter), else {}
     reward: RewardWeights
     stroke_limits: jnp.ndarray  # (2, n_dampers) m: [compression, rebound] of each damper's stroke (stroke_limits())
+    road_data: jnp.ndarray | tuple = ()  # a measured road's samples at dt (N, n_road) m, else ()
 
 
 class EnvState(NamedTuple):
@@ -213,6 +215,9 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         if config.lqg_gain:  # a train.fit_gain file's gains in place of the design's
             for name in ("K", "Kw") if preview_gains else ("K",):
                 lqg[name] = load_lqg_gain(config.lqg_gain, lqg[name].shape, name, config)
+    road = parse_road(config.road)
+    extra = spec.road_steps - config.n_steps  # a preview's look-ahead beyond the episode
+    road_data = jnp.asarray(load_measured(road, topo.road_channels, config, extra)) if road.base == "measured" else ()
     params = EnvParams(
         **truck,
         rot_rows=jnp.asarray(rot, jnp.float32),
@@ -220,6 +225,7 @@ def make(config: CabRideConfig, model: vehjax.Model | None = None) -> tuple[EnvS
         filters=filters,
         lqg=_to32(lqg),
         reward=RewardWeights.of(config),
+        road_data=road_data,
     )
     return spec, params
 
