@@ -162,3 +162,33 @@ def test_layers_import_downwards():
         top = name.split(".")[0]
         above = {"vehjax": ("envs", "train"), "envs": ("train",), "train": ()}[top]
         assert not {d for d in deps if d.split(".")[0] in above}, name
+
+
+MAX_FUNCTION_LINES = 100  # the model-file parser (vehjax/modelfile.py) is the exception: one grammar
+MAX_MAIN_LINES = 80  # train/__main__.py's main: a dispatcher
+
+
+def _function_lengths():
+    """``(module path, qualified name, lines)`` of every function and method of the packages."""
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            tree = ast.parse(path.read_text(), str(path))
+            stack = [(tree, "")]
+            while stack:
+                node, prefix = stack.pop()
+                for child in ast.iter_child_nodes(node):
+                    if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                        name = f"{prefix}{child.name}"
+                        if not isinstance(child, ast.ClassDef):
+                            yield path.relative_to(ROOT).as_posix(), name, child.end_lineno - child.lineno + 1
+                        stack.append((child, f"{name}."))
+
+
+def test_no_function_is_longer_than_a_screenful_or_two():
+    lengths = list(_function_lengths())
+    assert len(lengths) > 500, "the walker finds no functions: it is broken"
+    long = [f"{path}:{name} ({n} lines)" for path, name, n in lengths if n > MAX_FUNCTION_LINES]
+    long = [entry for entry in long if not entry.startswith("vehjax/modelfile.py:")]
+    assert long == [], f"functions over {MAX_FUNCTION_LINES} lines: split them by idea"
+    (main,) = [n for path, name, n in lengths if path == "train/__main__.py" and name == "main"]
+    assert main < MAX_MAIN_LINES

@@ -34,7 +34,9 @@ summed over every bump stop of the model (s, ``stop_contact``), the largest bump
 ``max_stroke_at_max_damping``: the largest stroke per road class with every damper held at its
 maximum, about the least a fixed setting gives.
 
-``--env`` evaluates on a CabRide variant (default the policy's own, from its ``run.json``, else
+``--road`` evaluates on another road (a road spec: a measured road or events, the held-out roads'
+seeds drawing its windows or its random profile, docs/environments.md). ``--env`` evaluates on a
+CabRide variant (default the policy's own, from its ``run.json``, else
 CabRide-v0); on a fleet each held-out road's truck has the road's seed, every controller knows
 only the nominal truck, and the figures are also given by the trucks' payload (``by_payload``).
 ``--save FILE`` writes the JSON result with the command that made it (what ``python -m
@@ -210,9 +212,11 @@ def evaluate(
     bound: bool = True,
     bound_dir=None,
     trust_pickle: bool = False,
+    road=None,
 ):
     """The rows of the module docstring on the roads of ``seeds`` (``trust_pickle``: a policy may be
-    read from SB3's pickled files, :class:`LearnedPolicy`). Returns ``(result, runs, (spec, params,
+    read from SB3's pickled files, :class:`LearnedPolicy`; ``road``: a road spec, envs.core's road
+    protocol, in place of the environment's). Returns ``(result, runs, (spec, params,
     controllers))``: the JSON-able result, each row's episode arrays and what ran them."""
     if policy_paths is None:
         policy_paths = ()
@@ -220,12 +224,7 @@ def evaluate(
         policy_paths = [policy_paths]
     policy_paths = [Path(p) for p in policy_paths]
     learned = load_policies(policy_paths, trust_pickle)
-    options = {} if not learned else dict(learned[0].env_options)  # observation history: same dynamics and reward
-    if env_id is not None:  # a variant's truck, sensors and preview instead of the policy's own
-        options = {**{k: v for k, v in options.items() if k not in ENV_OPTIONS}, **variant(env_id)}
-    if model is not None:  # a preset name or model file instead of the environment's own
-        options["model"] = model
-    config = make_config(**options) if duration is None else make_config(duration=duration, **options)
+    config = _environment(learned, env_id, model, duration, road)
     _, spec, params = core.make_cached(config)
     defaults = variant_files(bool(config.fleet))  # (unless given: the variant's tuned and fitted files)
     if baselines_path is not None and not Path(baselines_path).is_file():  # (given: the rows it tunes are asked for)
@@ -249,31 +248,11 @@ def evaluate(
         bound_dir=None if bound_dir is None else Path(bound_dir),
         log=log,
     )
-    acts, runs, seed_runs = {}, {}, []
-    for one, path in zip(learned, policy_paths):
-        # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
-        t0 = time.perf_counter()
-        acts.setdefault("policy", one.controller(config))
-        seed_runs.append(run(one.controller(config), roads))
-        log(f"policy {path}: {len(seeds)} roads in {time.perf_counter() - t0:.1f} s")
-    for name, entry in registry.REGISTRY.items():
-        t0 = time.perf_counter()
-        if entry.build is not None:
-            controller = entry.build(ctx)
-            if controller is None:
-                continue
-            acts[name] = controller
-            runs[name] = run(controller, roads)
-        else:
-            out = entry.episodes(ctx, roads, runs)
-            if out is None:
-                continue
-            runs[name] = out
-        log(f"{name}: {len(runs[name]['score'])} roads in {time.perf_counter() - t0:.1f} s")
+    acts, runs, seed_runs = _run_rows(ctx, learned, policy_paths, roads)
     limits = np.asarray(params.stroke_limits)
     per = {name: summarise(r, limits, config.dt) for name, r in runs.items()}
+    each = [summarise(r, limits, config.dt) for r in seed_runs]
     if seed_runs:  # the policy row: each road's mean over the training seeds
-        each = [summarise(r, limits, config.dt) for r in seed_runs]
         per = {"policy": {k: np.mean([e[k] for e in each], axis=0) for k in each[0]}, **per}
         runs = {"policy": seed_runs[0], **runs}
     result = {
@@ -282,25 +261,8 @@ def evaluate(
         "n_roads": len(seeds),
         "score": protocol.SCORE,
         "roads": roads.infos,
-        "controllers": {},
+        "controllers": {name: _row(name, m, per, runs, roads.infos, spec) for name, m in per.items()},
     }
-    for name, m in per.items():
-        n = len(m["score"])  # (mpc: its first roads)
-        infos = roads.infos[:n]
-        entry = {k: float(np.mean(v)) for k, v in m.items()}
-        entry["roads"] = n
-        if name == "bound":
-            entry["record"] = {k: v for k, v in runs["bound"]["record"].items() if k not in ("scores", "warm_start")}
-        for ref in REFERENCES:
-            if ref in per and ref != name:
-                entry[f"vs_{ref}"] = {q: protocol.paired_change(m[q], per[ref][q][:n]) for q in COMPARED}
-        entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
-        entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
-        entry["max_stroke_by_class"] = _by_class(infos, m["max_stroke"])
-        entry["per_road"] = {k: [float(x) for x in v] for k, v in m.items()}
-        if spec.fleet is not None:
-            entry["by_payload"] = _by_payload(infos, spec.fleet.max_payload, m["weighted_rms"])
-        result["controllers"][name] = entry
     c = result["controllers"]
     if seed_runs:
         c["policy"]["seeds"] = [
@@ -323,6 +285,68 @@ def evaluate(
     stiff = run(Controller(spec, params, policies.open_loop, ones, jnp.zeros((), jnp.int32)), roads)
     result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, limits, config.dt)["max_stroke"])
     return result, runs, (spec, params, acts)
+
+
+def _environment(learned, env_id, model, duration, road) -> core.CabRideConfig:
+    """The evaluation's environment: the policies' own (their observation history: the same
+    dynamics and reward), with a variant's truck, sensors and preview (``env_id``), a model, an
+    episode length or a road spec in place of its own where given."""
+    options = {} if not learned else dict(learned[0].env_options)
+    if env_id is not None:  # a variant's truck, sensors and preview instead of the policy's own
+        options = {**{k: v for k, v in options.items() if k not in ENV_OPTIONS}, **variant(env_id)}
+    if model is not None:  # a preset name or model file instead of the environment's own
+        options["model"] = model
+    if road is not None:
+        options["road"] = road
+    return make_config(**options) if duration is None else make_config(duration=duration, **options)
+
+
+def _run_rows(ctx, learned, policy_paths, roads):
+    """Every row's episodes on ``roads``: ``(controllers by row, runs by row, the policy's runs,
+    one per training seed)``."""
+    acts, runs, seed_runs = {}, {}, []
+    for one, path in zip(learned, policy_paths):
+        # the policy's own environment: the same dynamics, roads and reward, its action's meaning (``lqg_residual``)
+        t0 = time.perf_counter()
+        acts.setdefault("policy", one.controller(ctx.config))
+        seed_runs.append(run(one.controller(ctx.config), roads))
+        ctx.log(f"policy {path}: {len(roads.infos)} roads in {time.perf_counter() - t0:.1f} s")
+    for name, entry in registry.REGISTRY.items():
+        t0 = time.perf_counter()
+        if entry.build is not None:
+            controller = entry.build(ctx)
+            if controller is None:
+                continue
+            acts[name] = controller
+            runs[name] = run(controller, roads)
+        else:
+            out = entry.episodes(ctx, roads, runs)
+            if out is None:
+                continue
+            runs[name] = out
+        ctx.log(f"{name}: {len(runs[name]['score'])} roads in {time.perf_counter() - t0:.1f} s")
+    return acts, runs, seed_runs
+
+
+def _row(name: str, m: dict, per: dict, runs: dict, infos: list, spec) -> dict:
+    """One row of the result: ``m``'s per-road figures (:func:`summarise`) averaged, with their
+    changes against the references, the stroke's worst and by class, and each road's figures."""
+    n = len(m["score"])  # (mpc: its first roads)
+    infos = infos[:n]
+    entry = {k: float(np.mean(v)) for k, v in m.items()}
+    entry["roads"] = n
+    if name == "bound":
+        entry["record"] = {k: v for k, v in runs["bound"]["record"].items() if k not in ("scores", "warm_start")}
+    for ref in REFERENCES:
+        if ref in per and ref != name:
+            entry[f"vs_{ref}"] = {q: protocol.paired_change(m[q], per[ref][q][:n]) for q in COMPARED}
+    entry["max_stroke_worst"] = float(np.max(m["max_stroke"]))
+    entry["comfort"] = comfort.comfort_reaction(entry["weighted_rms"])
+    entry["max_stroke_by_class"] = _by_class(infos, m["max_stroke"])
+    entry["per_road"] = {k: [float(x) for x in v] for k, v in m.items()}
+    if spec.fleet is not None:
+        entry["by_payload"] = _by_payload(infos, spec.fleet.max_payload, m["weighted_rms"])
+    return entry
 
 
 def _violations(per: dict) -> dict:
@@ -534,7 +558,7 @@ def plots(result, runs, ctx, out: Path, policy_path) -> None:
             pass
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument(
         "policy",
@@ -595,7 +619,17 @@ def main(argv=None) -> int:
         help="evaluate on this CabRide variant (default: the one the policy was trained on, else CabRide-v0); on a "
         "fleet each held-out road's truck has its seed",
     )
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--road",
+        default=None,
+        help="a road spec in place of the environment's (envs.core's road protocol: iso8608, measured('f.csv'), "
+        "bump(...), pothole(...), step(...); docs/environments.md)",
+    )
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     compile_cache.enable()
 
     def log(msg):
@@ -616,6 +650,7 @@ def main(argv=None) -> int:
             bound=not args.no_bound,
             bound_dir=args.bound_dir,
             trust_pickle=args.trust_pickle,
+            road=args.road,
         )
     except ValueError as err:
         print(f"evaluate: error: {' '.join(str(err).split())}", file=sys.stderr)
