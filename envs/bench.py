@@ -1,5 +1,5 @@
 """The environments' benchmark rows (``env/*``, ``compile/env-*``), run by ``python -m train.bench``
-beside the library's (:mod:`vehjax.bench`, whose timing and table it uses).
+beside the library's (:mod:`bench.library`, whose timing and table it uses: :mod:`bench.timing`).
 
 - ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
   the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments;
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from vehjax.bench import Row, Settings, measure, slowdown, target_rows
+from bench.timing import Row, Settings, measure, slowdown, target_rows
 
 
 def bench_env(s: Settings) -> list[Row]:
@@ -187,7 +187,7 @@ def bench_start(s: Settings) -> list[Row]:
 
 
 def targets(result: dict) -> list[dict]:
-    """The environments' targets read off the rows (:func:`vehjax.bench.targets`' form)."""
+    """The environments' targets read off the rows (:func:`bench.library.targets`' form)."""
     slower = slowdown(result)
     checks = []
     checks.append(

@@ -8,7 +8,7 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("vehjax", "envs", "train")
+PACKAGES = ("vehjax", "envs", "train", "bench")
 
 
 def _modules() -> dict[str, Path]:

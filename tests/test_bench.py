@@ -1,4 +1,4 @@
-"""The benchmark: ``python -m train.bench --quick --json`` (every row: the library's, ``vehjax.bench``,
+"""The benchmark: ``python -m train.bench --quick --json`` (every row: the library's, ``bench.library``,
 and the environments', ``envs.bench``) runs and prints the documented schema (speeds are not tested:
 the machine is shared and noisy), and its references are right."""
 
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import vehjax
+from bench import library, reference, runner, timing
 from envs import bench as env_bench
 from train import bench as full_bench
-from vehjax import bench
 from vehjax.assembly import assemble
 
 GROUPS = ("assembly/", "sim/", "limit/", "env/", "grad/", "compile/")
@@ -39,7 +39,7 @@ def test_quick_benchmark_schema(quick):
         assert key in m
     assert m["mode"] == "quick" and m["versions"]["jax"] == jax.__version__
     rows = quick["rows"]
-    assert rows and all(set(bench.SCHEMA_KEYS) <= set(r) for r in rows)
+    assert rows and all(set(timing.SCHEMA_KEYS) <= set(r) for r in rows)
     keys = {f"{r['name']}@{r['n']}" for r in rows}
     assert len(keys) == len(rows), "row names are unique per n"
     for r in rows:
@@ -83,7 +83,7 @@ def test_quick_ratios_are_consistent(quick):
         "assembly/jax-vmap",
         "assembly/numpy-loop",
     } <= names
-    md = bench.markdown(quick)
+    md = runner.markdown(quick)
     rows_md, _, targets_md = md.partition("\n\n| target")
     assert rows_md.count("\n|") == len(quick["rows"]) + 2 and "| row | n | seconds |" in rows_md
     assert targets_md.count("\n|") + 1 == len(quick["targets"]) + 2
@@ -92,17 +92,17 @@ def test_quick_ratios_are_consistent(quick):
 
 def test_numpy_assembly_matches_jax():
     model = vehjax.load_model("truck48")
-    for got, want in zip(bench.numpy_matrices(model.topology, model.params), assemble(model)):
+    for got, want in zip(reference.numpy_matrices(model.topology, model.params), assemble(model)):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9 * np.abs(want).max())
 
 
 def test_numpy_reference_matches_the_jax_rollout():
-    bench._check_numpy_reference(steps=50)  # raises if the NumPy step differs from vehjax.simulate.step
+    reference.check_numpy_reference(steps=50)  # raises if the NumPy step differs from vehjax.simulate.step
 
 
 def test_measure_interleaves_and_takes_the_best():
     calls = []
-    best = bench.measure({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, min_sample_s=0.0)
+    best = timing.measure({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, min_sample_s=0.0)
     assert set(best) == {"a", "b"} and all(t >= 0 for t in best.values())
     assert calls[2:] == ["a", "b"] * 3  # after one warm-up call each, interleaved rounds
 
@@ -141,7 +141,7 @@ def test_targets_read_the_ratios_off_the_rows():
     ]
     result = {"machine": {}, "rows": rows}
     checks = full_bench.targets(result)
-    assert checks == bench.targets(result) + env_bench.targets(result) and len(env_bench.targets(result)) == 2
+    assert checks == library.targets(result) + env_bench.targets(result) and len(env_bench.targets(result)) == 2
     got = {t["target"]: (t["measured"], t["pass"]) for t in checks}
     limit = {t["target"]: t["limit"] for t in checks}
     assert len(got) == 10  # the N = 4096 rows are missing: left out

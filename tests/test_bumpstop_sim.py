@@ -253,7 +253,7 @@ def test_implicit_contact_derivative_equals_differentiating_newton(x64, monkeypa
     loss = _contact_loss()
     theta = jnp.ones(3)
     implicit = np.asarray(jax.grad(loss)(theta))
-    monkeypatch.setattr(simulate, "_contact_forces", simulate._contact_forces.fun)
+    monkeypatch.setattr(simulate._contact, "_contact_forces", simulate._contact._contact_forces.fun)
     through = np.asarray(jax.grad(loss)(theta))
     assert np.abs(through).min() > 0
     np.testing.assert_allclose(implicit, through, rtol=1e-7)

@@ -351,7 +351,10 @@ def test_open_loop_derivative_rule_equals_differentiating_its_loop(truck, road_c
     recursion, forced from outside the loop) equal the loop with the states stacked by the scan and
     JAX's derivative of it, forward and reverse, in every input at once (random directions), on a
     schedule off the nominal damping with the lag."""
-    from vehjax.simulate import _input_row, _open_loop, _open_loop_rows, _small_solve, step_matrices
+    from vehjax.simulate import step_matrices
+    from vehjax.simulate._linalg import _small_solve
+    from vehjax.simulate._rollout import _open_loop, _open_loop_rows
+    from vehjax.simulate._step import _input_row
 
     sys = linear_system(truck.topology, as_jax(truck.params))
     disc = discretize(sys, DT)
@@ -431,7 +434,7 @@ def test_step_without_sensor_columns_moves_the_state_alike(truck, x64):
 @pytest.mark.parametrize("rows", [0, 1, 4, 8, 9])
 def test_thin_product_is_the_matrix_product(rows, x64):
     """The step's unrolled short products equal ``a @ M`` (batched, any contraction length)."""
-    from vehjax.simulate import _thin_product
+    from vehjax.simulate._linalg import _thin_product
 
     rng = np.random.default_rng(rows)
     a, M = rng.normal(size=(3, 5, rows)), rng.normal(size=(rows, 7))

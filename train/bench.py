@@ -1,7 +1,7 @@
 """The whole benchmark, every row side by side in one process: ``python -m train.bench [--quick]
-[--json] [--out FILE] [--only GROUPS]``: the library's rows (:mod:`vehjax.bench`: assembly,
+[--json] [--out FILE] [--only GROUPS]``: the library's rows (:mod:`bench.library`: assembly,
 simulation, gradient, float64), the environments' (:mod:`envs.bench`) and training's (``learn``
-below), with the targets of all. Rows and columns are described in :mod:`vehjax.bench`.
+below), with the targets of all. Rows and columns are described in :mod:`bench.library`.
 
 - ``learn/ppo``: environment steps per second of ``python -m train``'s quick profile learning
   (Stable-Baselines3 PPO: its rollouts through the SB3 adapter and its five epochs of updates),
@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import time
 
+from bench import library, runner
+from bench.timing import Row, Settings, slowdown, target_rows
 from envs import bench as env_bench
-from vehjax import bench
-from vehjax.bench import Row, Settings, slowdown, target_rows
 from vehjax.extras import needs_extra
 
 
@@ -67,21 +67,21 @@ def bench_learn(s: Settings) -> list[Row]:
     return rows
 
 
-GROUPS = {**bench.GROUPS, **env_bench.GROUPS, "learn": bench_learn}
+GROUPS = {**library.GROUPS, **env_bench.GROUPS, "learn": bench_learn}
 
 
 def targets(result: dict) -> list[dict]:
     slower = slowdown(result)
     learn = [("learning: train.shac >= 5x PPO's environment steps/s", slower("learn/ppo@64", "learn/shac@128"))]
     return (
-        bench.targets(result)
+        library.targets(result)
         + env_bench.targets(result)
         + target_rows([(t, x, lambda x: x >= 5.0, None) for t, x in learn])
     )
 
 
 def main(argv=None) -> int:
-    return bench.main(
+    return runner.main(
         argv, prog="python -m train.bench", groups=GROUPS, checks=targets, description=__doc__.split("\n\n")[0]
     )
 

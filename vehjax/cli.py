@@ -223,44 +223,13 @@ def stop_contacts(model, names: list[str], y: np.ndarray, dt: float) -> list[dic
 
 
 def _simulate(args) -> int:
-    import jax
-
-    from . import comfort, control
-    from . import road as road_mod
-    from .data import read_road_input, write_csv
+    from . import control
+    from .data import write_csv
     from .simulate import SimConfig, simulate
 
     model = load_model(args.model)
     topo = model.topology
-    if args.input:
-        t, u = read_road_input(args.input, topo.road_channels)
-        dt = float((t[-1] - t[0]) / (len(t) - 1))
-        source = args.input
-    else:
-        if not topo.road_channels:
-            raise ValueError(
-                f"{model.source}: the model has no road channels (no mount with 'road'); use --input or add tyres"
-            )
-        if not (args.speed > 0 and args.duration > 0 and args.dt > 0):
-            raise ValueError("--speed, --duration and --dt must be > 0")
-        dt = args.dt
-        n = int(round(args.duration / dt))
-        x, y = model.road_channel_positions()
-        with jax.enable_x64(True):
-            u = np.asarray(
-                road_mod.iso8608_channels(
-                    jax.random.PRNGKey(args.seed),
-                    args.road,
-                    args.speed / 3.6,
-                    dt,
-                    n,
-                    x,
-                    y,
-                    options=road_mod.Iso8608Options(track_width=args.track_width),
-                )
-            )
-        t = dt * np.arange(n + 1)
-        source = f"ISO 8608 class {args.road}, {args.speed:g} km/h, seed {args.seed}"
+    t, u, dt, source = _simulation_road(args, model)
     if args.controller != "passive" and not topo.semi_active:
         raise ValueError(f"--controller {args.controller}: the model has no semi-active dampers")
     ctrl = control.BY_NAME[args.controller]
@@ -275,44 +244,13 @@ def _simulate(args) -> int:
     )
     names = list(names)
     stops = stop_contacts(model, names, y, dt)
-    if args.outputs:
-        wanted = [o.strip() for o in args.outputs.split(",") if o.strip()]
-        for w in wanted:
-            if w not in names:
-                raise ValueError(f"--outputs: unknown channel '{w}' (e.g. {', '.join(names[:6])}, ...)")
-        cols = [names.index(w) for w in wanted]
-        names, y = wanted, y[:, cols]
-    if args.noise is not None:
-        rng = np.random.default_rng(args.seed)
-        rms = np.sqrt(np.mean(y**2, axis=0))
-        y = y + rng.normal(size=y.shape) * (rms / 10 ** (args.noise / 20))[None, :]
+    names, y = _chosen_outputs(args, names, y)
     if args.out:
         write_csv(args.out, ["t"] + [f"road.{c}" for c in topo.road_channels] + names, np.column_stack([t, u, y]))
         print(f"wrote {args.out}", file=sys.stderr)
-    # a comfort summary for each point's vertical acceleration
-    filt = comfort.design_discrete("Wk", dt)
-    summary = []
-    for name in names:
-        if name.endswith(".az"):
-            with jax.enable_x64(True):
-                aw = np.asarray(comfort.filter_signal(filt, y[:, names.index(name)]))
-            rms = float(np.sqrt(np.mean(aw**2)))
-            summary.append((name, rms, float(np.asarray(comfort.vdv(aw, dt))), comfort.comfort_reaction(rms), aw))
+    summary = _comfort_summary(names, y, dt)
     if args.plot:
-        from .plot import time_figure
-
-        if not summary:
-            raise ValueError("--plot: no point acceleration (<point>.az) among the outputs to plot")
-        pick = next((s for s in summary if s[0] == "driver_seat.az"), summary[0])
-        name, rms, v, label, aw = pick
-        damper_strokes = [f"{topo.mount_names[s.mount]}.stroke{'xyz'[s.axis]}" for s in topo.semi_active]
-        strokes = {n: y[:, names.index(n)] for n in damper_strokes if n in names}
-        title = (
-            f"{model.source}: {source}, {args.controller}\n"
-            f"{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
-        )
-        time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
-        print(f"wrote {args.plot}", file=sys.stderr)
+        _plot_simulation(args, model, source, t, names, y, summary)
     if args.json:
         report = {
             "model": model.source,
@@ -325,19 +263,117 @@ def _simulate(args) -> int:
         }
         print(json.dumps(report, indent=1))
     else:
-        print(f"# {model.source}: {source}, {t[-1] - t[0]:g} s at dt = {dt:g} s, controller {args.controller}")
-        print(f"{'channel':<24} {'Wk rms [m/s2]':>14} {'VDV [m/s1.75]':>14}  ISO 2631-1 comfort")
-        for name, rms, v, label, _ in summary:
-            print(f"{name:<24} {rms:14.4f} {v:14.4f}  {label}")
-        if stops:
-            head = f"{'bump stop':<24} {'contact [s]':>12} {'contact [%]':>12} {'max penetration [mm]':>21}"
-            print(f"\n{head} {'peak force [kN]':>16}")
-            for st in stops:
-                print(
-                    f"{st['mount']:<24} {st['contact_s']:12.2f} {100 * st['contact_fraction']:12.1f} "
-                    f"{1e3 * st['max_penetration']:21.1f} {1e-3 * st['peak_force']:16.2f}"
-                )
+        _print_simulation(args, model, source, t, dt, summary, stops)
     return 0
+
+
+def _simulation_road(args, model):
+    """``(t, u, dt, source)``: the road of ``vehjax simulate``, read from ``--input`` or generated
+    (ISO 8608 ``--road`` at ``--speed``), with the time step and a description of its source."""
+    import jax
+
+    from . import road as road_mod
+    from .data import read_road_input
+
+    topo = model.topology
+    if args.input:
+        t, u = read_road_input(args.input, topo.road_channels)
+        dt = float((t[-1] - t[0]) / (len(t) - 1))
+        return t, u, dt, args.input
+    if not topo.road_channels:
+        raise ValueError(
+            f"{model.source}: the model has no road channels (no mount with 'road'); use --input or add tyres"
+        )
+    if not (args.speed > 0 and args.duration > 0 and args.dt > 0):
+        raise ValueError("--speed, --duration and --dt must be > 0")
+    dt = args.dt
+    n = int(round(args.duration / dt))
+    x, y = model.road_channel_positions()
+    with jax.enable_x64(True):
+        u = np.asarray(
+            road_mod.iso8608_channels(
+                jax.random.PRNGKey(args.seed),
+                args.road,
+                args.speed / 3.6,
+                dt,
+                n,
+                x,
+                y,
+                options=road_mod.Iso8608Options(track_width=args.track_width),
+            )
+        )
+    t = dt * np.arange(n + 1)
+    return t, u, dt, f"ISO 8608 class {args.road}, {args.speed:g} km/h, seed {args.seed}"
+
+
+def _chosen_outputs(args, names: list[str], y: np.ndarray):
+    """``(names, y)``: the channels ``--outputs`` keeps (all without it), with ``--noise``'s white
+    measurement noise added."""
+    if args.outputs:
+        wanted = [o.strip() for o in args.outputs.split(",") if o.strip()]
+        for w in wanted:
+            if w not in names:
+                raise ValueError(f"--outputs: unknown channel '{w}' (e.g. {', '.join(names[:6])}, ...)")
+        cols = [names.index(w) for w in wanted]
+        names, y = wanted, y[:, cols]
+    if args.noise is not None:
+        rng = np.random.default_rng(args.seed)
+        rms = np.sqrt(np.mean(y**2, axis=0))
+        y = y + rng.normal(size=y.shape) * (rms / 10 ** (args.noise / 20))[None, :]
+    return names, y
+
+
+def _comfort_summary(names: list[str], y: np.ndarray, dt: float) -> list[tuple]:
+    """A comfort summary for each point's vertical acceleration: ``(channel, Wk r.m.s., VDV,
+    ISO 2631-1 comfort reaction, the Wk-weighted signal)``."""
+    import jax
+
+    from . import comfort
+
+    filt = comfort.design_discrete("Wk", dt)
+    summary = []
+    for name in names:
+        if name.endswith(".az"):
+            with jax.enable_x64(True):
+                aw = np.asarray(comfort.filter_signal(filt, y[:, names.index(name)]))
+            rms = float(np.sqrt(np.mean(aw**2)))
+            summary.append((name, rms, float(np.asarray(comfort.vdv(aw, dt))), comfort.comfort_reaction(rms), aw))
+    return summary
+
+
+def _plot_simulation(args, model, source: str, t, names: list[str], y, summary) -> None:
+    """``--plot``: the driver seat's (else the first) vertical acceleration, raw and Wk-weighted,
+    with the semi-active dampers' strokes."""
+    from .plot import time_figure
+
+    topo = model.topology
+    if not summary:
+        raise ValueError("--plot: no point acceleration (<point>.az) among the outputs to plot")
+    pick = next((s for s in summary if s[0] == "driver_seat.az"), summary[0])
+    name, rms, v, label, aw = pick
+    damper_strokes = [f"{topo.mount_names[s.mount]}.stroke{'xyz'[s.axis]}" for s in topo.semi_active]
+    strokes = {n: y[:, names.index(n)] for n in damper_strokes if n in names}
+    title = (
+        f"{model.source}: {source}, {args.controller}\n{name}: Wk rms {rms:.3f} m/s² ({label}), VDV {v:.2f} m/s^1.75"
+    )
+    time_figure(t, y[:, names.index(name)], aw, name, title, args.plot, extra=strokes or None)
+    print(f"wrote {args.plot}", file=sys.stderr)
+
+
+def _print_simulation(args, model, source: str, t, dt: float, summary, stops: list[dict]) -> None:
+    """The comfort table of a run and, for a model with bump stops, their contacts."""
+    print(f"# {model.source}: {source}, {t[-1] - t[0]:g} s at dt = {dt:g} s, controller {args.controller}")
+    print(f"{'channel':<24} {'Wk rms [m/s2]':>14} {'VDV [m/s1.75]':>14}  ISO 2631-1 comfort")
+    for name, rms, v, label, _ in summary:
+        print(f"{name:<24} {rms:14.4f} {v:14.4f}  {label}")
+    if stops:
+        head = f"{'bump stop':<24} {'contact [s]':>12} {'contact [%]':>12} {'max penetration [mm]':>21}"
+        print(f"\n{head} {'peak force [kN]':>16}")
+        for st in stops:
+            print(
+                f"{st['mount']:<24} {st['contact_s']:12.2f} {100 * st['contact_fraction']:12.1f} "
+                f"{1e3 * st['max_penetration']:21.1f} {1e-3 * st['peak_force']:16.2f}"
+            )
 
 
 def _fit(args) -> int:
@@ -407,17 +443,34 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vehjax", description="Vehicle rigid-body ride dynamics in JAX.")
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_matrices(sub)
+    _add_modes(sub)
+    _add_eom(sub)
+    _add_frf(sub)
+    _add_simulate(sub)
+    _add_psd(sub)
+    _add_fit(sub)
+    return parser
 
+
+def _add_matrices(sub) -> None:
+    """The ``vehjax matrices`` subcommand."""
     p = sub.add_parser("matrices", help="print the mass, damping and stiffness matrices")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
     p.add_argument("--json", action="store_true", help='print {"dofs", "M", "C", "K"} as JSON')
     p.set_defaults(run=_matrices)
 
+
+def _add_modes(sub) -> None:
+    """The ``vehjax modes`` subcommand."""
     p = sub.add_parser("modes", help="natural frequencies, damping and kinetic-energy shares")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
     p.add_argument("--json", action="store_true", help="print the modal results as JSON")
     p.set_defaults(run=_modes)
 
+
+def _add_eom(sub) -> None:
+    """The ``vehjax eom`` subcommand."""
     p = sub.add_parser("eom", help="print the equations of motion, one row per DOF, numeric or in symbols")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
     p.add_argument(
@@ -435,6 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(run=_eom)
 
+
+def _add_frf(sub) -> None:
+    """The ``vehjax frf`` subcommand."""
     p = sub.add_parser("frf", help="frequency response function from one input to one output")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
     p.add_argument("--from", dest="source", required=True, help="road.<channel>, <point>.f<x|y|z> or <body>.m<x|y|z>")
@@ -445,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument("--plot", metavar="FILE.png", help="write magnitude (dB) and phase plot")
     p.set_defaults(run=_frf)
 
+
+def _add_simulate(sub) -> None:
+    """The ``vehjax simulate`` subcommand."""
     from .control import BY_NAME
 
     p = sub.add_parser("simulate", help="time response over a random road or an input file")
@@ -470,6 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the comfort and bump-stop summary as JSON")
     p.set_defaults(run=_simulate)
 
+
+def _add_psd(sub) -> None:
+    """The ``vehjax psd`` subcommand."""
     p = sub.add_parser("psd", help="response PSDs on an ISO 8608 road and their ISO 2631-1 weighted r.m.s.")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file")
     p.add_argument("--road", metavar="CLASS", required=True, help="ISO 8608 road class A-H")
@@ -489,6 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="write the PSDs with the ISO 2631-1 weighting")
     p.set_defaults(run=_psd)
 
+
+def _add_fit(sub) -> None:
+    """The ``vehjax fit`` subcommand."""
     p = sub.add_parser("fit", help="fit mount/body parameters to measured responses (system identification)")
     p.add_argument("model", metavar="MODEL", help="preset name or TOML model file (its values are the starting point)")
     p.add_argument(
@@ -524,7 +589,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--plot", metavar="FILE.png", help="write measured vs initial and fitted responses")
     p.set_defaults(run=_fit)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

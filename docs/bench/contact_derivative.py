@@ -9,7 +9,7 @@ import time
 
 import jax
 
-import vehjax.simulate as sim
+import vehjax.simulate._contact as sim
 from envs.cabride import make_config
 from train import shac
 

@@ -1,7 +1,7 @@
 """SHAC's environment steps per second against the number of trucks per window: the quick
 profile's window (h = 40, CabRide-v0) at N trucks, forward, its value and gradient, and a whole
 training iteration (the window's backward pass, the actor's step and the critic's regression),
-best of 4, the repeats interleaved (``vehjax.bench.measure``).
+best of 4, the repeats interleaved (``bench.timing.measure``).
 
     python docs/bench/shac_batch_scaling.py [N ...]     (default 128 512 1024; docs/performance.md, "Learning")
 """
@@ -12,7 +12,7 @@ import jax
 
 from envs.cabride import make_config
 from train import shac
-from vehjax.bench import measure
+from bench.timing import measure
 
 
 def timings(n: int) -> tuple[int, dict[str, float]]:

@@ -87,6 +87,32 @@ def fit_batch(
     :class:`~vehjax.sysid.results.FitResult` per dataset."""
     opts = dataclasses.replace(options or FitOptions(), **settings)
     datasets = list(datasets)
+    models = _batch_models(model, datasets, opts)
+    loaded = [load_data(d, m) for d, m in zip(datasets, models)]
+    names = select(models[0], free)
+    problems = [least_squares(m, names, d, opts.bounds) for m, d in zip(models, loaded)]
+    spec = problems[0].spec
+    for d, pr in zip(loaded[1:], problems[1:]):
+        if pr.spec != spec or pr.arrays["measured"].shape != problems[0].arrays["measured"].shape:
+            raise ValueError(
+                f"{d.source}: a batch needs datasets of the same kind, channels, length and time "
+                f"step (or frequencies) as {loaded[0].source}"
+            )
+    starts = _starts(problems, len(names), opts)
+    st = _levenberg_marquardt(problems, starts, opts, progress, mesh)
+    results = []
+    for b, (mdl, d) in enumerate(zip(models, loaded)):
+        members = [k for k, (bb, _) in enumerate(starts) if bb == b]
+        best, note = _best_start(st, members, d)
+        res = _finish(mdl, problems[b], d, jax.tree.map(operator.itemgetter(best), st), opts.max_rse, note)
+        res.starts = len(members)
+        results.append(res)
+    return results
+
+
+def _batch_models(model, datasets: list, opts: FitOptions) -> list[Model]:
+    """The model of each dataset (``model`` repeated, or one per dataset), the batch and the
+    options checked."""
     if not datasets:
         raise ValueError("no datasets to fit")
     models = list(model) if isinstance(model, (list, tuple)) else [model] * len(datasets)
@@ -101,18 +127,14 @@ def fit_batch(
         raise ValueError(f"n_starts must be an integer >= 1, got {opts.n_starts!r}")
     if not opts.spread > 1:
         raise ValueError(f"spread must be > 1, got {opts.spread}")
-    loaded = [load_data(d, m) for d, m in zip(datasets, models)]
-    names = select(models[0], free)
-    problems = [least_squares(m, names, d, opts.bounds) for m, d in zip(models, loaded)]
-    spec = problems[0].spec
-    for d, pr in zip(loaded[1:], problems[1:]):
-        if pr.spec != spec or pr.arrays["measured"].shape != problems[0].arrays["measured"].shape:
-            raise ValueError(
-                f"{d.source}: a batch needs datasets of the same kind, channels, length and time "
-                f"step (or frequencies) as {loaded[0].source}"
-            )
+    return models
+
+
+def _starts(problems: list[LeastSquares], n_params: int, opts: FitOptions) -> list[tuple]:
+    """``(dataset, z0)`` per batch member: each dataset's model values, then ``n_starts - 1``
+    random starts, log-uniform within a factor ``spread`` of them and inside the bounds."""
     rng = np.random.default_rng(opts.seed)
-    code = np.asarray(spec.bound_code)
+    code = np.asarray(problems[0].spec.bound_code)
     starts = []  # (dataset, z0) per batch member
     for b, pr in enumerate(problems):
         llo, lhi = np.asarray(pr.arrays["lo"]), np.asarray(pr.arrays["hi"])
@@ -122,8 +144,16 @@ def fit_batch(
             lo_s = np.maximum(logp0 - np.log(opts.spread), np.where(np.isfinite(llo), llo, -np.inf))
             hi_s = np.minimum(logp0 + np.log(opts.spread), np.where(np.isfinite(lhi), lhi, np.inf))
             span = hi_s - lo_s
-            logp = lo_s + span * (0.02 + 0.96 * rng.uniform(size=len(names)))
+            logp = lo_s + span * (0.02 + 0.96 * rng.uniform(size=n_params))
             starts.append((b, z_from_log(code, logp, llo, lhi)))
+    return starts
+
+
+def _levenberg_marquardt(problems: list[LeastSquares], starts: list[tuple], opts: FitOptions, progress, mesh):
+    """Levenberg–Marquardt on every batch member at once (one member unbatched; several vmapped and
+    sharded over ``mesh``) until all are done or ``max_iter``; the final states, gathered, NumPy,
+    with a leading member axis."""
+    spec = problems[0].spec
     m = int(np.prod(problems[0].arrays["measured"].shape)) * (2 if spec.kind == "frf" else 1)
     tol = lm.Tolerances(float(opts.xtol), float(opts.ftol), float(opts.gtol))
     with jax.enable_x64(True):
@@ -153,32 +183,31 @@ def fit_batch(
             if done.all():
                 break
             it += 1
-        st = jax.tree.map(lambda x: np.asarray(x)[None], state) if single else sharding.gather(state, n_members)
-    results = []
-    for b, (mdl, d) in enumerate(zip(models, loaded)):
-        members = [k for k, (bb, _) in enumerate(starts) if bb == b]
-        costs = np.array([st.cost[k] for k in members])
-        ok = [k for k in members if st.converged[k]]
-        pool = ok if ok else members
-        best = min(pool, key=lambda k: st.cost[k])
-        if not np.isfinite(st.cost[best]):
-            raise ValueError(
-                f"{d.source}: the model's response at the starting values is not finite (e.g. "
-                "an FRF at a frequency where a rigid-body mode responds without bound)"
+        return jax.tree.map(lambda x: np.asarray(x)[None], state) if single else sharding.gather(state, n_members)
+
+
+def _best_start(st: lm.LMState, members: list[int], data) -> tuple[int, list]:
+    """``(best, notes)``: the member of a dataset's starts with the least cost among those that
+    converged (among all if none did), and a note where some starts stopped in local minima."""
+    costs = np.array([st.cost[k] for k in members])
+    ok = [k for k in members if st.converged[k]]
+    pool = ok if ok else members
+    best = min(pool, key=lambda k: st.cost[k])
+    if not np.isfinite(st.cost[best]):
+        raise ValueError(
+            f"{data.source}: the model's response at the starting values is not finite (e.g. "
+            "an FRF at a frequency where a rigid-body mode responds without bound)"
+        )
+    note = []
+    if len(members) > 1:
+        reached = [k for k in members if st.cost[k] <= st.cost[best] * (1 + 1e-6) + 1e-12]
+        if len(reached) < len(members):
+            note.append(
+                f"multi-start: {len(reached)} of {len(members)} starts reached the best cost "
+                f"{st.cost[best]:.6g}; the others stopped at higher costs (up to {np.max(costs):.6g}): "
+                "local minima"
             )
-        note = []
-        if len(members) > 1:
-            reached = [k for k in members if st.cost[k] <= st.cost[best] * (1 + 1e-6) + 1e-12]
-            if len(reached) < len(members):
-                note.append(
-                    f"multi-start: {len(reached)} of {len(members)} starts reached the best cost "
-                    f"{st.cost[best]:.6g}; the others stopped at higher costs (up to {np.max(costs):.6g}): "
-                    "local minima"
-                )
-        res = _finish(mdl, problems[b], d, jax.tree.map(operator.itemgetter(best), st), opts.max_rse, note)
-        res.starts = len(members)
-        results.append(res)
-    return results
+    return best, note
 
 
 def _stack(trees):
@@ -192,15 +221,7 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
     lo, hi, why = ls.bounds
     z, r, J = best.z, best.r, best.J
     n_iter, converged = int(best.n_iter) - 1, bool(best.converged)
-    code = np.asarray(spec.bound_code)
-    llo, lhi = np.asarray(ls.arrays["lo"]), np.asarray(ls.arrays["hi"])
-    with jax.enable_x64(True):
-        logp = np.asarray(log_values(code, jnp.asarray(z), jnp.asarray(llo), jnp.asarray(lhi)))
-    value = np.clip(p0 * np.exp(logp - np.log(p0)), lo, hi)  # exactly the start where a parameter did not move
-    dlog = dlog_dz(code, z, llo, lhi)
-    # a parameter pressed against a bound, where the logistic map has gone flat: no statistics
-    pinned = (code != 0) & (np.abs(dlog) <= 1e-9 * np.where(code == 1, lhi - llo, 1.0))
-    J_theta = np.where(pinned[None, :], 0.0, J / np.where(pinned, 1.0, dlog)[None, :])
+    value, pinned, J_theta = _fitted_values(ls, z, J)
     n_ch = len(data.channels)
     if spec.kind == "time":
         ch_of_r = np.tile(np.arange(n_ch), len(data.t))
@@ -212,19 +233,66 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
         ci = np.column_stack([value * np.exp(-Z95 * se_log), value * np.exp(Z95 * se_log)])
     ci[lost] = np.nan
     stderr[lost] = np.inf
-    # per-channel NRMSE: the residuals are already divided by each channel's measured r.m.s.
-    if spec.kind == "time":
-        rr = r.reshape(len(data.t), n_ch)
-        nrmse = np.sqrt(np.mean(rr**2, axis=0))
-    else:
-        nf = len(data.f_hz)
-        re, im = r[: nf * n_ch].reshape(nf, n_ch), r[nf * n_ch :].reshape(nf, n_ch)
-        nrmse = np.sqrt(np.mean(re**2 + im**2, axis=0))
     warnings = []
     if not converged:
         warnings.append(
             f"not converged after {n_iter} iterations: the values are the best found, the uncertainties may be wrong"
         )
+    warnings += _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null)
+    warnings += _bound_warnings(names, value, lo, hi, why)
+    warnings += _correlated_residuals_warnings(spec, data, r)
+    warnings += notes
+    fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
+    return FitResult(
+        names=tuple(names),
+        initial=np.asarray(p0, float),
+        value=value,
+        stderr=stderr,
+        ci95=ci,
+        correlation=corr,
+        nrmse={c: float(v) for c, v in zip(data.channels, _nrmse(spec, data, r))},
+        iterations=int(n_iter),
+        converged=bool(converged),
+        warnings=warnings,
+        cost=float(0.5 * r @ r),
+        model=fitted,
+        data=data,
+    )
+
+
+def _fitted_values(ls: LeastSquares, z, J):
+    """``(value, pinned, J_theta)``: the parameters at the optimum ``z`` (in their units, within
+    their bounds), which of them are pinned against a bound, and the residuals' Jacobian ``J``
+    with respect to their logarithms (zero for the pinned ones)."""
+    spec, p0 = ls.spec, ls.p0
+    lo, hi, _ = ls.bounds
+    code = np.asarray(spec.bound_code)
+    llo, lhi = np.asarray(ls.arrays["lo"]), np.asarray(ls.arrays["hi"])
+    with jax.enable_x64(True):
+        logp = np.asarray(log_values(code, jnp.asarray(z), jnp.asarray(llo), jnp.asarray(lhi)))
+    value = np.clip(p0 * np.exp(logp - np.log(p0)), lo, hi)  # exactly the start where a parameter did not move
+    dlog = dlog_dz(code, z, llo, lhi)
+    # a parameter pressed against a bound, where the logistic map has gone flat: no statistics
+    pinned = (code != 0) & (np.abs(dlog) <= 1e-9 * np.where(code == 1, lhi - llo, 1.0))
+    J_theta = np.where(pinned[None, :], 0.0, J / np.where(pinned, 1.0, dlog)[None, :])
+    return value, pinned, J_theta
+
+
+def _nrmse(spec, data, r):
+    """Per-channel NRMSE: the residuals are already divided by each channel's measured r.m.s."""
+    n_ch = len(data.channels)
+    if spec.kind == "time":
+        rr = r.reshape(len(data.t), n_ch)
+        return np.sqrt(np.mean(rr**2, axis=0))
+    nf = len(data.f_hz)
+    re, im = r[: nf * n_ch].reshape(nf, n_ch), r[nf * n_ch :].reshape(nf, n_ch)
+    return np.sqrt(np.mean(re**2 + im**2, axis=0))
+
+
+def _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null) -> list[str]:
+    """A warning for each parameter the data do not identify (pinned ones excepted: they are
+    reported with their bound)."""
+    warnings = []
     for k, n in enumerate(names):
         if pinned[k]:
             continue  # reported with its bound below
@@ -261,6 +329,12 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
                 f"not identifiable: '{n}': relative standard error {100 * se_log[k]:.0f} % (95 "
                 f"% interval [{ci[k, 0]:.4g}, {ci[k, 1]:.4g}]); the data barely constrain it"
             )
+    return warnings
+
+
+def _bound_warnings(names, value, lo, hi, why) -> list[str]:
+    """A warning for each parameter that ended at one of its bounds."""
+    warnings = []
     for k, n in enumerate(names):
         at_lo = lo[k] > 0 and value[k] <= lo[k] * (1 + 1e-4)
         at_hi = np.isfinite(hi[k]) and value[k] >= hi[k] * (1 - 1e-4)
@@ -269,30 +343,22 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
                 f"'{n}' ended at its {'lower' if at_lo else 'upper'} bound {lo[k] if at_lo else hi[k]:g} "
                 f"({why[k]}): the best fit may lie beyond it"
             )
-    if spec.kind == "time" and len(data.t) > 20:
-        rr = r.reshape(len(data.t), n_ch)
-        rho1 = np.sum(rr[1:] * rr[:-1], axis=0) / np.maximum(np.sum(rr**2, axis=0), 1e-300)
-        worst = int(np.argmax(rho1))
-        if rho1[worst] > 0.5:
-            warnings.append(
-                f"residuals are correlated in time (lag-1 autocorrelation {rho1[worst]:.2f} in "
-                f"'{data.channels[worst]}'): the model does not reproduce the data to the noise "
-                "level, so the intervals are too narrow"
-            )
-    warnings += notes
-    fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
-    return FitResult(
-        names=tuple(names),
-        initial=np.asarray(p0, float),
-        value=value,
-        stderr=stderr,
-        ci95=ci,
-        correlation=corr,
-        nrmse={c: float(v) for c, v in zip(data.channels, nrmse)},
-        iterations=int(n_iter),
-        converged=bool(converged),
-        warnings=warnings,
-        cost=float(0.5 * r @ r),
-        model=fitted,
-        data=data,
-    )
+    return warnings
+
+
+def _correlated_residuals_warnings(spec, data, r) -> list[str]:
+    """A warning where a time-domain fit's residuals are correlated in time (lag-1
+    autocorrelation above 0.5 in a channel): the model does not reach the noise level."""
+    if not (spec.kind == "time" and len(data.t) > 20):
+        return []
+    n_ch = len(data.channels)
+    rr = r.reshape(len(data.t), n_ch)
+    rho1 = np.sum(rr[1:] * rr[:-1], axis=0) / np.maximum(np.sum(rr**2, axis=0), 1e-300)
+    worst = int(np.argmax(rho1))
+    if rho1[worst] > 0.5:
+        return [
+            f"residuals are correlated in time (lag-1 autocorrelation {rho1[worst]:.2f} in "
+            f"'{data.channels[worst]}'): the model does not reproduce the data to the noise "
+            "level, so the intervals are too narrow"
+        ]
+    return []
