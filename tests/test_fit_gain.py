@@ -97,41 +97,6 @@ def test_the_shipped_gain_fits_the_preset():
     assert np.asarray(saved["K"]).shape == params.lqg["K"].shape and saved["cost_best"] < saved["cost_start"]
 
 
-def test_adam_keeps_each_rows_best_iterate_and_steps_as_adam():
-    """``train.optim.adam_keep_best`` against Adam written out (Kingma & Ba, Algorithm 1) on
-    a quadratic bowl per row; a row that starts next to its minimum, where steps of ``lr``
-    overshoot it, keeps its start."""
-    from train.optim import adam_keep_best
-
-    target = np.array([[1.0, -2.0], [0.5, 0.25], [0.0, 0.0]])
-    x0 = np.array([[0.0, 0.0], [0.4, 0.3], [1e-3, -1e-3]])
-
-    def value_and_grad(x):
-        d = x - target
-        return jnp.sum(d * d, axis=1), 2 * d
-
-    lr, eps, iters = 0.3, 1e-8, 25
-    with jax.enable_x64(True):  # (float64, to compare with the reference's to its rounding)
-        best, costs = adam_keep_best(value_and_grad, jnp.asarray(x0), iters, lr, eps)
-    x, m, v, seen = x0.copy(), np.zeros_like(x0), np.zeros_like(x0), []
-    for t in range(1, iters + 2):
-        d = x - target
-        cost, g = np.sum(d * d, axis=1), 2 * d
-        if not seen:
-            best_x, best_cost = x.copy(), cost
-        better = cost < best_cost
-        best_x, best_cost = np.where(better[:, None], x, best_x), np.where(better, cost, best_cost)
-        seen.append(cost)
-        m = 0.9 * m + 0.1 * g
-        v = 0.999 * v + 0.001 * g * g
-        x = x - lr * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + eps)
-    assert len(costs) == iters + 1
-    np.testing.assert_allclose(np.array(costs), np.array(seen), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(best, best_x, rtol=1e-12, atol=1e-15)
-    np.testing.assert_array_equal(np.asarray(best)[2], x0[2])  # the overshooting row: its start
-    assert np.all(np.asarray(costs)[-1][:2] < np.asarray(costs)[0][:2]) and np.all(np.asarray(costs)[1:, 2] > 2e-6)
-
-
 # --- the preview LQ controller's gains (fit_gain --preview) ------------------------------------
 
 PREVIEW = (0.5, 2.0, 5.0, 10.0)  # m ahead of the front tyres

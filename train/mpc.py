@@ -3,8 +3,9 @@ r"""The causal reference: receding-horizon optimisation through the simulator (M
 Certainty-equivalent model-predictive control of the damper commands, a residual on a base
 controller (the environment's ``action="lqg_residual"``: the LQG with its Kalman filter, so a zero
 plan is that controller). Every ``every`` steps, from the simulator's true state at t_k, a plan of
-``horizon`` residuals :math:`\delta_{k..k+H-1}` is optimised by Adam (optax; ``iters`` steps of
-size ``lr``, the gradient through the simulator, the filter and the clips) on the predicted cost
+``horizon`` residuals :math:`\delta_{k..k+H-1}` is optimised by Adam (:func:`train.optim.keep_best_adam`;
+``iters`` steps of size ``lr``, the gradient through the simulator, the filter and the clips) on the
+predicted cost
 
 .. math:: J_k(\delta) = -\frac{1}{H+T}\sum_{j=0}^{H+T-1} r_{k+j}(\delta),
 
@@ -49,7 +50,7 @@ from vehjax import simulate
 from vehjax.extras import needs_extra
 
 with needs_extra("train", "the MPC controller needs optax"):
-    import optax
+    from . import optim
 
 
 class MpcSettings(NamedTuple):
@@ -171,20 +172,13 @@ def replan(spec, model, obs, state, start, settings: MpcSettings):
     cost = lambda p: plan_cost(spec, model, obs, state, bound(p), settings.tail, settings.rear_road, settings.estimated)  # noqa: E731
     value_grad = jax.value_and_grad(cost)
     zero = jnp.zeros_like(start)
+    optimiser = optim.keep_best_adam(settings.lr)
 
-    optimiser = optax.adam(settings.lr)
+    def adam(kept, _):
+        return optimiser.step(kept, *value_grad(kept.x)), None
 
-    def adam(carry, _):
-        p, opt_state, best_p, best_c = carry
-        c, g = value_grad(p)
-        better = c < best_c
-        best_p, best_c = jnp.where(better, p, best_p), jnp.where(better, c, best_c)
-        updates, opt_state = optimiser.update(g, opt_state)
-        return (optax.apply_updates(p, updates), opt_state, best_p, best_c), None
-
-    carry = (start, optimiser.init(start), zero, cost(zero))
-    (p, _, best_p, best_c), _ = jax.lax.scan(adam, carry, None, length=settings.iters)
-    return bound(jnp.where(cost(p) < best_c, p, best_p))
+    kept, _ = jax.lax.scan(adam, optimiser.init(start, zero, cost(zero)), None, length=settings.iters)
+    return bound(optimiser.offer(kept, cost(kept.x)).best_x)
 
 
 def episode(spec: core.EnvSpec, params: core.EnvParams, obs, state, settings: MpcSettings = DEFAULT, model=None):
