@@ -96,6 +96,8 @@ def key(config: core.CabRideConfig, seeds, roster: dict | None = None) -> dict:
     """What a kept bound is for: the plain config, the model file's content hash, the seeds and the
     roster's sources (:func:`roster_files`)."""
     plain = dataclasses.asdict(plain_config(config))
+    if plain["road"] == core.DEFAULT_ROAD:  # (the road protocol's field, at its default: the keys kept before it)
+        del plain["road"]
     return {
         "config": plain,
         "model_sha256": model_sha256(config.model),
