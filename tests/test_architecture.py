@@ -152,15 +152,18 @@ def test_private_name_pattern_catches_the_old_uses():
 
 
 def test_layers_import_downwards():
-    """The library imports nothing of the environments or training; the environments nothing of
-    training; nothing imports the training script ``train.__main__``."""
+    """The library imports nothing of the environments, training or the benchmark (but its entry
+    point); the environments nothing of training; the benchmark's own rows nothing of either;
+    nothing imports the training script ``train.__main__``."""
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
     assert "envs.core" in graph["train.evaluate"] and "vehjax.simulate" in graph["vehjax.control"]
     assert [name for name, deps in graph.items() if "train.__main__" in deps] == []
     for name, deps in graph.items():
         top = name.split(".")[0]
-        above = {"vehjax": ("envs", "train"), "envs": ("train",), "train": ()}[top]
+        above = {"vehjax": ("envs", "train", "bench"), "envs": ("train",), "train": (), "bench": ("envs", "train")}[top]
+        if name == "vehjax.bench":  # (the entry point python -m vehjax.bench, forwarding to the bench package)
+            above = ("envs", "train")
         assert not {d for d in deps if d.split(".")[0] in above}, name
 
 

@@ -39,7 +39,6 @@ COVERED = {
     ("train/ppo.py", "_road_scaled_reward_class"): "called by make_env, after its",
     ("train/ppo.py", "make_algo"): "its env is make_env's SB3 VecEnv",
     ("train/ppo.py", "imitate"): "its algo is an SB3 model (SB3 needs torch)",
-    ("train/sb3_policy.py", "from_sb3"): "its algo is an SB3 model",
 }
 
 

@@ -198,7 +198,7 @@ def test_fit_gain_cost_and_gradient_are_the_figures_before(linear_truck):
 
 @pytest.mark.parametrize("algo_name", ["ppo", "sac"])
 def test_sb3_policy_in_jax_acts_as_sb3_predict(algo_name, tmp_path):
-    """``train.sb3_policy.from_sb3``: the same actions as ``predict(normalize_obs(obs),
+    """``train.networks.from_sb3``: the same actions as ``predict(normalize_obs(obs),
     deterministic=True)`` on random observations (normalisation statistics made non-trivial), and
     the same episodes as stepping the environment with SB3's own predict in a Python loop."""
     from stable_baselines3 import PPO, SAC
@@ -207,7 +207,7 @@ def test_sb3_policy_in_jax_acts_as_sb3_predict(algo_name, tmp_path):
     from envs.sb3 import CabRideVecEnv
     from train import policy_files
     from train.evaluate import Controller, run
-    from train.sb3_policy import from_sb3
+    from train.networks import from_sb3
 
     spec, params, roads = (*core.make_cached(SHORT)[1:], roads_by_seed(SHORT, [1000, 1001]))
     venv = VecNormalize(CabRideVecEnv(num_envs=2, duration=0.5))
@@ -246,7 +246,7 @@ def test_from_sb3_refuses_what_it_cannot_run():
     from stable_baselines3 import PPO
 
     from envs.sb3 import CabRideVecEnv
-    from train.sb3_policy import from_sb3
+    from train.networks import from_sb3
 
     algo = PPO(
         "MlpPolicy",

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from envs.cabride import make_config
-from train import shac
+from train import networks, shac
 
-SETTINGS = dict(
-    shac.PROFILES["quick"],
+SETTINGS = shac.PROFILES["quick"].replace(
     iterations=4,
     num_envs=3,
     horizon=10,
@@ -23,8 +22,8 @@ SETTINGS = dict(
     eval_roads=2,
     critic_iters=2,
     critic_minibatches=2,
+    env={},
 )
-SETTINGS.pop("env")
 # two-tenths of a second of the profiles' environment (the LQG at its design, not the fitted gain),
 # on truck48 without its stops: the trainer is the subject, and the stop-free step traces and
 # compiles faster (the gradient through the stops is checked in test_bumpstop_sim)
@@ -71,8 +70,8 @@ def test_window_gradient_matches_finite_differences(trainer):
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
     n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
     # a non-zero actor (the initial one has a zero output layer, which hides the hidden layers' gradient)
-    actor = shac.mlp_init(k1, (n_obs, 16, 16, n_act), last_scale=0.3)
-    ts = ts._replace(target=shac.mlp_init(k2, (n_obs, 16, 16, 1)))
+    actor = networks.mlp_init(k1, (n_obs, 16, 16, n_act), last_scale=0.3)
+    ts = ts._replace(target=networks.mlp_init(k2, (n_obs, 16, 16, 1)))
     loss = jax.jit(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0])
     grad = jax.jit(jax.grad(lambda a: trainer.actor_loss(a, trainer.params, stats, ts)[0]))(actor)
     leaves, tree = jax.tree_util.tree_flatten(actor)
@@ -92,18 +91,18 @@ def test_window_gradient_matches_finite_differences(trainer):
 def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     from stable_baselines3 import PPO
 
-    from train.sb3_policy import from_sb3
+    from train.networks import from_sb3
 
     ts, stats = trainer.init(0)
     key = jax.random.PRNGKey(2)
     n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
-    actor = shac.mlp_init(key, (n_obs, 16, 16, n_act), last_scale=1.0)
-    stats = shac.ObsStats(stats.mean, stats.var * 3.0 + 0.1)
+    actor = networks.mlp_init(key, (n_obs, 16, 16, n_act), last_scale=1.0)
+    stats = networks.ObsStats(stats.mean, stats.var * 3.0 + 0.1)
     shac.save_sb3(tmp_path, trainer.spec, actor, ts.critic, stats, 0.99, (16, 16), 60)
     algo = PPO.load(str(tmp_path / "policy.zip"), device="cpu")
     norm = pickle.loads((tmp_path / "vecnormalize.pkl").read_bytes())
     obs = np.asarray(jax.random.normal(key, (64, n_obs)) * 3.0, np.float32)
-    mine = np.asarray(jax.vmap(lambda o: shac.act((stats, actor), o, (), None)[0])(jnp.asarray(obs)))
+    mine = np.asarray(jax.vmap(lambda o: networks.act((stats, actor), o, (), None)[0])(jnp.asarray(obs)))
     theirs, _ = algo.predict(norm.normalize_obs(obs), deterministic=True)
     assert np.abs(mine).max() > 0.1 and (np.abs(mine) == 1.0).any()  # the clip is exercised, as are the insides
     np.testing.assert_allclose(theirs, mine, atol=2e-6)
@@ -111,15 +110,15 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     import torch
 
     v = algo.policy.predict_values(torch.as_tensor(norm.normalize_obs(obs))).detach().numpy()[:, 0]
-    np.testing.assert_allclose(v, np.asarray(shac.value(ts.critic, stats, jnp.asarray(obs))), rtol=1e-5, atol=1e-5)
-    policy, params = from_sb3(algo, norm)
-    np.testing.assert_allclose(np.asarray(jax.vmap(lambda o: policy(params, o, (), None)[0])(obs)), mine, atol=2e-6)
+    np.testing.assert_allclose(v, np.asarray(networks.value(ts.critic, stats, jnp.asarray(obs))), rtol=1e-5, atol=1e-5)
+    policy, params = from_sb3(algo, norm)  # (train.evaluate's reading: the same networks, the same normaliser)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda o: policy(params, o, (), None)[0])(obs)), mine)
     # python -m train --init-from: a fresh PPO of the same networks takes the policy and the statistics
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from envs.cabride import spaces_of
-    from train.__main__ import init_from
+    from train.ppo import init_from
 
     class Spaces(gym.Env):
         observation_space, action_space = spaces_of(trainer.spec)
@@ -145,7 +144,9 @@ def test_saved_policy_acts_as_the_jax_policy(trainer, config, tmp_path):
     scope = {}
     exec(snippet.replace('"runs/shac/', f'"{tmp_path}/'), scope)
     raw = jnp.asarray(scope["env"].get_original_obs()[0])  # the reset's observation, before normalising
-    np.testing.assert_allclose(scope["action"][0], np.asarray(shac.act((stats, actor), raw, (), None)[0]), atol=2e-6)
+    np.testing.assert_allclose(
+        scope["action"][0], np.asarray(networks.act((stats, actor), raw, (), None)[0]), atol=2e-6
+    )
 
 
 def _leaves(path):
@@ -184,7 +185,7 @@ def test_resume_continues_bit_for_bit(trainer, tmp_path):
 def test_privileged_critic_reads_the_true_state(config, tmp_path):
     from stable_baselines3 import PPO
 
-    settings = dict(SETTINGS, critic_obs="privileged", iterations=2)
+    settings = SETTINGS.replace(critic_obs="privileged", iterations=2)
     trainer = shac.Trainer(make_config(**config), settings)
     ts, stats = trainer.init(0)
     ts, _ = trainer.step(ts, stats)
@@ -201,15 +202,34 @@ def test_privileged_critic_reads_the_true_state(config, tmp_path):
     algo = PPO.load(str(tmp_path / "policy.zip"), device="cpu")
     assert algo.observation_space.shape == (trainer.spec.obs_size,)
     with pytest.raises(ValueError, match="critic_obs"):
-        shac.Trainer(make_config(**config), dict(SETTINGS, critic_obs="true"))
-    # a checkpoint of another version's state (one array fewer, as before the critic's statistics)
-    # is named, not read into the wrong arrays
+        shac.Trainer(make_config(**config), SETTINGS.replace(critic_obs="true"))
+    # the checkpoint is keyed by field: one of another version's state (a field renamed, missing or
+    # in another order, or a file of the positional format of before) is refused naming the field,
+    # never read into the wrong arrays
+    like = jax.eval_shape(lambda: trainer.init(0))
     with np.load(tmp_path / "checkpoint.npz") as data:
         arrays = {k: data[k] for k in data.files}
-    del arrays[max((k for k in arrays if k.startswith("leaf")), key=lambda k: int(k[4:]))]
-    np.savez(tmp_path / "old.npz", **arrays)
-    with pytest.raises(ValueError, match="old.npz: .* arrays where this trainer's state has"):
-        shac.load_checkpoint(tmp_path / "old.npz", trainer, jax.eval_shape(lambda: trainer.init(0)))
+    assert "['state'].critic_stats.mean" in arrays and "['best'][0][0]" in arrays and "extra" in arrays
+    ts, got_stats, best, extra = shac.load_checkpoint(tmp_path / "checkpoint.npz", trainer, like)
+    np.testing.assert_array_equal(ts.critic_stats.var, arrays["['state'].critic_stats.var"])
+    assert extra["env_steps"] == 2 * 3 * 10
+
+    def refused(entries: dict, match: str) -> None:
+        np.savez(tmp_path / "other.npz", **entries)
+        with pytest.raises(ValueError, match=match) as err:
+            shac.load_checkpoint(tmp_path / "other.npz", trainer, like)
+        assert "\n" not in str(err.value)
+
+    renamed = {k.replace(".critic_stats.", ".value_stats."): v for k, v in arrays.items()}
+    refused(renamed, r"other.npz: its field \['state'\].value_stats.mean is not this trainer's .*critic_stats.mean")
+    names = list(arrays)
+    i, j = names.index("['state'].critic[0][0]"), names.index("['state'].target[0][0]")
+    names[i], names[j] = names[j], names[i]  # (the same shapes: read by position they would swap silently)
+    refused({k: arrays[k] for k in names}, r"field \['state'\].target\[0\]\[0\] stands where .* has \['state'\].critic")
+    refused({k: v for k, v in arrays.items() if k != "['stats'].var"}, r"no field \['stats'\].var, which this")
+    refused({**arrays, "['stats'].var": arrays["['stats'].var"][:-1]}, r"field \['stats'\].var is float32\[")
+    positional = {f"leaf{n}": v for n, v in enumerate(v for k, v in arrays.items() if k != "extra")}
+    refused({"extra": arrays["extra"], **positional}, "written by an older vehjax: its arrays are stored by position")
 
 
 def test_cli_help_and_bad_horizon(capsys):
@@ -250,17 +270,17 @@ def test_init_from_a_run_then_the_critic_warms_up_alone(trainer, config, tmp_pat
     cfg = make_config(**config)
     key = jax.random.PRNGKey(7)
     n_obs, n_act = trainer.spec.obs_size, trainer.spec.n_dampers
-    actor = shac.mlp_init(key, (n_obs, 8, n_act), last_scale=0.5)
-    stats = shac.ObsStats(jnp.linspace(-0.1, 0.1, n_obs), jnp.linspace(0.5, 2.0, n_obs))
+    actor = networks.mlp_init(key, (n_obs, 8, n_act), last_scale=0.5)
+    stats = networks.ObsStats(jnp.linspace(-0.1, 0.1, n_obs), jnp.linspace(0.5, 2.0, n_obs))
     shac.save_sb3(tmp_path, trainer.spec, actor, None, stats, 0.99, (8,), 60)
     (tmp_path / "run.json").write_text(json.dumps({"env": dataclasses.asdict(cfg)}))
-    started = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path), critic_warmup=2))
-    assert started.settings["net"] == (8,)
+    started = shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path), critic_warmup=2))
+    assert started.settings.net == (8,)
     ts, got = started.init(0)
     obs = jax.random.normal(key, (32, n_obs)) * 2.0
     saved = LearnedPolicy(tmp_path / "policy.zip")
     theirs = jax.vmap(lambda o: saved.policy(saved.policy_params, o, (), None)[0])(obs)
-    mine = jax.vmap(lambda o: shac.act((got, ts.actor), o, (), None)[0])(obs)
+    mine = jax.vmap(lambda o: networks.act((got, ts.actor), o, (), None)[0])(obs)
     assert float(jnp.abs(mine).max()) > 0.1
     np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), atol=2e-6)
     leaves = lambda t: [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]  # noqa: E731
@@ -272,27 +292,27 @@ def test_init_from_a_run_then_the_critic_warms_up_alone(trainer, config, tmp_pat
             assert any(moved) == (i == 2), (held, i)
         assert any(not np.array_equal(a, b) for a, b in zip(leaves(first.critic), leaves(ts.critic)))
     # resumed, the run's state comes from its checkpoint: the start is not read again (it may be gone)
-    resumed = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path / "gone"), net=(8,)), resume=True)
-    assert resumed.start is None and resumed.settings["net"] == (8,)
+    resumed = shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path / "gone"), net=(8,)), resume=True)
+    assert resumed.start is None and resumed.settings.net == (8,)
     for key_, value_ in (("observation", "sensors"), ("residual_scale", 2.0)):
         (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), key_: value_}}))
         with pytest.raises(ValueError, match=f"--init-from {tmp_path}: it was trained with {key_}="):
-            shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path)))
+            shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path)))
     # a run of before residual_scale existed was trained at 1: refused where this environment has 2
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "residual_scale"}
     (tmp_path / "run.json").write_text(json.dumps({"env": old}))
     with pytest.raises(ValueError, match="trained with residual_scale=1.0, this environment has 2.0"):
-        shac.Trainer(dataclasses.replace(cfg, residual_scale=2.0), dict(SETTINGS, init_from=str(tmp_path)))
+        shac.Trainer(dataclasses.replace(cfg, residual_scale=2.0), SETTINGS.replace(init_from=str(tmp_path)))
     (tmp_path / "run.json").write_text(json.dumps({"env": {**dataclasses.asdict(cfg), "residual_scale": 2.0}}))
     # train.evaluate runs a policy with the residual's gain it was trained with
     assert LearnedPolicy(tmp_path / "policy.zip").controller(cfg).spec.config.residual_scale == 2.0
     with pytest.raises(ValueError, match="nothing/policy.npz: missing, and so is policy.zip"):
-        shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path / "nothing")))
+        shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path / "nothing")))
     # the start is read from the data-only files; where only SB3's pickled ones are, only if trusted
     (tmp_path / "run.json").write_text(json.dumps({"env": dataclasses.asdict(cfg)}))
     (tmp_path / "policy.npz").unlink()
     with pytest.raises(ValueError, match=f"--init-from {tmp_path}: {tmp_path}/policy.zip: refused: .*--trust-pickle"):
-        shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path)))
-    trusted = shac.Trainer(cfg, dict(SETTINGS, init_from=str(tmp_path), trust_pickle=True)).start
+        shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path)))
+    trusted = shac.Trainer(cfg, SETTINGS.replace(init_from=str(tmp_path), trust_pickle=True)).start
     for a, b in zip(jax.tree_util.tree_leaves(trusted), jax.tree_util.tree_leaves(started.start)):
         np.testing.assert_array_equal(a, b)

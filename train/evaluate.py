@@ -11,7 +11,7 @@ in :func:`envs.core.rollout` (one compiled scan per controller).
 The rows: ``policy``, when POLICY files are given (each a ``DIR/policy.zip`` of ``python -m
 train``, an SB3 policy with its VecNormalize statistics, read from their data-only files,
 ``--trust-pickle`` for SB3's pickled ones: :mod:`train.policy_files`, run in JAX by
-:func:`train.sb3_policy.from_sb3`, in an environment with the options of the ``run.json`` beside
+:func:`train.networks.from_sb3`, in an environment with the options of the ``run.json`` beside
 it; several files, one per training seed, of one environment: the row is their mean per road, with
 each seed's figures and their range), then every entry of :data:`train.registry.REGISTRY` in its
 order (the model file's passive setting, the tuned classical laws and LQG of ``--baselines``, the
@@ -76,9 +76,9 @@ from .common import (
     variant,
     variant_files,
 )
+from .networks import from_sb3
 from .policy_files import load
 from .registry import Controller, episode_arrays, mpc_episodes, run  # noqa: F401 - (evaluate's API too)
-from .sb3_policy import from_sb3
 
 REFERENCES = ("lqg_fitted", "passive_tuned")  # the rows every other is compared with (vs_<name>)
 COMPARED = ("score", "weighted_rms")  # the figures compared

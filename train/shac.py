@@ -33,9 +33,10 @@ random road (class and speed drawn as the environment draws them, road seeds ≥
 the jitted trainer. The episode's end is a truncation: the last window bootstraps from the critic.
 
 Policy. :math:`a = \mathrm{clip}(\mu_\theta(\bar o), -1, 1)` with :math:`\mu_\theta` an MLP (tanh
-hidden layers, linear output) on the normalised observation :math:`\bar o = \mathrm{clip}((o -
-m)/\sqrt{v + 10^{-8}}, \pm 10)` (Stable-Baselines3 ``VecNormalize``'s formula; m, v measured on
-one episode of every environment under the initial policy, then fixed). The output layer starts
+hidden layers, linear output; :mod:`train.networks`, the critic's alike) on the normalised
+observation :math:`\bar o = \mathrm{clip}((o - m)/\sqrt{v + 10^{-8}}, \pm 10)` (Stable-Baselines3
+``VecNormalize``'s formula; m, v measured on one episode of every environment under the initial
+policy, then fixed). The output layer starts
 at zero: with the profiles' ``action="lqg_residual"`` (the fitted LQG's command plus the policy's)
 training starts exactly at ``lqg_fitted`` (``init_from``: from a run's actor and statistics
 instead, :func:`load_start`; ``critic_warmup`` windows with the actor and its optimiser held first,
@@ -49,9 +50,13 @@ Saved (all in ``--out``): ``policy.zip``, a Stable-Baselines3 ``PPO`` with the s
 ``PPO.load`` takes it unchanged, and the same as data-only ``policy.npz`` and
 ``vecnormalize.npz`` (:mod:`train.policy_files`), which ``python -m train.evaluate
 DIR/policy.zip`` and PPO fine-tuning (``python -m train --init-from DIR``) read; ``checkpoint.npz`` (atomic, every
-``CHECKPOINT_EVERY`` iterations and on Ctrl-C; ``--resume`` continues bit for bit);
-``progress.csv``; ``run.json``; ``base_gain.json``, the residual's gain file, copied (run.json
-names the copy, relative to the run: :func:`train.common.keep_base_gain`).
+``CHECKPOINT_EVERY`` iterations and on Ctrl-C, its arrays keyed by field: :mod:`train.checkpoints`;
+``--resume`` continues bit for bit, on the run's settings and environment); ``progress.csv``;
+``run.json``; ``base_gain.json``, the residual's gain file, copied (run.json names the copy,
+relative to the run: :func:`train.common.keep_base_gain`).
+
+Settings: :class:`train.settings.ShacSettings` (:data:`PROFILES`), resolved from the command line
+as ``python -m train``'s are (:func:`train.settings.resolve`).
 """
 
 from __future__ import annotations
@@ -59,16 +64,14 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
-import math
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs import core
 from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
@@ -77,101 +80,55 @@ from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 from vehjax.extras import needs_extra
 
-from .common import (
-    VALIDATION_ROADS,
-    VALIDATION_SEEDS,
-    PlainProgress,
-    atomic_save,
-    fitted_gain_file,
-    fitted_weights,
-    keep_base_gain,
-    resolve_run_gain,
-    roads_by_seed,
-    validation_cost,
-    variant,
-)
+from . import checkpoints
+from .common import VALIDATION_ROADS, VALIDATION_SEEDS, PlainProgress, keep_base_gain, roads_by_seed, validation_cost
+from .networks import OBS_CLIP, OBS_EPS, ObsStats, act, from_sb3, mlp_init, to_sb3, value
+from .settings import Algorithm, Run, ShacSettings, resolve, run_record, write_record
 
 with needs_extra("train", "SHAC training needs optax"):
     import optax
 
-PROFILES = {
+_QUICK = ShacSettings(
     # quick: the README's figure (python -m train --algo shac), under 10 minutes on 2 cores
-    "quick": dict(
-        iterations=750,
-        num_envs=128,
-        horizon=40,
-        gamma=0.99,
-        lam=0.95,
-        actor_lr=1e-3,
-        critic_lr=1e-3,
-        lr_end=0.1,  # the learning rates decay linearly to this fraction
-        max_grad_norm=1.0,
-        critic_iters=16,
-        critic_minibatches=4,
-        target_alpha=0.2,
-        critic_obs="observation",  # the critic's input: the policy's observation, or "privileged" (the true state)
-        net=(64, 64),
-        eval_every=25,
-        eval_roads=VALIDATION_ROADS,
-        env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+    iterations=750,
+    num_envs=128,
+    horizon=40,
+    gamma=0.99,
+    lam=0.95,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+    lr_end=0.1,  # the learning rates decay linearly to this fraction
+    max_grad_norm=1.0,
+    critic_iters=16,
+    critic_minibatches=4,
+    target_alpha=0.2,
+    critic_obs="observation",  # the critic's input: the policy's observation, or "privileged" (the true state)
+    net=(64, 64),
+    eval_every=25,
+    eval_roads=VALIDATION_ROADS,
+    env={"observation": "estimated", "action": "lqg_residual", "lqg_gain": "fitted"},
+)
+PROFILES = {
+    "quick": _QUICK,
+    # full: the same with 5.3 times the environment steps, a wider network and more validation roads
+    "full": _QUICK.replace(
+        iterations=2000, num_envs=256, net=(128, 128), eval_every=50, eval_roads=2 * VALIDATION_ROADS
     ),
 }
-# full: the same with 5.3 times the environment steps, a wider network and more validation roads
-PROFILES["full"] = {
-    **PROFILES["quick"],
-    **dict(iterations=2000, num_envs=256, net=(128, 128), eval_every=50, eval_roads=2 * VALIDATION_ROADS),
-}
 CHECKPOINT_EVERY = 50  # iterations
-OBS_CLIP, OBS_EPS = 10.0, 1e-8  # VecNormalize's clip_obs (python -m train's) and epsilon
+CHECKPOINT = "checkpoint.npz"
 LOG_STD = -2.5  # the saved PPO's action log-std (python -m train's log_std_init), for fine-tuning
+ALGORITHM = Algorithm(
+    "shac",
+    PROFILES,
+    CHECKPOINT,
+    from_run=tuple(k for k in ShacSettings.names() if k != "env"),  # resumed: the run's settings, all of them
+    fixed=tuple(k for k in ShacSettings.names() if k != "env"),  # (another value given: an error)
+    run_identity=True,
+)
 
 
-# --- networks ------------------------------------------------------------------------------------
-
-
-def mlp_init(key, sizes, last_scale: float = 1.0):
-    """``[(W, b), …]`` of an MLP with layer sizes ``sizes`` (input first), orthogonal weights (gain
-    √2 for the hidden layers, ``last_scale`` for the output; 0 gives a zero output), zero biases
-    (Stable-Baselines3's initialisation)."""
-    layers = []
-    keys = jax.random.split(key, len(sizes) - 1)
-    for i, (k, n_in, n_out) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
-        gain = last_scale if i == len(sizes) - 2 else math.sqrt(2.0)
-        W = jax.nn.initializers.orthogonal(gain)(k, (n_in, n_out), jnp.float32) if gain else jnp.zeros((n_in, n_out))
-        layers.append((W.astype(jnp.float32), jnp.zeros(n_out, jnp.float32)))
-    return layers
-
-
-def mlp(layers, x):
-    """tanh hidden layers, linear output (Stable-Baselines3's ``MlpPolicy``)."""
-    for W, b in layers[:-1]:
-        x = jnp.tanh(x @ W + b)
-    W, b = layers[-1]
-    return x @ W + b
-
-
-class ObsStats(NamedTuple):
-    """Observation mean and variance (obs_size,) for :func:`normalise`."""
-
-    mean: jnp.ndarray
-    var: jnp.ndarray
-
-
-def normalise(stats: ObsStats, obs):
-    """``VecNormalize.normalize_obs``: clip((obs - mean)/√(var + ε), ±clip_obs)."""
-    return jnp.clip((obs - stats.mean) / jnp.sqrt(stats.var + OBS_EPS), -OBS_CLIP, OBS_CLIP)
-
-
-def act(policy_params, obs, state, key):
-    """Pure policy of :func:`envs.core.rollout` (``policy_params = (stats, actor)``): the
-    deterministic action clip(μ(normalised obs), -1, 1), what SB3's ``predict`` gives."""
-    stats, actor = policy_params
-    return jnp.clip(mlp(actor, normalise(stats, obs)), -1.0, 1.0), state
-
-
-def value(critic, stats: ObsStats, obs):
-    """The critic's value of observations (…, obs_size) -> (…)."""
-    return mlp(critic, normalise(stats, obs))[..., 0]
+# --- the critic's targets and the start ----------------------------------------------------------
 
 
 def td_lambda(rewards, next_values, gamma: float, lam: float):
@@ -198,7 +155,6 @@ def load_start(run: Path, spec: core.EnvSpec, trust_pickle: bool = False) -> tup
         import torch
 
     from .policy_files import trained_ppo
-    from .sb3_policy import from_sb3
 
     try:
         policy, norm = trained_ppo(run, spec.config, (spec.obs_size,), trust_pickle)
@@ -213,10 +169,7 @@ def load_start(run: Path, spec: core.EnvSpec, trust_pickle: bool = False) -> tup
     if policy.activation_fn is not torch.nn.Tanh:
         raise ValueError(f"--init-from {run}: its network is not an MLP of tanh layers")
     _, p = from_sb3(policy, norm)  # (its checks: an MlpPolicy of Linear layers, no gSDE or squashing)
-    n = spec.obs_size
-    mean, var = (norm.obs_rms.mean, norm.obs_rms.var) if norm is not None else (np.zeros(n), np.ones(n))
-    stats = ObsStats(jnp.asarray(mean, jnp.float32), jnp.asarray(var, jnp.float32))
-    return [*p["hidden"], p["out"]], stats
+    return p["layers"], p["stats"]  # (without a VecNormalize: mean 0, variance 1)
 
 
 # --- the trainer's state and one iteration -----------------------------------------------------------
@@ -241,21 +194,23 @@ def iteration_keys(key) -> IterationKeys:
 
 class TrainState(NamedTuple):
     """Everything an iteration reads and writes (a pytree; :func:`save_checkpoint` stores it less
-    ``trucks``, rebuilt from ``truck_seeds``)."""
+    ``trucks``, rebuilt from ``truck_seeds``, keyed by field). Built by keywords: the networks and
+    optimisers first (:meth:`Trainer.init`), the environments' fields by :meth:`Trainer.reset`,
+    the critic's statistics after the first episode."""
 
     actor: list
     critic: list
     target: list
     actor_opt: object
     critic_opt: object
-    obs: jnp.ndarray  # (N, obs_size)
-    env: core.EnvState  # batched (N, …)
-    scale: jnp.ndarray  # (N,) each episode's episode_road_scale
-    truck_seeds: jnp.ndarray  # (N,) int32, each env's truck seed (0 without a fleet)
-    trucks: dict | None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
-    key: jnp.ndarray
-    iteration: jnp.ndarray  # () int32, iterations done
-    critic_stats: ObsStats  # the critic's input statistics (the observation's, unless the critic is privileged)
+    obs: jnp.ndarray | None = None  # (N, obs_size)
+    env: core.EnvState | None = None  # batched (N, …)
+    scale: jnp.ndarray | None = None  # (N,) each episode's episode_road_scale
+    truck_seeds: jnp.ndarray | None = None  # (N,) int32, each env's truck seed (0 without a fleet)
+    trucks: dict | None = None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
+    key: jnp.ndarray | None = None
+    iteration: jnp.ndarray | None = None  # () int32, iterations done
+    critic_stats: ObsStats | None = None  # the critic's input statistics (the observation's, unless privileged)
 
 
 class Metrics(NamedTuple):
@@ -266,47 +221,49 @@ class Metrics(NamedTuple):
 
 
 class Trainer:
-    """The SHAC trainer of one environment config and settings (a profile's dict); its jitted
-    functions are built once per instance. ``resume``: the state will come from a checkpoint, so
-    ``init_from``'s run is not read again (its network is the settings' ``net``)."""
+    """The SHAC trainer of one environment config and settings (:class:`train.settings.ShacSettings`,
+    or a mapping of them: a profile's, with its keys checked); its jitted functions are built once
+    per instance. ``resume``: the state will come from a checkpoint, so ``init_from``'s run is not
+    read again (its network is the settings' ``net``)."""
 
-    def __init__(self, config: core.CabRideConfig, settings: dict, resume: bool = False):
-        self.config, self.settings = config, dict(settings)
+    def __init__(self, config: core.CabRideConfig, settings: ShacSettings | Mapping, resume: bool = False):
+        settings = ShacSettings.of(settings)
+        self.config, self.settings = config, settings
         self.model, self.spec, self.params = core.make_cached(config)
-        h = int(settings["horizon"])
+        h = int(settings.horizon)
         if h < 1 or config.n_steps % h:
             raise ValueError(f"--horizon {h} must divide the episode's {config.n_steps} steps")
-        self.horizon, self.n = h, int(settings["num_envs"])
+        self.horizon, self.n = h, int(settings.num_envs)
         self.windows_per_episode = config.n_steps // h
         self.nominal = fleet_mod.nominal(self.model, jnp.float32) if config.fleet else None
         self.gd0 = jnp.asarray([road_mod.iso8608_gd0(c) for c in config.road_classes], jnp.float32)
-        iters = int(settings["iterations"])
-        end = float(settings["lr_end"])
+        iters = int(settings.iterations)
+        end = float(settings.lr_end)
 
         def optimiser(lr, steps):  # clipped Adam, its step decaying linearly; a non-finite gradient skipped
             schedule = optax.linear_schedule(lr, lr * end, steps)
             return optax.apply_if_finite(
-                optax.chain(optax.clip_by_global_norm(settings["max_grad_norm"]), optax.adam(schedule)), 1_000_000
+                optax.chain(optax.clip_by_global_norm(settings.max_grad_norm), optax.adam(schedule)), 1_000_000
             )
 
-        self.warmup = int(settings.get("critic_warmup", 0))
+        self.warmup = int(settings.critic_warmup)
         if not 0 <= self.warmup < iters:
             raise ValueError(f"--critic-warmup {self.warmup} must be at least 0 and under the {iters} iterations")
-        self.actor_optimiser = optimiser(float(settings["actor_lr"]), iters - self.warmup)
-        critic_steps = iters * int(settings["critic_iters"]) * int(settings["critic_minibatches"])
-        self.critic_optimiser = optimiser(float(settings["critic_lr"]), critic_steps)
+        self.actor_optimiser = optimiser(float(settings.actor_lr), iters - self.warmup)
+        critic_steps = iters * int(settings.critic_iters) * int(settings.critic_minibatches)
+        self.critic_optimiser = optimiser(float(settings.critic_lr), critic_steps)
         self._reset = jax.jit(self.reset)
         self._iteration = jax.jit(self.iteration)
         self._trucks = jax.jit(self.build_trucks)
         self._window = jax.jit(self.window, static_argnums=4)
-        self.validation_roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings["eval_roads"])])
-        kind = settings.get("critic_obs", "observation")
+        self.validation_roads = roads_by_seed(config, VALIDATION_SEEDS[: int(settings.eval_roads)])
+        kind = settings.critic_obs
         if kind not in ("observation", "privileged"):
             raise ValueError(f"critic_obs must be 'observation' or 'privileged', got {kind!r}")
         self.start = None
-        if settings.get("init_from") and not resume:  # the start defines the network (resumed: the run's)
-            self.start = load_start(Path(settings["init_from"]), self.spec, settings.get("trust_pickle", False))
-            self.settings["net"] = tuple(int(W.shape[1]) for W, _ in self.start[0][:-1])
+        if settings.init_from and not resume:  # the start defines the network (resumed: the run's)
+            self.start = load_start(Path(settings.init_from), self.spec, settings.trust_pickle)
+            self.settings = settings.replace(net=tuple(int(W.shape[1]) for W, _ in self.start[0][:-1]))
         privileged = dataclasses.replace(self.spec.config, observation="privileged")
         self.critic_spec = dataclasses.replace(self.spec, config=privileged) if kind == "privileged" else None
 
@@ -357,7 +314,7 @@ class Trainer:
         each step (T, N, …): the observations again unless the critic is privileged)."""
         step = jax.vmap(core.step, in_axes=(None, self._axes(ts.trucks), 0, 0))
         policy = jax.vmap(lambda o: act((stats, actor), o, (), None)[0])
-        gamma = self.settings["gamma"]
+        gamma = self.settings.gamma
         env_params = self._params(params, ts.trucks)
 
         def body(carry, _):
@@ -371,7 +328,7 @@ class Trainer:
 
     def actor_loss(self, actor, params: core.EnvParams, stats, ts: TrainState):
         """The module docstring's L(θ) and what the critic's update needs."""
-        h, gamma = self.horizon, self.settings["gamma"]
+        h, gamma = self.horizon, self.settings.gamma
         obs, env, rewards, seen, critic_seen = self.window(params, actor, stats, ts, h)
         discount = gamma ** jnp.arange(h, dtype=jnp.float32)
         ret = jnp.sum(discount[:, None] * rewards, axis=0) + gamma**h * value(
@@ -394,12 +351,12 @@ class Trainer:
             )
         rewards, seen = jax.lax.stop_gradient((rewards, seen))  # seen: the critic's inputs s_1 … s_h
         cstats = ts.critic_stats
-        targets = td_lambda(rewards, value(ts.target, cstats, seen), s["gamma"], s["lam"])
+        targets = td_lambda(rewards, value(ts.target, cstats, seen), s.gamma, s.lam)
         start = self.critic_input(params, ts.trucks, ts.env, ts.obs)
         states = jnp.concatenate([start[None], seen[:-1]]).reshape(-1, seen.shape[-1])
         targets = targets.reshape(-1)
         key, k_critic, _ = iteration_keys(ts.key)
-        m = int(s["critic_minibatches"])
+        m = int(s.critic_minibatches)
         size = states.shape[0] // m
 
         def critic_pass(carry, k):
@@ -417,9 +374,9 @@ class Trainer:
             return carry, losses.mean()
 
         (critic, critic_opt), closses = jax.lax.scan(
-            critic_pass, (ts.critic, ts.critic_opt), jax.random.split(k_critic, int(s["critic_iters"]))
+            critic_pass, (ts.critic, ts.critic_opt), jax.random.split(k_critic, int(s.critic_iters))
         )
-        alpha = s["target_alpha"]
+        alpha = s.target_alpha
         target = jax.tree_util.tree_map(lambda t, c: alpha * t + (1 - alpha) * c, ts.target, critic)
         ts = ts._replace(
             actor=actor,
@@ -444,26 +401,19 @@ class Trainer:
         k_actor, k_critic, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 4)
         n_obs, n_act = self.spec.obs_size, self.spec.n_dampers
         n_critic = n_obs if self.critic_spec is None else self.critic_spec.obs_size
-        actor = mlp_init(k_actor, (n_obs, *s["net"], n_act), last_scale=0.0)
-        critic = mlp_init(k_critic, (n_critic, *s["net"], 1))
+        actor = mlp_init(k_actor, (n_obs, *s.net, n_act), last_scale=0.0)
+        critic = mlp_init(k_critic, (n_critic, *s.net, 1))
         stats = ObsStats(jnp.zeros(n_obs), jnp.ones(n_obs))  # (any: the zero actor's actions are zero)
         if self.start is not None:
             actor, stats = self.start
-        empty = jnp.zeros((), jnp.int32)
         ts = TrainState(
-            actor,
-            critic,
-            critic,
-            self.actor_optimiser.init(actor),
-            self.critic_optimiser.init(critic),
-            None,
-            None,
-            None,
-            None,
-            None,
-            k_run,
-            empty,
-            None,
+            actor=actor,
+            critic=critic,
+            target=critic,
+            actor_opt=self.actor_optimiser.init(actor),
+            critic_opt=self.critic_optimiser.init(critic),
+            key=k_run,
+            iteration=jnp.zeros((), jnp.int32),
         )
         ts = self._reset(self.params, ts, k_env)
         _, _, _, seen, critic_seen = self._window(self.params, actor, stats, ts, self.config.n_steps)
@@ -488,41 +438,30 @@ class Trainer:
 
 def save_checkpoint(path: Path, ts: TrainState, stats: ObsStats, best, extra: dict) -> None:
     """The trainer's state (less the fleet's truck arrays), statistics, the best actor so far and
-    ``extra`` (JSON: its score, the steps and time) in one ``.npz``, written atomically."""
-    leaves = jax.tree_util.tree_leaves((ts._replace(trucks=None), stats, best))
-    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, extra=np.asarray(json.dumps(extra)), **arrays)
-
-    atomic_save(write, path)
+    ``extra`` (JSON: its score, the steps and time) in one ``.npz``, keyed by field
+    (:mod:`train.checkpoints`: ``['state'].actor[0][0]``, ``['stats'].mean``, ``['best'][0][0]``, …),
+    written atomically."""
+    checkpoints.save(path, {"state": ts._replace(trucks=None), "stats": stats, "best": best}, extra)
 
 
 def load_checkpoint(path: Path, trainer: Trainer, like: tuple[TrainState, ObsStats]):
     """``(ts, stats, best, extra)`` from :func:`save_checkpoint`'s file, into the structure of ``like``
-    (an initial ``(ts, stats)``, or its shapes)."""
+    (an initial ``(ts, stats)``, or its shapes); a one-line ValueError naming a field that is not
+    this trainer's (renamed, missing, added, in another order or of another shape), or for a file
+    of an older vehjax's positional format."""
     ts, stats = like
-    treedef = jax.tree_util.tree_structure((ts._replace(trucks=None), stats, ts.actor))
-    with np.load(path) as data:
-        stored = sum(k.startswith("leaf") for k in data.files)
-        if stored != treedef.num_leaves:
-            raise ValueError(
-                f"{path}: {stored} arrays where this trainer's state has {treedef.num_leaves} (another version's)"
-            )
-        leaves = [jnp.asarray(data[f"leaf{i}"]) for i in range(treedef.num_leaves)]
-        extra = json.loads(str(data["extra"]))
-    ts, stats, best = jax.tree_util.tree_unflatten(treedef, leaves)
-    return ts._replace(trucks=trainer._trucks(ts.truck_seeds)), stats, best, extra
+    tree, extra = checkpoints.load(path, {"state": ts._replace(trucks=None), "stats": stats, "best": ts.actor})
+    ts = tree["state"]
+    return ts._replace(trucks=trainer._trucks(ts.truck_seeds)), tree["stats"], tree["best"], extra
 
 
 def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamma: float, net, count: int) -> None:
     """``policy.zip`` (an SB3 ``PPO`` ``MlpPolicy`` with these networks: the actor as its policy
     net and action net, the critic as its value net; ``critic=None``, for a privileged critic
     whose input is not the observation, leaves SB3's initial value net) and ``vecnormalize.pkl``
-    (``stats``), and the same as data-only files (:func:`train.policy_files.save`)."""
+    (``stats``, as measured on ``count`` samples), and the same as data-only files
+    (:func:`train.policy_files.save`)."""
     with needs_extra("train", "saving policy.zip needs stable_baselines3"):
-        import torch
         from stable_baselines3 import PPO
         from stable_baselines3.common.vec_env import VecNormalize
 
@@ -539,24 +478,8 @@ def save_sb3(out: Path, spec: core.EnvSpec, actor, critic, stats: ObsStats, gamm
         policy_kwargs=dict(net_arch=dict(pi=net, vf=net), log_std_init=LOG_STD),
         device="cpu",
     )
-    pol = algo.policy
-
-    def copy(linears, layers):
-        for lin, (W, b) in zip(linears, layers):
-            lin.weight.copy_(torch.tensor(np.asarray(W).T))
-            lin.bias.copy_(torch.tensor(np.asarray(b)))
-
-    linear = lambda seq: [m for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
-    with torch.no_grad():
-        copy([*linear(pol.mlp_extractor.policy_net), pol.action_net], actor)
-        if critic is not None:
-            copy([*linear(pol.mlp_extractor.value_net), pol.value_net], critic)
     norm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=OBS_CLIP, gamma=gamma, epsilon=OBS_EPS)
-    norm.obs_rms.mean = np.asarray(stats.mean, np.float64)
-    norm.obs_rms.var = np.asarray(stats.var, np.float64)
-    norm.obs_rms.count = float(
-        count
-    )  # the samples they were measured on: fine-tuning updates them as VecNormalize does
+    to_sb3(algo, norm, actor, critic, stats, count)
     policy_files.save(algo, norm, out / "policy.zip")
 
 
@@ -567,25 +490,18 @@ def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkp
     """Run ``trainer`` to its iterations, writing ``out`` (module docstring); ``progress(i, total,
     validation or None, best)`` after each iteration. Returns the summary."""
     s = trainer.settings
-    ckpt = out / "checkpoint.npz"
+    ckpt = out / CHECKPOINT
     if resume:  # (the initial state's structure only: its episode of statistics is not run)
         ts, stats, best, extra = load_checkpoint(ckpt, trainer, jax.eval_shape(lambda: trainer.init(seed)))
     else:
         ts, stats = trainer.init(seed)
         extra = {"best_cost": None, "best_iteration": None, "env_steps": 0, "wall_s": 0.0}
         best = ts.actor
-    fields = ["iteration", "env_steps", "wall_s", "actor_loss", "critic_loss", "grad_norm", "mean_reward", "val_cost"]
     csv_path = out / "progress.csv"
-    if not resume or not csv_path.exists():
-        csv_path.write_text(",".join(fields) + "\n")
-    else:  # the rows up to the checkpoint (a crash after it may have written more)
-        rows = csv_path.read_text().splitlines()
-        csv_path.write_text(
-            "\n".join(r for r in rows if not r[0].isdigit() or int(r.split(",")[0]) <= int(ts.iteration)) + "\n"
-        )
+    _progress_file(csv_path, resume, int(ts.iteration))
     steps_per_iteration = trainer.n * trainer.horizon
     t0 = time.perf_counter() - extra["wall_s"]
-    total = int(s["iterations"])
+    total = int(s.iterations)
 
     def score(actor, i):
         cost = trainer.validate(actor, stats)
@@ -608,7 +524,7 @@ def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkp
             while int(ts.iteration) < total:
                 ts, m = trainer.step(ts, stats)
                 i = int(ts.iteration)
-                val = score(ts.actor, i) if i % int(s["eval_every"]) == 0 or i == total else None
+                val = score(ts.actor, i) if i % int(s.eval_every) == 0 or i == total else None
                 extra["env_steps"] = i * steps_per_iteration
                 row = [i, extra["env_steps"], round(time.perf_counter() - t0, 2)]
                 row += [f"{float(x):.6g}" for x in m] + ["" if val is None else f"{val:.6g}"]
@@ -622,8 +538,30 @@ def train(trainer: Trainer, out: Path, seed: int, resume: bool, progress, checkp
         raise
     checkpoint()
     critic = ts.critic if trainer.critic_spec is None else None  # a privileged critic cannot be PPO's value net
-    save_sb3(out, trainer.spec, best, critic, stats, s["gamma"], s["net"], trainer.n * trainer.config.n_steps)
+    save_sb3(out, trainer.spec, best, critic, stats, s.gamma, s.net, trainer.n * trainer.config.n_steps)
     return {**extra, "minutes": (time.perf_counter() - t0) / 60}
+
+
+PROGRESS_FIELDS = (
+    "iteration",
+    "env_steps",
+    "wall_s",
+    "actor_loss",
+    "critic_loss",
+    "grad_norm",
+    "mean_reward",
+    "val_cost",
+)
+
+
+def _progress_file(path: Path, resume: bool, iteration: int) -> None:
+    """``progress.csv``: a new one of its header, or a resumed run's with the rows up to the
+    checkpoint's ``iteration`` (a crash after it may have written more)."""
+    if not resume or not path.exists():
+        path.write_text(",".join(PROGRESS_FIELDS) + "\n")
+        return
+    rows = path.read_text().splitlines()
+    path.write_text("\n".join(r for r in rows if not r[0].isdigit() or int(r.split(",")[0]) <= iteration) + "\n")
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -690,102 +628,108 @@ def parse(argv=None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def settings_from(args) -> tuple[dict, dict]:
-    """(settings, env kwargs) of the arguments; ValueError for a bad one."""
-    s = {k: v for k, v in PROFILES[args.profile].items() if k != "env"}
-    env = dict(PROFILES[args.profile]["env"])
-    if args.env is not None:
-        env = {**variant(args.env), **env}
-    for key, given in (("num_envs", args.num_envs), ("horizon", args.horizon), ("iterations", args.iterations)):
+def _options(args: argparse.Namespace) -> tuple[dict, dict]:
+    """``(env options, settings)`` the arguments give (none of what they leave out); ValueError for a bad one."""
+    options = {}
+    for key in ("num_envs", "horizon", "iterations"):
+        given = getattr(args, key)
         if given is not None:
             if given < 1:
                 raise ValueError(f"--{key.replace('_', '-')} must be at least 1, got {given}")
-            s[key] = given
+            options[key] = given
     if args.critic_obs is not None:
-        s["critic_obs"] = args.critic_obs
+        options["critic_obs"] = args.critic_obs
     if args.init_from is not None:
-        s["init_from"] = str(args.init_from)
+        options["init_from"] = str(args.init_from)
     if args.trust_pickle:
-        s["trust_pickle"] = True
+        options["trust_pickle"] = True
     if args.critic_warmup is not None:
-        s["critic_warmup"] = args.critic_warmup
+        options["critic_warmup"] = args.critic_warmup
     if args.timesteps is not None:
-        s["iterations"] = max(1, args.timesteps // (s["num_envs"] * s["horizon"]))
-    if args.action is not None:
-        env["action"] = args.action
-    if args.lqg_gain is not None:
-        env["lqg_gain"] = args.lqg_gain
-    if args.model is not None:
-        env["model"] = args.model
-    if args.residual_scale is not None:
-        env["residual_scale"] = args.residual_scale
-    if env.get("lqg_gain") == "fitted":  # the shipped gains fitted on the variant for the residual's controller
-        env["lqg_gain"] = str(fitted_gain_file(env))
-    if env.get("lqg_gain"):
-        try:
-            env["lqg_weights"] = fitted_weights(env["lqg_gain"])
-        except ValueError as err:
-            raise ValueError(f"--lqg-gain {err}") from None
-    return s, env
+        profile = PROFILES[args.profile]
+        n, h = options.get("num_envs", profile.num_envs), options.get("horizon", profile.horizon)
+        options["iterations"] = max(1, args.timesteps // (n * h))
+    env = {
+        k: getattr(args, k) for k in ("action", "lqg_gain", "model", "residual_scale") if getattr(args, k) is not None
+    }
+    return env, options
+
+
+def resolved(args: argparse.Namespace, resume: bool | None = None) -> Run:
+    """The run the arguments describe (:func:`train.settings.resolve`; ``resume`` overrides
+    ``--resume``); ValueError, one line, for what does not resolve."""
+    env, options = _options(args)
+    return resolve(
+        ALGORITHM,
+        profile=args.profile,
+        out=args.out,
+        resume=args.resume if resume is None else resume,
+        seed=args.seed,
+        env_id=args.env,
+        env_options=env,
+        options=options,
+    )
+
+
+def settings_from(args: argparse.Namespace) -> tuple[ShacSettings, dict]:
+    """``(settings, env kwargs)`` of the arguments for a new run; ValueError for a bad one."""
+    run = resolved(args, resume=False)
+    return run.settings, run.settings.env
+
+
+def _progress(total: int, bar: bool):
+    """``(progress, close)``: :func:`train`'s progress callback (a tqdm bar with ``bar``, else plain
+    lines) and what ends it."""
+    if not bar:
+        lines = PlainProgress("shac", total, "iterations")
+
+        def progress_lines(i, total, val, best):
+            lines(i, f"best validation cost {best:.4f}" if best is not None else "")
+
+        return progress_lines, lambda: None
+    with needs_extra("train", "the progress bar needs tqdm"):
+        from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="it", desc="shac")
+
+    def progress(i, total, val, best):
+        bar.n = i
+        bar.set_postfix(val=f"{best:.4f}")
+        bar.refresh()
+
+    return progress, bar.close
 
 
 def main(argv=None) -> int:
+    """``python -m train --algo shac`` (the module docstring): 0 when trained, 2 and one line on
+    stderr for options that do not resolve, 130 on Ctrl-C (a checkpoint saved)."""
     args = parse(argv)
     compile_cache.enable()
-    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     try:
-        settings, env = settings_from(args)
-        if args.resume:
-            if not (out / "checkpoint.npz").exists():
-                raise ValueError(f"--resume: no checkpoint in {out}")
-            saved = json.loads((out / "run.json").read_text())
-            settings, env = saved["settings"], resolve_run_gain(out, saved["settings_env"])  # (its gain: the run's)
-            settings["net"] = tuple(settings["net"])
-            args.profile, args.seed = saved.get("profile", args.profile), saved.get("seed", args.seed)  # the run's
-        trainer = Trainer(make_config(**env), settings, resume=args.resume)
-        if args.resume:  # a checkpoint of another version fails here, before run.json is rewritten
-            load_checkpoint(out / "checkpoint.npz", trainer, jax.eval_shape(lambda: trainer.init(args.seed)))
+        run = resolved(args)
+        trainer = Trainer(make_config(**run.settings.env), run.settings, resume=run.resume)
+        if run.resume:  # a checkpoint of another version fails here, before run.json is rewritten
+            load_checkpoint(run.out / CHECKPOINT, trainer, jax.eval_shape(lambda: trainer.init(run.seed)))
     except (ValueError, TypeError) as err:
         print(f"train: error: {err}", file=sys.stderr)
         return 2
+    out = run.out
     out.mkdir(parents=True, exist_ok=True)
-    env = keep_base_gain(out, env)  # the run's own copy of its base gain, named relative to the run
-    run = {
-        "profile": args.profile,
-        "algo": "shac",
-        "seed": args.seed,
-        "settings": trainer.settings,  # (the network of --init-from's policy)
-        "settings_env": env,
-        "env": {**dataclasses.asdict(trainer.config), **{k: v for k, v in env.items() if k == "lqg_gain"}},
-    }
-    (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
-    bar, lines = None, PlainProgress("shac", int(settings["iterations"]), "iterations")
-    if not args.no_progress and sys.stderr.isatty():
-        with needs_extra("train", "the progress bar needs tqdm"):
-            from tqdm import tqdm
-
-        bar = tqdm(total=int(settings["iterations"]), unit="it", desc="shac")
-
-    def progress(i, total, val, best):
-        if bar is not None:
-            bar.n = i
-            bar.set_postfix(val=f"{best:.4f}")
-            bar.refresh()
-        else:
-            lines(i, f"best validation cost {best:.4f}" if best is not None else "")
-
+    env = keep_base_gain(out, run.settings.env)  # the run's own copy of its base gain, named relative to the run
+    record = {"profile": run.profile, "algo": "shac", "seed": run.seed}
+    record.update(settings=trainer.settings.record(), settings_env=env, env=run_record(trainer.config, env))
+    write_record(out, record)  # (its settings: the network of --init-from's policy)
+    progress, close = _progress(int(trainer.settings.iterations), bar=not args.no_progress and sys.stderr.isatty())
     try:
-        summary = train(trainer, out, args.seed, args.resume, progress)
+        summary = train(trainer, out, run.seed, run.resume, progress)
     except KeyboardInterrupt:
         print(f"\ninterrupted: checkpoint saved in {out} (continue with --resume)", file=sys.stderr)
         return 130
     finally:
-        if bar is not None:
-            bar.close()
-    run.update(
-        train_minutes=summary["minutes"], best_iteration=summary["best_iteration"], best_cost=summary["best_cost"]
-    )
-    (out / "run.json").write_text(json.dumps(run, indent=2, default=list) + "\n")
+        close()
+    record.update(train_minutes=summary["minutes"], best_iteration=summary["best_iteration"])
+    record.update(best_cost=summary["best_cost"])
+    write_record(out, record)
     print(
         f"trained {summary['env_steps']} steps in {summary['minutes']:.1f} min; best validation cost "
         f"{summary['best_cost']:.4f} (iteration {summary['best_iteration']}); policy: {out / 'policy.zip'}"
