@@ -21,9 +21,9 @@ arrays rebuilt from the drawn parameters in one jitted (and in the vector env vm
 call (:func:`envs.core.draw_truck`); the reset's ``info["vehicle"]`` gives the drawn values by
 name (in the vector env an array over the sub-envs per name) and ``info["truck_seed"]`` the seed.
 
-Random episodes draw their road and truck seeds at or above :data:`RESERVED_ROAD_SEEDS`: the seeds
-below it are left to named sets (``train.common``: evaluation, tuning, fitting), which pass them as
-``road_seed`` and ``truck_seed``.
+Random episodes draw their road and truck seeds at or above :data:`envs.core.RESERVED_ROAD_SEEDS`:
+the seeds below it are left to named sets (``train.common``: evaluation, tuning, fitting), which
+pass them as ``road_seed`` and ``truck_seed``.
 """
 
 from __future__ import annotations
@@ -48,8 +48,6 @@ from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
 
 from . import core
-
-RESERVED_ROAD_SEEDS, MAX_SEED = core.RESERVED_ROAD_SEEDS, core.MAX_SEED  # (the draw rule's, envs.core)
 
 
 def make_config(**kwargs) -> core.CabRideConfig:

@@ -114,3 +114,51 @@ def test_the_sampler_draws_by_the_one_rule():
     assert [i["road_seed"] for i in infos] == [int(s) for s in d.road_seed]
     assert {i["road_class"] for i in infos} == {"B", "C", "D"}
     assert all(30 <= i["speed_kmh"] <= 90 and i["road_seed"] >= core.RESERVED_ROAD_SEEDS for i in infos)
+
+
+SHAC_SETTINGS = dict(iterations=3, num_envs=3, horizon=10, net=(16, 16), eval_every=3, eval_roads=2)
+SHAC_SETTINGS.update(critic_iters=2, critic_minibatches=2, env={})
+
+
+def test_shacs_reset_draws_the_samplers_episodes():
+    from train import shac
+
+    config = core.CabRideConfig(model=RIDE12, duration=0.2)
+    trainer = shac.Trainer(config, shac.PROFILES["quick"].replace(**SHAC_SETTINGS))
+    ts, _ = trainer.init(0)
+    key = jax.random.PRNGKey(7)
+    reset = jax.jit(trainer.reset)(trainer.params, ts, key)
+    infos = EpisodeSampler(config).draws(key, trainer.n)
+    spec, params = core.make_cached(config)[1:]
+    for i, info in enumerate(infos):
+        speed = np.float32(info["speed_kmh"]) * np.float32(core.KMH)
+        gd0 = iso8608_gd0(info["road_class"])
+        _, state = _reset(spec, params, jax.random.PRNGKey(info["road_seed"]), gd0, speed)
+        np.testing.assert_array_equal(np.asarray(reset.env.speed[i]), np.asarray(state.speed))
+        # the same road (another seed's would differ wholly); float32 sums fused otherwise in the vmapped reset
+        np.testing.assert_allclose(np.asarray(reset.env.road[i]), np.asarray(state.road), rtol=1e-4, atol=1e-7)
+        assert np.abs(np.asarray(state.road)).max() > 1e-3
+
+
+@pytest.mark.parametrize("kind", ["measured", "event"])
+def test_shac_trains_and_evaluates_on_a_measured_and_an_event_road(kind, tmp_path):
+    from train import shac
+    from train.common import roads_by_seed
+    from train.evaluate import LearnedPolicy
+    from train.registry import run
+
+    if kind == "measured":
+        _measured_csv(tmp_path / "road.csv", 0.01, 400)
+        road = f"measured({str(tmp_path / 'road.csv')!r})"
+    else:
+        road = "iso8608 + pothole(depth=0.04, length=0.5, at=2)"
+    config = core.CabRideConfig(model=RIDE12, duration=0.2, road=road)
+    trainer = shac.Trainer(config, shac.PROFILES["quick"].replace(**SHAC_SETTINGS))
+    (tmp_path / "run").mkdir()
+    shac.train(trainer, tmp_path / "run", 0, False, lambda *a: None)
+    policy = LearnedPolicy(tmp_path / "run" / "policy.zip")
+    roads = roads_by_seed(config, [1000, 1001, 1002])
+    out = run(policy.controller(config), roads)
+    plain = run(policy.controller(core.CabRideConfig(model=RIDE12, duration=0.2)), roads)
+    assert out["score"].shape == (3,) and np.all(np.isfinite(out["score"]))
+    assert np.all(np.abs(out["score"] - plain["score"]) > 1e-3 * plain["score"])  # another road than ISO 8608's

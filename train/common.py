@@ -1,7 +1,7 @@
 """What training, tuning, fitting and evaluation share: the saved files, the road sets and the batched episodes.
 
 Road seeds. Every named road set has its own range, all below
-:data:`envs.cabride.RESERVED_ROAD_SEEDS`, which the environment's random episodes never draw:
+:data:`envs.core.RESERVED_ROAD_SEEDS`, which the environment's random episodes never draw:
 
 ==============  ===============  =======================================================
 set             seeds            used by
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import core
-from envs.cabride import RESERVED_ROAD_SEEDS, EpisodeSampler, Trucks
+from envs.cabride import EpisodeSampler, Trucks
 from envs.core import check_provenance, model_sha256, provenance  # noqa: F401 - train's too (one definition)
 
 HERE = Path(__file__).parent
@@ -46,7 +46,7 @@ TUNING_SEEDS = range(10_000, 20_000)
 FITTING_SEEDS = range(20_000, 30_000)
 VALIDATION_SEEDS = range(30_000, 40_000)
 VALIDATION_ROADS = 32  # the first of VALIDATION_SEEDS that a quick run validates on (SHAC's full profile: twice)
-if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop, VALIDATION_SEEDS.stop) > RESERVED_ROAD_SEEDS:
+if max(EVALUATION_SEEDS.stop, TUNING_SEEDS.stop, FITTING_SEEDS.stop, VALIDATION_SEEDS.stop) > core.RESERVED_ROAD_SEEDS:
     raise RuntimeError("train.common: a named road set reaches the seeds the environment draws at random")
 
 EVALUATION_CLASSES, EVALUATION_SPEEDS = ("B", "C", "D"), (40.0, 60.0, 80.0)  # km/h

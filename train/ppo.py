@@ -88,7 +88,17 @@ ALGORITHM = Algorithm(
     fixed=("gamma",),
     run_identity=False,
 )
-ENV_OPTIONS = ("duration", "history", "observation", "action", "stroke_penalty", "lqg_gain", "residual_scale", "model")
+ENV_OPTIONS = (
+    "duration",
+    "history",
+    "observation",
+    "action",
+    "stroke_penalty",
+    "lqg_gain",
+    "residual_scale",
+    "model",
+    "road",
+)
 
 
 # --- the pieces: the environment, the algorithm, its warm start ----------------------------------
@@ -451,6 +461,12 @@ def _environment_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="CabRide model= of the training environment: a preset or a model file (default truck48; train.evaluate "
         "evaluates the policy on it)",
+    )
+    parser.add_argument(
+        "--road",
+        default=None,
+        help="CabRide road= of the training environment: a road spec (envs.core's road protocol: iso8608, the "
+        "default; measured('f.csv'); bump(...), pothole(...), step(...) on either; docs/environments.md)",
     )
     parser.add_argument(
         "--env",

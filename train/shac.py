@@ -29,7 +29,7 @@ et al., RSS 2018), used in training only (the saved PPO then keeps SB3's initial
 input being the observation). Windows tile the episodes (``h`` divides the episode's steps): at
 an episode's end every environment is reset on a new
 random road (class and speed drawn as the environment draws them, road seeds ≥
-:data:`envs.cabride.RESERVED_ROAD_SEEDS`) and, on a fleet, a new random truck, the reset inside
+:data:`envs.core.RESERVED_ROAD_SEEDS`) and, on a fleet, a new random truck, the reset inside
 the jitted trainer. The episode's end is a truncation: the last window bootstraps from the critic.
 
 Policy. :math:`a = \mathrm{clip}(\mu_\theta(\bar o), -1, 1)` with :math:`\mu_\theta` an MLP (tanh
@@ -74,7 +74,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import core
-from envs.cabride import MAX_SEED, RESERVED_ROAD_SEEDS, make_config
+from envs.cabride import make_config
 from vehjax import compile_cache
 from vehjax import fleet as fleet_mod
 from vehjax import road as road_mod
@@ -284,15 +284,13 @@ class Trainer:
         return draw(self.spec, self.nominal, jax.vmap(core.truck_key)(seeds))[1]
 
     def reset(self, params: core.EnvParams, ts: TrainState, key) -> TrainState:
-        """Every environment on a new random road (and truck), drawn as the environment draws them."""
-        k_cls, k_speed, k_road, k_truck = jax.random.split(key, 4)
-        n, cfg = self.n, self.config
-        gd0 = self.gd0[jax.random.randint(k_cls, (n,), 0, len(cfg.road_classes))]
-        speed = jax.random.uniform(k_speed, (n,), jnp.float32, *cfg.speed_range) * core.KMH
-        seeds = jax.random.randint(k_road, (n,), RESERVED_ROAD_SEEDS, MAX_SEED)
-        truck_seeds = (
-            jax.random.randint(k_truck, (n,), RESERVED_ROAD_SEEDS, MAX_SEED) if cfg.fleet else jnp.zeros(n, jnp.int32)
-        )
+        """Every environment on a new random road (and truck), by the environments' one draw rule
+        (:func:`envs.core.draw_episodes`)."""
+        cfg = self.config
+        draws = core.draw_episodes(cfg, key, self.n)
+        gd0 = self.gd0[draws.road_class]
+        speed = draws.speed_kmh * core.KMH
+        seeds, truck_seeds = draws.road_seed, draws.truck_seed
         trucks = self.build_trucks(truck_seeds)
         reset = jax.vmap(core.reset, in_axes=(None, self._axes(trucks), 0, 0, 0))
         obs, env = reset(self.spec, self._params(params, trucks), jax.vmap(jax.random.PRNGKey)(seeds), gd0, speed)
@@ -599,6 +597,12 @@ def parse(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--model", default=None, help="CabRide model= (a preset or a model file)")
     parser.add_argument(
+        "--road",
+        default=None,
+        help="CabRide road= of the training environment: a road spec (envs.core's road protocol: iso8608, the "
+        "default; measured('f.csv'); bump(...), pothole(...), step(...) on either; docs/environments.md)",
+    )
+    parser.add_argument(
         "--residual-scale",
         type=float,
         default=None,
@@ -649,9 +653,8 @@ def _options(args: argparse.Namespace) -> tuple[dict, dict]:
         profile = PROFILES[args.profile]
         n, h = options.get("num_envs", profile.num_envs), options.get("horizon", profile.horizon)
         options["iterations"] = max(1, args.timesteps // (n * h))
-    env = {
-        k: getattr(args, k) for k in ("action", "lqg_gain", "model", "residual_scale") if getattr(args, k) is not None
-    }
+    names = ("action", "lqg_gain", "model", "residual_scale", "road")
+    env = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     return env, options
 
 
