@@ -41,7 +41,7 @@ def _gauss_jordan(A, b):
     """Gauss-Jordan on the entries of [A | b], the pivot of each column the largest |entry| at or
     below the diagonal, found once and moved up with one select per row. (A chain of pairwise
     swaps nests selects whose conditions read the previous ones; fused, XLA recomputes them per
-    consumer, a cost exponential in n: an 8 x 8 solve took 1.3 ms in a loop instead of 5 us.)"""
+    consumer, a cost exponential in n: docs/performance.md, "Design measurements".)"""
     n = A.shape[0]
     M = [[A[i, j] for j in range(n)] + [b[i]] for i in range(n)]
     for k in range(n):
