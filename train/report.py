@@ -95,6 +95,7 @@ class Commands:
 #          Row("SHAC, 3 seeds", ("cabride.json", "policy"))), commands=True)
 SHAC, PPO = "cabride-shac.json", "cabride-ppo.json"  # CabRide-v0 on the reported roads (docs/results.md)
 FLEET = "cabride-fleet-shac.json"  # CabRideFleet-v0 on the reported roads, SHAC's quick profile
+PREVIEW = "cabride-preview-shac.json"  # CabRidePreview-v0 on the reported roads, SHAC's quick profile
 
 
 def classical(file: str) -> tuple[Row, ...]:
@@ -175,7 +176,7 @@ TABLES: list[Table | Commands] = [
             Column("gap closed", "gap_closed"),
             Column("bound", "score"),
         ),
-        (variant("`CabRide-v0`", SHAC), variant("`CabRideFleet-v0`", FLEET)),
+        (variant("`CabRide-v0`", SHAC), variant("`CabRideFleet-v0`", FLEET), variant("`CabRidePreview-v0`", PREVIEW)),
     ),
     Table(
         "docs/results.md",
@@ -195,6 +196,21 @@ TABLES: list[Table | Commands] = [
             *classical(FLEET),
             Row(SHAC_ROW, (FLEET, "policy")),
             *oracles(FLEET),
+        ),
+        commands=True,
+    ),
+    Table(
+        "docs/results.md",
+        "preview",
+        "controller",
+        RESULTS_COLUMNS,
+        (
+            Row("passive, the model file's setting", (PREVIEW, "passive_nominal")),
+            *classical(PREVIEW),
+            Row("preview LQ, the design's gains (`lqg_preview`)", (PREVIEW, "lqg_preview")),
+            Row("preview LQ, gains fitted in the loop (`lqg_preview_fitted`)", (PREVIEW, "lqg_preview_fitted")),
+            Row(SHAC_ROW, (PREVIEW, "policy")),
+            *oracles(PREVIEW),
         ),
         commands=True,
     ),
