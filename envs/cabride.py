@@ -91,10 +91,8 @@ class EpisodeSampler:
     def __init__(self, config: core.CabRideConfig):
         self.config = config
 
-    def draws(self, key, n: int) -> list[dict]:
-        """The infos (class, speed km/h, road seed; on a fleet the truck seed) of ``n`` random
-        episodes from PRNG ``key``: the episodes SHAC's reset draws from that key."""
-        d = jax.device_get(_draw_episodes(self.config, key, n))
+    def _infos(self, d: core.EpisodeDraws) -> list[dict]:
+        d = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape(-1), jax.device_get(d))
         infos = [
             {"road_class": self.config.road_classes[int(c)], "speed_kmh": float(v), "road_seed": int(s)}
             for c, v, s in zip(d.road_class, d.speed_kmh, d.road_seed)
@@ -104,17 +102,33 @@ class EpisodeSampler:
                 info["truck_seed"] = int(truck)
         return infos
 
+    def draws(self, key, n: int) -> list[dict]:
+        """The infos (class, speed km/h, road seed; on a fleet the truck seed) of ``n`` random
+        episodes from PRNG ``key``: the episodes SHAC's reset draws from that key."""
+        return self._infos(_draw_episodes(self.config, key, n))
+
     def draw(self, rng: np.random.Generator, options: dict | None = None):
         """``(key, gd0, speed_m_s, info)`` for one episode."""
-        options = dict(options or {})
-        unknown = set(options) - set(self.OPTIONS)
-        if unknown:
-            raise ValueError(
-                f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: {', '.join(self.OPTIONS)})"
-            )
-        if "truck_seed" in options and not self.config.fleet:
-            raise ValueError("reset option truck_seed needs a fleet (fleet='default' or a fleet file)")
-        (info,) = self.draws(jax.random.PRNGKey(int(rng.integers(core.MAX_SEED))), 1)
+        return self.draw_many([rng], [options])[0]
+
+    def draw_many(self, rngs: list, options: list | None = None) -> list[tuple]:
+        """:meth:`draw` for each generator of ``rngs`` (``options`` one per generator, or None), in
+        one jitted call: each episode the one its generator's key draws, as :meth:`draw` alone."""
+        options = [dict(o or {}) for o in (options or [None] * len(rngs))]
+        for o in options:
+            unknown = set(o) - set(self.OPTIONS)
+            if unknown:
+                raise ValueError(
+                    f"unknown reset option(s): {', '.join(sorted(unknown))} (valid: {', '.join(self.OPTIONS)})"
+                )
+            if "truck_seed" in o and not self.config.fleet:
+                raise ValueError("reset option truck_seed needs a fleet (fleet='default' or a fleet file)")
+        seeds = jnp.asarray([int(rng.integers(core.MAX_SEED)) for rng in rngs], jnp.int32)
+        infos = self._infos(_draw_from_seeds(self.config, seeds))
+        return [self._episode(info, o) for info, o in zip(infos, options)]
+
+    def _episode(self, info: dict, options: dict):
+        """``(key, gd0, speed_m_s, info)`` of a drawn episode with ``options`` fixing any of its draws."""
         info = {**info, **{k: options[k] for k in ("road_class", "road_seed", "truck_seed") if k in options}}
         info["speed_kmh"] = speed = float(options.get("speed", info["speed_kmh"]))
         gd0 = road_mod.iso8608_gd0(info["road_class"])
@@ -128,6 +142,11 @@ class EpisodeSampler:
 
 
 _draw_episodes = jax.jit(core.draw_episodes, static_argnums=(0, 2))
+# one episode per seed, each from its own key PRNGKey(seed): the per-key draws, in one call
+_draw_from_seeds = jax.jit(
+    lambda config, seeds: jax.vmap(lambda s: core.draw_episodes(config, jax.random.PRNGKey(s), 1))(seeds),
+    static_argnums=0,
+)
 
 
 class Trucks:
@@ -351,8 +370,9 @@ class CabRideVectorEnv(VectorEnv):
         gd0 = np.full(self.num_envs, road_mod.iso8608_gd0(self.config.road_classes[0]), np.float32)
         speed = np.full(self.num_envs, self.config.speed_range[0] * core.KMH, np.float32)
         infos = []
-        for i in which:
-            keys[i], gd0[i], speed[i], info = self._sampler.draw(self._rngs[i], options)
+        draws = self._sampler.draw_many([self._rngs[i] for i in which], [options] * len(which))
+        for i, (key, g, v, info) in zip(which, draws):
+            keys[i], gd0[i], speed[i] = key, g, v
             infos.append(info)
         return jnp.asarray(keys), jnp.asarray(gd0), jnp.asarray(speed), infos
 

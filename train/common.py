@@ -258,7 +258,7 @@ def _roads(config: core.CabRideConfig, options: list[dict]) -> Roads:
     sampler = EpisodeSampler(config)
     if config.fleet:  # each named road's truck has the road's seed (the sets' ranges keep trucks disjoint too)
         options = [{**o, "truck_seed": o["road_seed"]} for o in options]
-    draws = [sampler.draw(np.random.default_rng(0), o) for o in options]
+    draws = sampler.draw_many([np.random.default_rng(0) for _ in options], options)
     infos = [d[3] for d in draws]
     trucks = None
     if config.fleet:
