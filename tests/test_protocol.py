@@ -2,7 +2,9 @@
 registered controller's row, the kept bound that moves with no evaluated policy and lies under
 every row, the paired bootstrap against an independent resampling."""
 
+import hashlib
 import json
+import types
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -137,6 +139,22 @@ def test_the_bound_is_kept_per_road_set_environment_and_roster():
     assert bound.name(config, SEEDS) != bound.name(make_config(duration=DURATION), SEEDS)  # another model
     roster = {"tuned": "a", "fitted": None, "preview_fitted": None}  # (bound.roster_files: the roster's sources)
     assert bound.name(config, SEEDS, roster) != bound.name(config, SEEDS, {**roster, "tuned": "b"})  # another roster
+
+
+def test_the_preview_gain_file_keys_only_a_bound_whose_roster_runs_it(tmp_path):
+    """``lqg_preview_fitted`` is a row only with preview: refitting it names another bound there
+    and leaves the other environments' kept bounds where they are."""
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    one.write_text("1")
+    two.write_text("2")
+
+    def roster(preview, preview_fitted):
+        config = make_config(model=LINEAR, duration=DURATION, preview=preview)
+        ctx = types.SimpleNamespace(config=config, tuned=None, fitted=one, preview_fitted=preview_fitted)
+        return bound.roster_files(ctx)
+
+    assert roster((), one) == roster((), two) == {"tuned": None, "fitted": hashlib.sha256(b"1").hexdigest()}
+    assert roster((1.0, 2.0), one) != roster((1.0, 2.0), two)
 
 
 def test_paired_change_is_the_ratio_of_means_with_an_independent_bootstraps_interval():

@@ -3,11 +3,12 @@ and ``--check`` failing when a figure in them differs."""
 
 import json
 import re
+import types
 
 import numpy as np
 import pytest
 
-from train import report
+from train import bound, evaluate, protocol, report
 from train.report import Column, Commands, Row, Table, main
 
 CABRIDE = {
@@ -253,3 +254,25 @@ def test_each_result_files_bound_is_under_every_row_on_every_road():
         for name, c in controllers.items():
             score = np.array(c["per_road"]["score"])
             assert np.all(bound[: len(score)] <= score), (path.name, name)
+
+
+def test_each_result_files_bound_is_the_one_its_environment_reads_back():
+    """Each saved result file's bound is the kept one that ``train.evaluate`` of its environment
+    reads back today, under the same key: a refitted gain, a retuned baseline or a changed model
+    file names another bound (:func:`train.bound.roster_files`), which must then be recomputed."""
+    files = sorted((report.ROOT / "train" / "results").glob("*.json"))
+    for path in files:
+        result = json.loads(path.read_text())
+        config = evaluate._environment([], result["env"], None, None, None)
+        tuned, fitted, preview_fitted = evaluate.roster_sources(config)
+        ctx = types.SimpleNamespace(
+            config=config, tuned=tuned, fitted=fitted, preview_fitted=preview_fitted, bound_dir=None
+        )
+        seeds = protocol.REPORTED_SEEDS
+        _, meta = bound.paths(ctx, seeds)
+        assert meta.is_file(), (path.name, meta.name)
+        kept = json.loads(meta.read_text())
+        expected = json.loads(json.dumps(bound.key(config, seeds, bound.roster_files(ctx))))  # (tuples as lists)
+        assert kept["key"] == expected, (path.name, meta.name)
+        assert result["controllers"]["bound"]["record"]["key"] == kept["key"], path.name
+        assert result["controllers"]["bound"]["per_road"]["score"] == kept["scores"], path.name

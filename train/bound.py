@@ -80,7 +80,8 @@ def plain_config(config: core.CabRideConfig) -> core.CabRideConfig:
 
 def roster_files(ctx) -> dict:
     """The sha256 of what the roster's gains come from (``ctx``'s tuned baselines, its fitted-gain
-    files): a bound warm started from other gains is another bound."""
+    files): a bound warm started from other gains is another bound. The preview controller's file
+    counts only where its row runs (an environment with preview)."""
 
     def sha(data: bytes) -> str:
         return hashlib.sha256(data).hexdigest()
@@ -89,7 +90,10 @@ def roster_files(ctx) -> dict:
         return sha(Path(path).read_bytes()) if path is not None and Path(path).is_file() else None
 
     tuned = None if ctx.tuned is None else sha(json.dumps(ctx.tuned, sort_keys=True).encode())
-    return {"tuned": tuned, "fitted": file_sha(ctx.fitted), "preview_fitted": file_sha(ctx.preview_fitted)}
+    files = {"tuned": tuned, "fitted": file_sha(ctx.fitted)}
+    if ctx.config.preview:
+        files["preview_fitted"] = file_sha(ctx.preview_fitted)
+    return files
 
 
 def key(config: core.CabRideConfig, seeds, roster: dict | None = None) -> dict:

@@ -226,12 +226,7 @@ def evaluate(
     learned = load_policies(policy_paths, trust_pickle)
     config = _environment(learned, env_id, model, duration, road)
     _, spec, params = core.make_cached(config)
-    defaults = variant_files(bool(config.fleet))  # (unless given: the variant's tuned and fitted files)
-    if baselines_path is not None and not Path(baselines_path).is_file():  # (given: the rows it tunes are asked for)
-        raise ValueError(f"--baselines {baselines_path}: no such file")
-    baselines_path = defaults[0] if baselines_path is None else baselines_path
-    fitted_path = defaults[1] if fitted_path is None else fitted_path
-    preview_fitted_path = LQG_PREVIEW_FITTED if preview_fitted_path is None else preview_fitted_path
+    tuned, fitted_path, preview_fitted_path = roster_sources(config, baselines_path, fitted_path, preview_fitted_path)
     for one in learned:
         one.check(spec)  # (the action options do not change the observation)
     seeds = seeds_in(seeds, EVALUATION_SEEDS, "evaluation")
@@ -240,9 +235,9 @@ def evaluate(
         config,
         spec,
         params,
-        tuned=tuned_controllers(baselines_path, config) if Path(baselines_path).exists() else None,
-        fitted=Path(fitted_path),
-        preview_fitted=Path(preview_fitted_path),
+        tuned=tuned,
+        fitted=fitted_path,
+        preview_fitted=preview_fitted_path,
         mpc_roads=min(int(mpc_roads), len(seeds)),
         with_bound=bound,
         bound_dir=None if bound_dir is None else Path(bound_dir),
@@ -285,6 +280,19 @@ def evaluate(
     stiff = run(Controller(spec, params, policies.open_loop, ones, jnp.zeros((), jnp.int32)), roads)
     result["max_stroke_at_max_damping"] = _by_class(roads.infos, summarise(stiff, limits, config.dt)["max_stroke"])
     return result, runs, (spec, params, acts)
+
+
+def roster_sources(config: core.CabRideConfig, baselines_path=None, fitted_path=None, preview_fitted_path=None):
+    """``(tuned controllers or None, lqg_fitted's file, lqg_preview_fitted's file)`` for ``config``:
+    each given path, else the variant's shipped file (:func:`train.common.variant_files`). A given
+    baselines file that does not exist is a one-line ``ValueError`` (the rows it tunes are asked for)."""
+    defaults = variant_files(bool(config.fleet))
+    if baselines_path is not None and not Path(baselines_path).is_file():
+        raise ValueError(f"--baselines {baselines_path}: no such file")
+    baselines_path = Path(defaults[0] if baselines_path is None else baselines_path)
+    tuned = tuned_controllers(baselines_path, config) if baselines_path.exists() else None
+    fitted = Path(defaults[1] if fitted_path is None else fitted_path)
+    return tuned, fitted, Path(LQG_PREVIEW_FITTED if preview_fitted_path is None else preview_fitted_path)
 
 
 def _environment(learned, env_id, model, duration, road) -> core.CabRideConfig:
