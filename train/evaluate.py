@@ -226,9 +226,9 @@ def evaluate(
     learned = load_policies(policy_paths, trust_pickle)
     config = _environment(learned, env_id, model, duration, road)
     _, spec, params = core.make_cached(config)
-    tuned, fitted_path, preview_fitted_path = roster_sources(config, baselines_path, fitted_path, preview_fitted_path)
     for one in learned:
         one.check(spec)  # (the action options do not change the observation)
+    tuned, fitted_path, preview_fitted_path = roster_sources(config, baselines_path, fitted_path, preview_fitted_path)
     seeds = seeds_in(seeds, EVALUATION_SEEDS, "evaluation")
     roads = roads_by_seed(config, seeds)
     ctx = registry.Context(
