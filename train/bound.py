@@ -240,7 +240,7 @@ def compute(
     kept there as they are done, so an interrupted computation resumes where it stopped."""
     config = plain_config(ctx.config)
     _, spec, params = core.make_cached(config)
-    plain = dataclasses.replace(ctx, config=config, spec=spec, params=params, shared={})
+    plain = dataclasses.replace(ctx, config=config, spec=spec, params=params)
     t0 = time.perf_counter()
     warm = None if parts is None else parts / "warm_start.npz"
     if warm is not None and warm.exists():

@@ -55,13 +55,34 @@ class Range:
     extend: bool = True
 
 
+_POLICIES: dict = {}  # (spec, name) -> (params, policy): pure_policy's memo
+
+
+def pure_policy(spec: core.EnvSpec, params: core.EnvParams, name: str):
+    """The pure policy ``name`` (a law of :data:`envs.policies.NAMES`, ``"lqg"`` or
+    ``"lqg_preview"``) on ``spec`` and ``params``, one function object per environment (per spec,
+    and per params object: :func:`envs.core.make_cached`'s), so that every row of a law, the bound's
+    warm start and a later evaluation in the process share one compiled episode
+    (:func:`train.common.run_episodes` is compiled per policy function)."""
+    hit = _POLICIES.get((spec, name))
+    if hit is not None and hit[0] is params:
+        return hit[1]
+    if name == "lqg":
+        policy = policies.lqg(spec, params)
+    elif name == "lqg_preview":
+        policy = policies.lqg_preview(spec, params)
+    else:
+        policy = policies.reference(spec, params, name)
+    _POLICIES[(spec, name)] = (params, policy)
+    return policy
+
+
 @dataclasses.dataclass
 class Context:
     """What building a row needs: the environment (``config``, ``spec``, ``params``), the tuned
     baselines (``tuned``: the ``controllers`` of a ``train.tune_baselines`` file, or None) and the
     fitted-gain files (``fitted``: ``lqg_fitted``'s, ``preview_fitted``: ``lqg_preview_fitted``'s,
-    None or a path), the oracles' options and a ``log(msg)``. ``shared`` memoises the pure
-    policies rows share, so that rows of one law share one compiled episode."""
+    None or a path), the oracles' options and a ``log(msg)``."""
 
     config: core.CabRideConfig
     spec: core.EnvSpec
@@ -73,19 +94,11 @@ class Context:
     with_bound: bool = False  # the bound row (train.bound: kept per road set, computed where missing)
     bound_dir: Path | None = None  # where kept bounds are (None: train.bound.KEPT)
     log: Callable = print
-    shared: dict = dataclasses.field(default_factory=dict)
 
     def policy(self, name: str):
         """The pure policy ``name`` (a law of :data:`envs.policies.NAMES`, ``"lqg"`` or
-        ``"lqg_preview"``), one object per context."""
-        if name not in self.shared:
-            if name == "lqg":
-                self.shared[name] = policies.lqg(self.spec, self.params)
-            elif name == "lqg_preview":
-                self.shared[name] = policies.lqg_preview(self.spec, self.params)
-            else:
-                self.shared[name] = policies.reference(self.spec, self.params, name)
-        return self.shared[name]
+        ``"lqg_preview"``) of this context's environment (:func:`pure_policy`)."""
+        return pure_policy(self.spec, self.params, name)
 
 
 @dataclasses.dataclass(frozen=True)
