@@ -69,7 +69,7 @@ class Settings:
     @staticmethod
     def make(quick: bool) -> Settings:
         if quick:
-            return Settings(True, 500, (1, 64, 256), 200, 4, (64,), (16,), 16, 20, 3, 200, 2, None, 0.05)
+            return Settings(True, 500, (1, 64), 200, 4, (64,), (16,), 16, 20, 3, 200, 2, None, 0.05)
         return Settings(
             False, 10_000, (1, 64, 1024, 4096), 1000, 32, (64, 1024), (64, 4096), 64, 50, 10, 1000, 5, 1024, 0.2
         )

@@ -179,17 +179,24 @@ def test_resume_without_checkpoint_is_an_error(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+@pytest.fixture(scope="module")
+def evaluated(trained, linear_files, tmp_path_factory):
+    """``train.evaluate --json --plots`` of the trained policy on three roads, without the bound:
+    ``(the printed JSON, the plots' folder)``."""
+    plots = tmp_path_factory.mktemp("plots")
+    args = [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--no-bound", "--duration", "1"]
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert evaluate_main(args + ["--plots", str(plots)] + linear_args(linear_files)) == 0
+    return json.loads(printed.getvalue()), plots
+
+
 @pytest.mark.slow
-def test_evaluate_json_has_every_registered_row(trained, linear_files, capsys):
+def test_evaluate_json_has_every_registered_row(evaluated, trained):
     """Every registered row that applies (no preview here; the bound is tests/test_protocol.py's)
     with the score, the Wk r.m.s. and the paired changes against lqg_fitted and tuned passive."""
     assert DEFAULT_OUT.exists()  # the tuned baselines ship with the repo
-    code = evaluate_main(
-        [str(trained / "policy.zip"), "--seeds", "1000-1002", "--json", "--no-bound", "--duration", "1"]
-        + linear_args(linear_files)
-    )
-    assert code == 0
-    out = json.loads(capsys.readouterr().out)
+    out = evaluated[0]
     expected = set(registry.REGISTRY) - {"lqg_preview", "lqg_preview_fitted", "bound"}
     assert set(out["controllers"]) == {"policy"} | expected and len(out["roads"]) == 3 and out["n_roads"] == 3
     assert out["seeds"] == "1000-1002" and out["score"].startswith("episode cost")
@@ -596,17 +603,10 @@ def test_road_scaled_reward_divides_each_episode_by_its_own_road(preview):
 
 
 @pytest.mark.slow
-def test_evaluate_plots_are_written(trained, linear_files, tmp_path):
+def test_evaluate_plots_are_written(evaluated):
     """``--plots``: the PSD, the bump trace (a short episode included) and the training curve."""
-    out = tmp_path / "plots"
-    code = evaluate_main(
-        [str(trained / "policy.zip"), "--seeds", "1000", "--no-bound", "--mpc-roads", "0", "--duration", "1"]
-        + ["--plots", str(out)]
-        + linear_args(linear_files)
-    )
-    assert code == 0
     for name in ("psd.png", "bump.png", "training.png"):
-        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert (evaluated[1] / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
 
 def test_curves_plot_a_run_and_name_a_bad_one(trained, tmp_path, capsys):
