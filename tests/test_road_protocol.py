@@ -152,13 +152,14 @@ def test_shac_trains_and_evaluates_on_a_measured_and_an_event_road(kind, tmp_pat
         road = f"measured({str(tmp_path / 'road.csv')!r})"
     else:
         road = "iso8608 + pothole(depth=0.04, length=0.5, at=2)"
-    config = core.CabRideConfig(model=RIDE12, duration=0.2, road=road)
+    plain_env = dict(model=RIDE12, duration=0.2, observation="sensors", action="damping")  # (the road is the subject)
+    config = core.CabRideConfig(road=road, **plain_env)
     trainer = shac.Trainer(config, shac.PROFILES["quick"].replace(**SHAC_SETTINGS))
     (tmp_path / "run").mkdir()
     shac.train(trainer, tmp_path / "run", 0, False, lambda *a: None)
     policy = LearnedPolicy(tmp_path / "run" / "policy.zip")
     roads = roads_by_seed(config, [1000, 1001, 1002])
     out = run(policy.controller(config), roads)
-    plain = run(policy.controller(core.CabRideConfig(model=RIDE12, duration=0.2)), roads)
+    plain = run(policy.controller(core.CabRideConfig(**plain_env)), roads)
     assert out["score"].shape == (3,) and np.all(np.isfinite(out["score"]))
     assert np.all(np.abs(out["score"] - plain["score"]) > 1e-3 * plain["score"])  # another road than ISO 8608's
