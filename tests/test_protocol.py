@@ -141,6 +141,28 @@ def test_the_bound_is_kept_per_road_set_environment_and_roster():
     assert bound.name(config, SEEDS, roster) != bound.name(config, SEEDS, {**roster, "tuned": "b"})  # another roster
 
 
+def test_contexts_on_one_environment_share_their_compiled_episodes():
+    """Two contexts on one environment (an evaluation and its bound's warm start, or a second
+    evaluation) run a law through one policy function and one compiled episode; another
+    environment gets its own."""
+    from train.common import run_episodes
+
+    config = make_config(model=LINEAR, duration=DURATION)
+    _, spec, params = core.make_cached(config)
+    law = policies.NAMES[0]
+    gains = policies.gains_array(spec, policies.default_gains(spec, params, law))
+    roads = roads_by_seed(config, SEEDS[:1])
+    contexts = [registry.Context(config, spec, params) for _ in range(2)]
+    assert contexts[0].policy(law) is contexts[1].policy(law)
+    before = run_episodes._cache_size()
+    for ctx in contexts:
+        registry.run(registry.Controller(spec, params, ctx.policy(law), gains), roads)
+    assert run_episodes._cache_size() - before <= 1  # (none where another test compiled it already)
+    other = make_config(model=LINEAR, duration=2 * DURATION)
+    _, spec2, params2 = core.make_cached(other)
+    assert registry.Context(other, spec2, params2).policy(law) is not contexts[0].policy(law)
+
+
 def test_the_preview_gain_file_keys_only_a_bound_whose_roster_runs_it(tmp_path):
     """``lqg_preview_fitted`` is a row only with preview: refitting it names another bound there
     and leaves the other environments' kept bounds where they are."""
