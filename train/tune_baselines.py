@@ -143,11 +143,10 @@ class Objective:
     def __init__(self, ctx: registry.Context, entry: registry.Entry, space: Space, roads: Roads):
         self.ctx, self.entry, self.space, self.roads = ctx, entry, space, roads
         spec, params = ctx.spec, ctx.params
+        policy = ctx.policy(entry.law)  # (a law's name, or "lqg")
         if entry.law == "lqg":
-            policy = policies.lqg(spec, params)
             init = lambda g: policies.lqg_init(spec, g)  # noqa: E731
         else:
-            policy = policies.reference(spec, params, entry.law)
             init = lambda g: ()  # noqa: E731
 
         def one(g):
