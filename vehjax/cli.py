@@ -246,7 +246,7 @@ def _simulate(args) -> int:
     stops = stop_contacts(model, names, y, dt)
     names, y = _chosen_outputs(args, names, y)
     if args.out:
-        write_csv(args.out, ["t"] + [f"road.{c}" for c in topo.road_channels] + names, np.column_stack([t, u, y]))
+        write_csv(args.out, ["t"] + list(topo.input_channels) + names, np.column_stack([t, u, y]))
         print(f"wrote {args.out}", file=sys.stderr)
     summary = _comfort_summary(names, y, dt)
     if args.plot:
@@ -276,6 +276,17 @@ def _simulation_road(args, model):
     from .data import read_road_input
 
     topo = model.topology
+    if args.input and topo.prescribed is not None:  # the measured motion of its prescribed body
+        from .prescribed import read_motion
+
+        t, u = read_motion(args.input, model)
+        dt = float((t[-1] - t[0]) / (len(t) - 1))
+        return t, u, dt, args.input
+    if topo.prescribed is not None:
+        raise ValueError(
+            f"{model.source}: body '{topo.prescribed}' is prescribed: give its measured motion with --input "
+            "(a road does not drive it)"
+        )
     if args.input:
         t, u = read_road_input(args.input, topo.road_channels)
         dt = float((t[-1] - t[0]) / (len(t) - 1))

@@ -137,7 +137,8 @@ _OUTPUT_FORMS = (
 
 class Measurements(NamedTuple):
     """A time-domain record: ``t`` (N,) uniform, road displacements ``road`` (N, n_road) in the
-    model's channel order (starting at rest), measured ``channels`` (names as
+    model's channel order (starting at rest; a prescribed body's six accelerations, (N, 6), in a
+    model with one), measured ``channels`` (names as
     :func:`vehjax.simulate.output_names`) with ``values`` (N, n_channels)."""
 
     t: np.ndarray
@@ -198,14 +199,24 @@ def read_table(path: str | Path) -> tuple[list[str], np.ndarray]:
 
 
 def time_measurements(
-    path, columns, values, road_channels: tuple[str, ...], outputs: tuple[str, ...], min_samples: int = MIN_TIME_SAMPLES
+    path,
+    columns,
+    values,
+    road_channels: tuple[str, ...],
+    outputs: tuple[str, ...],
+    min_samples: int = MIN_TIME_SAMPLES,
+    motion=None,
 ) -> Measurements:
     """Validate a time-domain table: ``t``, one ``road.<channel>`` per road channel of the model
     (starting at 0), and at least one measured channel among ``outputs``. ``path`` names the data
-    in errors (:class:`DataError`, one line naming the column and row)."""
+    in errors (:class:`DataError`, one line naming the column and row). For a model with a
+    prescribed body, ``motion = (columns, inputs)``: the names of its motion columns and
+    ``inputs(columns, values)``, its accelerations (N, 6) (:mod:`vehjax.prescribed`), the
+    record's inputs in place of a road."""
     columns = [str(c) for c in columns]
     values = np.asarray(values, dtype=float).reshape(len(values), len(columns))
     wanted = [f"road.{c}" for c in road_channels]
+    driving = () if motion is None else tuple(motion[0])
     roads = ", ".join(road_channels) if road_channels else "none"
     if "f_hz" in columns:
         raise DataError(f"{path}: header: column 'f_hz' belongs to FRF data, not a time record (use one or the other)")
@@ -213,7 +224,7 @@ def time_measurements(
         raise DataError(f"{path}: header: missing column 't'")
     measured = []
     for name in columns:
-        if name == "t" or name in wanted:
+        if name == "t" or name in wanted or name in driving:
             continue
         if name.startswith("road."):
             raise DataError(
@@ -242,7 +253,10 @@ def time_measurements(
     _check_finite(path, columns, values)
     t = values[:, columns.index("t")]
     uniform_time_step(path, t, min_samples)
-    road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
+    if motion is not None:
+        road = motion[1](columns, values)
+    else:
+        road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
     for j, name in enumerate(wanted):
         if road[0, j] != 0.0:
             raise DataError(

@@ -143,12 +143,23 @@ def symbolic_params(model: Model) -> tuple[dict, dict, dict]:
     return params, values, latex
 
 
+def _road_driven(model: Model) -> None:
+    """ValueError for a model with a prescribed body: its equations are in relative coordinates
+    with an inertial input (:mod:`vehjax.model`), which these forms do not write."""
+    if model.topology.prescribed is not None:
+        raise ValueError(
+            f"{model.source}: body '{model.topology.prescribed}' is prescribed: its equations are M r'' + C r' + K r "
+            "= -M T a_p in relative coordinates (vehjax.model), not written here; the road-driven model's are"
+        )
+
+
 def symbolic(model: Model) -> Equations:
     """The model's equations in symbols, from ``vehjax.assembly.matrices`` and
     ``road_input_matrices`` run on :func:`symbolic_params`. Raises ValueError for ``gravity = true``:
     the preload stiffness needs the static deflection (a pseudo-inverse of K), use :func:`numeric`."""
     from .assembly import matrices, road_input_matrices
 
+    _road_driven(model)
     if model.topology.gravity:
         raise ValueError(
             f"{model.source}: symbolic equations are not available with gravity = true "
@@ -167,6 +178,7 @@ def numeric(model: Model) -> Equations:
 
     from .assembly import as_jax, assemble, road_input_matrices
 
+    _road_driven(model)
     M, C, K = assemble(model)
     with jax.enable_x64(True):
         Kr, Cr = (np.asarray(A) for A in road_input_matrices(model.topology, as_jax(model.params)))

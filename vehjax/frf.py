@@ -8,6 +8,9 @@ setting; the linear, free-stroke system: bump stops act only in time-domain simu
 with input forcing F per unit input:
 
 - ``road.<channel>``: a vertical road displacement of 1 m, :math:`F = K_r e_j + i\omega C_r e_j`;
+- ``<body>.a<x|y|z|roll|pitch|yaw>`` of a prescribed body (:mod:`vehjax.model`): a unit
+  acceleration (m/s², rad/s²) at its CG, :math:`F = -M T e_j`, outputs relative but for point
+  accelerations, which are absolute (so ``<point>.az/<body>.az`` is a transmissibility);
 - ``<point>.f<x|y|z>``: a unit force (N) at a point along a vehicle axis;
 - ``<body>.m<x|y|z>``: a unit moment (N m) on a body about a vehicle axis.
 
@@ -42,9 +45,10 @@ from .simulate import linear_system, output_map, output_names
 
 
 def input_names(topology: Topology) -> tuple[str, ...]:
-    """Every FRF input: road channels, forces at points, moments on bodies."""
-    names = [f"road.{c}" for c in topology.road_channels]
-    names += [f"{p}.f{ax}" for p in topology.point_names for ax in AXES]
+    """Every FRF input: road channels (or a prescribed body's accelerations), forces at points
+    (of the bodies that move by their equations), moments on bodies."""
+    names = list(topology.input_channels)
+    names += [f"{p}.f{ax}" for p, b in zip(topology.point_names, topology.point_body) if b >= 0 for ax in AXES]
     names += [f"{b}.m{ax}" for b in topology.body_names for ax in AXES]
     return tuple(names)
 
@@ -66,15 +70,17 @@ def frf_matrix(topology: Topology, params: dict, f_hz, inputs: tuple[str, ...], 
     out_idx = [_index(o, linear, "output") for o in outputs]
     sys = linear_system(topology, params)
     om = output_map(sys)
-    n, n_road, n_pt = sys.M.shape[0], sys.Kr.shape[1], sys.P.shape[0]
+    n, n_road = sys.M.shape[0], sys.Kr.shape[1]
     dtype = sys.M.dtype
     # static forcing columns: F(w) = F0 + i w F1, and D(w) = direct road feed-through of the outputs
     moment = jnp.zeros((3 * topology.n_bodies, n), dtype)
     moment = moment.at[
         np.arange(3 * topology.n_bodies), (np.arange(topology.n_bodies)[:, None] * 6 + 3 + np.arange(3)).ravel()
     ].set(1.0)
-    F0_all = jnp.concatenate([sys.Kr.T, sys.P.reshape(3 * n_pt, n), moment]).T  # (n, n_inputs_all)
-    F1_all = jnp.concatenate([sys.Cr.T, jnp.zeros((3 * n_pt + 3 * topology.n_bodies, n), dtype)]).T
+    on_body = np.flatnonzero(np.asarray(topology.point_body, dtype=int).reshape(-1) >= 0)
+    forces = sys.P[on_body].reshape(3 * len(on_body), n)
+    F0_all = jnp.concatenate([sys.Kr.T, forces, moment]).T  # (n, n_inputs_all)
+    F1_all = jnp.concatenate([sys.Cr.T, jnp.zeros((forces.shape[0] + 3 * topology.n_bodies, n), dtype)]).T
     F0, F1 = F0_all[:, in_idx], F1_all[:, in_idx]
     # direct road feed-through (strokes of road mounts; road velocity in a road-mount damper)
     road_cols = np.zeros((n_road, len(in_idx)))

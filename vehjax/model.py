@@ -1,4 +1,4 @@
-"""The vehicle model: its types, the model pytree and the conventions every module shares.
+r"""The vehicle model: its types, the model pytree and the conventions every module shares.
 
 A model is rigid bodies joined to each other or to ground by 3-axis viscoelastic mounts. Model
 files (TOML, schema v1) are read and written by :mod:`vehjax.modelfile`; this module imports nothing
@@ -21,11 +21,29 @@ A :class:`Model` splits into a hashable :class:`Topology` (names and connectivit
         "semi_active": {"min": (ns,), "max": (ns,)},
         "bump_stop": {"compression": (nst,), "rebound": (nst,), "damping": (nst,),
                       "curve_p": (nst, m), "curve_f": (nst, m)},
+        "prescribed": {"cg": (3,)},     # only in a model with a prescribed body
     }
 
 ``inertia`` is the 3×3 block that appears in the mass matrix: moments on the diagonal and products
 of inertia with the tensor sign, ``J_xy = −∫xy dm``, about the CG in vehicle axes. ``axes`` rows are
 the mount's local x, y, z axes in vehicle coordinates; ``stiffness``/``damping`` act along them.
+
+Prescribed motion. A body written with ``prescribed = "measured"`` moves as measured instead of by
+its equations (the frame under a cab, a shaker table, a seat base): its six accelerations
+:math:`a_p = [\ddot t, \ddot\theta]` at its CG ``params["prescribed"]["cg"]`` are the model's inputs,
+named ``"<body>.a<x|y|z|roll|pitch|yaw>"``, in place of road channels. Its DOFs leave the model
+and every other body (each joined only to it or to each other) moves in relative coordinates
+:math:`r_b = q_b - T_b\,q_p`, its motion on top of moving rigidly with the prescribed body
+(:math:`T_b = [G(c_b - c_p); 0\;I_3]`). A rigid motion deforms no mount, so
+
+.. math::  M\ddot r + C\dot r + K r = -M\,T\,a_p,
+
+with M, C, K those of the model with the prescribed body as ground: the input is an
+acceleration, with no displacement or velocity of the prescribed body in the equations (nothing
+to integrate, so nothing drifts). In the topology its mount ends and points carry body index
+-1. Point accelerations are absolute (:math:`P\ddot r + G(p - c_p)\,a_p`, what an accelerometer
+reads); DOFs, point velocities and displacements are relative; mount strokes and forces are the
+mounts' own.
 """
 
 from __future__ import annotations
@@ -38,6 +56,11 @@ GROUND = "ground"
 DOF_SUFFIXES = ("x", "y", "z", "roll", "pitch", "yaw")
 AXES = ("x", "y", "z")
 SCHEMA_VERSION = 1
+
+
+def prescribed_channels(body: str) -> tuple[str, ...]:
+    """The input channels of a prescribed body: ``<body>.ax`` … ``<body>.ayaw``."""
+    return tuple(f"{body}.a{s}" for s in DOF_SUFFIXES)
 
 
 class ModelError(ValueError):
@@ -73,7 +96,9 @@ class BumpStop:
 class Topology:
     """The static structure of a model: names and connectivity. Hashable, so usable as a static
     argument of ``jax.jit``. Indices refer to file order; ``mount_to[i] == -1`` means ground and
-    ``mount_road[i] == -1`` means the mount has no road input."""
+    ``mount_road[i] == -1`` means the mount has no road input. In a model with a ``prescribed``
+    body (its name; not among ``body_names``) a mount end or point index of -1 is that body, and
+    there is no ground or road."""
 
     body_names: tuple[str, ...]
     mount_names: tuple[str, ...]
@@ -86,6 +111,7 @@ class Topology:
     semi_active: tuple[SemiActive, ...]
     gravity: bool = False
     bump_stops: tuple[BumpStop, ...] = ()
+    prescribed: str | None = None
 
     @property
     def n_bodies(self) -> int:
@@ -98,6 +124,14 @@ class Topology:
     @property
     def dofs(self) -> tuple[str, ...]:
         return tuple(f"{b}.{s}" for b in self.body_names for s in DOF_SUFFIXES)
+
+    @property
+    def input_channels(self) -> tuple[str, ...]:
+        """The model's inputs, in the order of the simulation's input columns: ``road.<channel>``
+        for each road channel, or the prescribed body's six accelerations (m/s², rad/s²)."""
+        if self.prescribed is not None:
+            return prescribed_channels(self.prescribed)
+        return tuple(f"road.{c}" for c in self.road_channels)
 
 
 @dataclasses.dataclass(frozen=True)

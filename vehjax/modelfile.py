@@ -191,18 +191,38 @@ class _Parser:
         if not bodies:
             self.fail("top level", "a model needs at least one [[body]]")
         body_names, mass, cg, inertia = [], [], [], []
+        prescribed = None  # (index, where) of the body with prescribed motion
         for i, b in enumerate(bodies):
             where = f"body[{i}]"
-            self.keys(where, b, {"name", "mass", "cg", "inertia"}, set())
+            driven = isinstance(b, dict) and "prescribed" in b
+            if driven:  # its motion is measured: its mass and inertia do not enter (optional)
+                self.keys(where, b, {"name", "cg", "prescribed"}, {"mass", "inertia"})
+            else:
+                self.keys(where, b, {"name", "mass", "cg", "inertia"}, set())
             where = f"body[{i}] '{b['name']}'" if isinstance(b["name"], str) else where
             body_names.append(claim(where, b["name"]))
-            m = self.number(where, "mass", b["mass"])
+            if driven:
+                if b["prescribed"] != "measured":
+                    self.fail(where, f"field 'prescribed': must be \"measured\", got {_show(b['prescribed'])}")
+                if prescribed is not None:
+                    self.fail(where, f"field 'prescribed': only one body can be prescribed ({prescribed[1]} is)")
+                prescribed = (i, where)
+            m = self.number(where, "mass", b.get("mass", 1.0))
             if m <= 0:
                 self.fail(where, f"field 'mass': must be > 0 kg, got {m}")
             mass.append(m)
             cg.append(self.vector(where, "cg", b["cg"]))
-            inertia.append(self.inertia(where, b["inertia"]))
+            inertia.append(self.inertia(where, b.get("inertia", [1.0, 1.0, 1.0])))
         body_index = {n: i for i, n in enumerate(body_names)}
+        if prescribed is not None:
+            if gravity:
+                self.fail(
+                    "top level",
+                    f"field 'gravity': not with a prescribed body ({prescribed[1]}): the preload's moment on "
+                    "a tilting support needs its absolute rotation, which measured accelerations do not give",
+                )
+            if len(bodies) < 2:
+                self.fail(prescribed[1], "field 'prescribed': the model needs a body besides the prescribed one")
 
         mounts = self.entries(doc, "mount")
         m_names, m_body, m_to, m_road, roads = [], [], [], [], []
@@ -227,6 +247,12 @@ class _Parser:
                 self.fail(where, f"field 'to': unknown body '{to}' (bodies: {', '.join(body_names)}, or \"ground\")")
             if to == body:
                 self.fail(where, f"field 'to': a mount cannot join body '{body}' to itself")
+            if prescribed is not None and (to == GROUND or "road" in m):
+                self.fail(
+                    where,
+                    f"field '{'to' if to == GROUND else 'road'}': a model with a prescribed body "
+                    f"('{body_names[prescribed[0]]}') has no ground or road: its mounts join two bodies",
+                )
             m_body.append(body_index[body])
             m_to.append(-1 if to == GROUND else body_index[to])
             attached.update({body, to})
@@ -291,8 +317,14 @@ class _Parser:
             p_body.append(body_index[body])
             p_at.append(self.vector(where, "at", p["at"]))
 
+        driven_name, free = None, list(range(len(body_names)))
+        if prescribed is not None:  # its DOFs leave the model: its ends and points become index -1
+            driven_name, driven_cg = body_names[prescribed[0]], cg[prescribed[0]]
+            free.remove(prescribed[0])
+            index = {i: j for j, i in enumerate(free)}
+            m_body, m_to, p_body = ([index.get(i, -1) for i in ends] for ends in (m_body, m_to, p_body))
         topology = Topology(
-            body_names=tuple(body_names),
+            body_names=tuple(body_names[i] for i in free),
             mount_names=tuple(m_names),
             mount_body=tuple(m_body),
             mount_to=tuple(m_to),
@@ -303,9 +335,15 @@ class _Parser:
             semi_active=tuple(semi),
             gravity=gravity,
             bump_stops=tuple(stops),
+            prescribed=driven_name,
         )
+        pick = np.asarray(free, dtype=int)
         params = {
-            "body": {"mass": np.array(mass), "cg": _stack(cg, (3,)), "inertia": _stack(inertia, (3, 3))},
+            "body": {
+                "mass": np.array(mass)[pick],
+                "cg": _stack(cg, (3,))[pick],
+                "inertia": _stack(inertia, (3, 3))[pick],
+            },
             "mount": {
                 "at": _stack(at, (3,)),
                 "axes": _stack(axes, (3, 3)),
@@ -316,6 +354,8 @@ class _Parser:
             "semi_active": {"min": np.array(smin, dtype=float), "max": np.array(smax, dtype=float)},
             "bump_stop": _stop_params(stop_rows),
         }
+        if driven_name is not None:
+            params["prescribed"] = {"cg": np.asarray(driven_cg, dtype=float)}
         return Model(topology=topology, params=params, source=self.source, document=doc)
 
     def bump_stop(self, where: str, bs: Any) -> tuple[int, dict]:

@@ -66,7 +66,13 @@ def output_map(sys: LinearSystem) -> OutputMap:
         Cd=rows(zero_p, zero_p, P, eye, sys.B),
         Cv=rows(zero_p, P, zero_p, zero_n, zero_m),
         Ca=rows(P, zero_p, zero_p, zero_n, zero_m),
-        Du=jnp.concatenate([jnp.zeros((n_pt * 9 + n, n_road), dtype), sys.lift.reshape(n_m * 3, n_road)]),
+        Du=jnp.concatenate(
+            [
+                jnp.concatenate([sys.Pu, jnp.zeros((n_pt, 6, n_road), dtype)], axis=1).reshape(n_pt * 9, n_road),
+                jnp.zeros((n, n_road), dtype),
+                sys.lift.reshape(n_m * 3, n_road),
+            ]
+        ),
     )
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from ..assembly import (
     _quadratic,
     gravity_stiffness,
+    lever_jacobian,
     mass_matrix,
     mount_end_jacobians,
     point_jacobians,
@@ -36,6 +37,7 @@ class LinearSystem(NamedTuple):
     c_min: jnp.ndarray  # (ns,)
     c_max: jnp.ndarray  # (ns,)
     P: jnp.ndarray  # (n_points, 3, n) point displacement in vehicle axes
+    Pu: jnp.ndarray  # (n_points, 3, n_road) point acceleration per unit input (a prescribed body's; else 0)
     B: jnp.ndarray  # (n_mounts, 3, n) mount elongation along local axes
     lift: jnp.ndarray  # (n_mounts, 3, n_road) elongation per m of road displacement (negative)
     bs: jnp.ndarray  # (nst, n) bump-stop stroke rows: s = bs @ q - ls @ u
@@ -58,34 +60,55 @@ def _stop_params(topology: Topology, params: dict, dtype) -> dict:
     }
 
 
+def prescribed_inputs(topology: Topology, params: dict):
+    """``(T, Pu)`` of a model with a prescribed body (:mod:`vehjax.model`): T (n, 6), each free
+    body's rigid motion with the prescribed body per unit of its six accelerations (at its CG),
+    and Pu (n_points, 3, 6), each point's acceleration per unit of them."""
+    ref = params["prescribed"]["cg"]
+    G = lever_jacobian(params["body"]["cg"] - ref)  # (nb, 3, 6): a free body's CG moving with it
+    rot = jnp.broadcast_to(jnp.eye(6, dtype=G.dtype)[3:], G.shape)
+    T = jnp.concatenate([G, rot], axis=1).reshape(6 * topology.n_bodies, 6)
+    return T, lever_jacobian(params["point"]["at"] - ref)
+
+
 def linear_system(topology: Topology, params: dict) -> LinearSystem:
-    """Pure: the continuous-time system of one parameter pytree."""
+    """Pure: the continuous-time system of one parameter pytree (of a model with a prescribed
+    body: in relative coordinates, its six accelerations the inputs; :mod:`vehjax.model`)."""
     J_body, J_to = mount_end_jacobians(topology, params)
     B = J_body - J_to
     mount, sa = params["mount"], params["semi_active"]
     lift = road_lift(topology, params)
+    M = mass_matrix(topology, params)
+    P = point_jacobians(topology, params)
+    if topology.prescribed is not None:  # the inertial force -M T a_p; no mount end moves with the input
+        T, Pu = prescribed_inputs(topology, params)
+        Kr, Cr = -M @ T, jnp.zeros_like(T)
+        lift = jnp.zeros(B.shape[:2] + (6,), B.dtype)
+    else:
+        Kr, Cr = road_coupling(B, lift, mount["stiffness"]), road_coupling(B, lift, mount["damping"])
+        Pu = jnp.zeros(P.shape[:2] + (lift.shape[2],), P.dtype)
     idx = np.array([[s.mount, s.axis] for s in topology.semi_active], dtype=int).reshape(-1, 2)
     damping = mount["damping"]
     c_nom = damping[idx[:, 0], idx[:, 1]]  # the model file's passive setting
     K = _quadratic(B, mount["stiffness"])
     if topology.gravity:
         K = K + gravity_stiffness(topology, params, B, K)
-    M = mass_matrix(topology, params)
     stops = np.array([[st.mount, st.axis] for st in topology.bump_stops], dtype=int).reshape(-1, 2)
     return LinearSystem(
         M=M,
         Minv=jnp.linalg.inv(M),
         C=_quadratic(B, damping),
         K=K,
-        Kr=road_coupling(B, lift, mount["stiffness"]),
-        Cr=road_coupling(B, lift, damping),
+        Kr=Kr,
+        Cr=Cr,
         b=B[idx[:, 0], idx[:, 1]],
         l=-lift[idx[:, 0], idx[:, 1]],
         b_to=J_to[idx[:, 0], idx[:, 1]],
         c_nom=c_nom,
         c_min=sa["min"],
         c_max=sa["max"],
-        P=point_jacobians(topology, params),
+        P=P,
+        Pu=Pu,
         B=B,
         lift=lift,
         bs=B[stops[:, 0], stops[:, 1]],

@@ -19,6 +19,7 @@ functions of the unconstrained coordinates z of :mod:`vehjax.sysid.parameters`; 
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -54,9 +55,14 @@ def load_data(source, model: Model) -> Measurements | FrfMeasurements:
     outs = output_names(topo)
     if isinstance(source, (Measurements, FrfMeasurements)):
         if isinstance(source, Measurements):
-            cols = ["t"] + [f"road.{c}" for c in topo.road_channels] + list(source.channels)
+            cols = ["t"] + list(topo.input_channels) + list(source.channels)
             return time_measurements(
-                source.source, cols, np.column_stack([source.t, source.road, source.values]), topo.road_channels, outs
+                source.source,
+                cols,
+                np.column_stack([source.t, source.road, source.values]),
+                topo.road_channels,
+                outs,
+                motion=_motion(model, source.source, cols),
             )
         cols = ["f_hz"]
         vals = [source.f_hz]
@@ -71,7 +77,16 @@ def load_data(source, model: Model) -> Measurements | FrfMeasurements:
         where = str(source)
     if "f_hz" in columns or ("t" not in columns and any("/" in c for c in columns)):
         return frf_measurements(where, columns, values, input_names(topo), outs)
-    return time_measurements(where, columns, values, topo.road_channels, outs)
+    return time_measurements(where, columns, values, topo.road_channels, outs, motion=_motion(model, where, columns))
+
+
+def _motion(model: Model, where, columns):
+    """``time_measurements``' ``motion`` for a model with a prescribed body (else None)."""
+    if model.topology.prescribed is None:
+        return None
+    from .. import prescribed
+
+    return prescribed.motion_columns(model, columns), partial(prescribed.body_accelerations, where, model)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,10 +204,10 @@ def least_squares(model: Model, names, data, bounds) -> LeastSquares:
 
 def _data_arrays(spec: Spec, data, llo, lhi) -> dict:
     if spec.kind == "time":
-        if not spec.topology.road_channels:
+        if not spec.topology.input_channels:
             raise ValueError(
                 f"{data.source}: the model has no road channels: a time record needs a model "
-                "excited through road inputs (or use FRF data)"
+                "excited through road inputs or a prescribed body (or use FRF data)"
             )
         measured = np.asarray(data.values, float)
         scale = np.sqrt(np.mean(measured**2, axis=0))
