@@ -3,6 +3,8 @@ the full model it comes from: the frame's motion imposed on the cab–frame equa
 coordinates (a partition of the full matrices, solved directly in the frequency domain and by
 ``solve_ivp`` in time), and the model file's and the record's one-line errors."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,27 +18,18 @@ from vehjax.assembly import as_jax, mount_jacobians, point_jacobians
 from vehjax.cli import main
 from vehjax.data import DataError, read_csv, write_csv
 from vehjax.model import ModelError
-from vehjax.prescribed import body_accelerations, read_motion
+from vehjax.prescribed import body_accelerations, read_motion, substructure
 from vehjax.simulate import SimConfig, simulate
 
 DOF = ("x", "y", "z", "roll", "pitch", "yaw")
 
 
 def cab_on_frame(doc: dict, **frame) -> dict:
-    """truck48's cab, its four mounts and the points on cab and frame, the frame prescribed."""
-    bodies = [dict(b) for b in doc["body"] if b["name"] in ("cab", "frame")]
-    for b in bodies:
-        if b["name"] == "frame":
-            b.pop("mass")
-            b.pop("inertia")
-            b["prescribed"] = "measured"
-            b.update(frame)
-    return {
-        "name": "cab_on_frame",
-        "body": bodies,
-        "mount": [dict(m) for m in doc["mount"] if m["body"] == "cab" and m["to"] == "frame"],
-        "point": [dict(p) for p in doc["point"] if p["body"] in ("cab", "frame")],
-    }
+    """truck48's cab on its prescribed frame as a document (``substructure``'s), ``frame``'s
+    fields changed."""
+    out = copy.deepcopy(doc)
+    out["body"][1].update(frame)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +39,7 @@ def truck():
 
 @pytest.fixture(scope="module")
 def sub(truck):
-    return vehjax.parse_model(tomli_w.dumps(cab_on_frame(truck.document)), source="cab_on_frame.toml")
+    return substructure(truck, ["cab"], "frame")
 
 
 @pytest.fixture(scope="module")
@@ -182,8 +175,8 @@ def test_time_response_matches_solve_ivp_on_the_full_equations(sub, truck, parti
     )
 
 
-def test_model_file_errors_are_one_line(truck):
-    doc = truck.document
+def test_model_file_errors_are_one_line(sub):
+    doc = sub.document
 
     def fails(d, *words):
         with pytest.raises(ModelError) as e:
@@ -232,7 +225,7 @@ def test_bad_motion_records_are_one_line_errors(sub, tmp_path):
     fails(["frame.ax", *four], rng.normal(size=(20, 13)), "column 'frame.ax'", "not both")
     fails(["cab_at_FL.az"], rng.normal(size=(20, 1)), "no motion of the prescribed body 'frame'", "frame_at_FL")
     # three points on one line (FL, RL and a third between them) leave the rotation about it
-    doc = cab_on_frame(vehjax.load_model("truck48").document)
+    doc = cab_on_frame(sub.document)
     doc["point"].append({"name": "frame_mid", "body": "frame", "at": [0.15, 0.8, 1.25]})
     line = vehjax.parse_model(tomli_w.dumps(doc), source="line.toml")
     cols = [f"{p}.a{ax}" for p in ("frame_at_FL", "frame_at_RL", "frame_mid") for ax in "xyz"]

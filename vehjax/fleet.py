@@ -16,7 +16,8 @@ A fleet file (TOML) has two tables, both optional::
 
 Spreads. A key is a pattern (shell-style) of the parameter names of ``vehjax fit --free``
 (:mod:`vehjax.sysid.parameters`: ``<mount>.stiffness.<x|y|z>``, ``<mount>.damping.<x|y|z>``,
-``<body>.mass``, ``<body>.inertia.<xx|yy|zz>``; without the last part, every axis) and
+``<body>.mass``, ``<body>.inertia.<xx|yy|zz>``; without the last part, every axis; not the
+positions ``<body>.cg.<x|y|z>``) and
 ``<mount>.semi_active.<min|max>`` (a semi-active damper's range). Every parameter a pattern
 matches is its model value times a factor drawn uniformly in [lo, hi], each parameter on its own
 (four mounts' tolerances are four draws); parameters at 0 stay 0 and are not listed. A parameter
@@ -141,7 +142,8 @@ def _spread_targets(model: Model) -> dict:
     out = {}
     for name in names_mod.parameter_names(topo):
         (param,) = names_mod.lookup(topo, [name])
-        out[name] = (("param", param), names_mod.value(p, param))
+        if not param.linear:  # a factor scales a positive value: a payload moves a centre of gravity
+            out[name] = (("param", param), names_mod.value(p, param))
     for i, sa in enumerate(topo.semi_active):
         for side in _SEMI_ACTIVE:
             out[f"{topo.mount_names[sa.mount]}.semi_active.{side}"] = (

@@ -1,4 +1,5 @@
-r"""A prescribed body's motion from measured accelerations (the equations: :mod:`vehjax.model`).
+r"""A prescribed body's motion from measured accelerations (the equations: :mod:`vehjax.model`),
+and the part of a model such a body drives (:func:`substructure`).
 
 A record drives a model with a prescribed body through its six accelerations
 :math:`a_p = [\ddot t, \ddot\theta]` at the body's CG, given either
@@ -25,7 +26,7 @@ import numpy as np
 
 from .assembly import lever_jacobian
 from .data import DataError, _check_finite, read_table, uniform_time_step
-from .model import AXES, Model, prescribed_channels
+from .model import AXES, Model, ModelError, prescribed_channels
 
 # the smallest singular value of the points' kinematics, relative to the largest, that still
 # gives the six accelerations (collinear points give 0: the rotation about their line is lost)
@@ -126,3 +127,39 @@ def read_motion(path, model: Model) -> tuple[np.ndarray, np.ndarray]:
     _check_finite(path, ["t"], t[:, None])
     uniform_time_step(path, t)
     return t, body_accelerations(path, model, columns, values)
+
+
+def substructure(model: Model, bodies, prescribed: str) -> Model:
+    """The part of ``model`` made of ``bodies`` (names) driven by body ``prescribed`` (another of
+    its bodies, made ``prescribed = "measured"``): those bodies, the mounts among them and to it,
+    the points on them, every value as in ``model`` (the cab of a full truck on its measured frame,
+    for road-test identification). Raises :class:`~vehjax.model.ModelError` where a kept body has
+    a mount to a body left out (its force would be lost)."""
+    from .modelfile import dumps_model, parse_model
+
+    keep = set(bodies) | {prescribed}
+    names = [b["name"] for b in model.document["body"]]
+    unknown = sorted(keep - set(names))
+    if unknown:
+        raise ModelError(f"{model.source}: no body {', '.join(map(repr, unknown))} (bodies: {', '.join(names)})")
+    if model.topology.gravity:
+        raise ModelError(f"{model.source}: gravity = true: a model with a prescribed body has no gravity term")
+    doc = {k: v for k, v in model.document.items() if k not in ("body", "mount", "point", "gravity")}
+    doc["name"] = f"{model.document.get('name', 'model')}_{'_'.join(bodies)}_on_{prescribed}"
+    doc["body"] = []
+    for b in model.document["body"]:
+        if b["name"] == prescribed:
+            doc["body"].append({"name": b["name"], "cg": list(b["cg"]), "prescribed": "measured"})
+        elif b["name"] in keep:
+            doc["body"].append(dict(b))
+    doc["mount"] = []
+    for i, m in enumerate(model.document.get("mount", [])):
+        ends = {m["body"], m["to"]}
+        if ends <= keep and ends != {prescribed}:
+            doc["mount"].append(dict(m))
+        elif ends & (keep - {prescribed}):
+            raise ModelError.at(
+                model.source, f"mount[{i}] '{m['name']}'", f"joins {sorted(ends & keep)[0]!r} to a body left out"
+            )
+    doc["point"] = [dict(p) for p in model.document.get("point", []) if p["body"] in keep]
+    return parse_model(dumps_model(doc), source=f"{model.source} ({', '.join(bodies)} on {prescribed})")

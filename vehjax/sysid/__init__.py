@@ -9,8 +9,9 @@ r"""System identification: fit mount (and body) parameters to measured responses
 >>> vehjax.write_model("fitted.toml", result.model)
 
 Free parameters are named ``<mount>.stiffness.<x|y|z>``, ``<mount>.damping.<x|y|z>``,
-``<body>.mass`` and ``<body>.inertia.<xx|yy|zz>``; ``free`` takes shell patterns of these. Each is
-fitted as its logarithm (through a logistic or softplus map where bounded) to the measured
+``<body>.mass``, ``<body>.inertia.<xx|yy|zz>`` and ``<body>.cg.<x|y|z>``; ``free`` takes shell
+patterns of these. Each is fitted as its logarithm (a centre of gravity's coordinate as itself, in
+metres; through a logistic or softplus map where bounded) to the measured
 channels, each divided by its r.m.s., by Levenberg–Marquardt with an exact Jacobian; at the optimum
 come sandwich standard errors, 95 % intervals and a warning for each parameter the data do not
 identify. The modules, one concept each:

@@ -5,7 +5,8 @@ A fit poses the least-squares problem of each dataset (:mod:`vehjax.sysid.proble
 Levenberg–Marquardt on every (dataset, start) member at once (:mod:`vehjax.sysid.lm`), keeps each
 dataset's best converged start and computes its uncertainties at that optimum
 (:mod:`vehjax.sysid.uncertainty`). Random starts (``n_starts`` > 1) are drawn log-uniform within a
-factor ``spread`` of the model's values, inside the bounds.
+factor ``spread`` of the model's values, inside the bounds (a linear parameter, a centre of
+gravity's coordinate, starts at the model's value in each).
 """
 
 from __future__ import annotations
@@ -21,7 +22,16 @@ import numpy as np
 from .. import sharding
 from ..model import Model
 from . import lm
-from .parameters import dlog_dz, log_values, log_values_np, select, set_parameters, z_from_log
+from .parameters import (
+    dlog_dz,
+    linear_mask,
+    log_values,
+    log_values_np,
+    select,
+    set_parameters,
+    theta_of,
+    z_from_log,
+)
 from .problem import LeastSquares, least_squares, load_data
 from .results import FitResult
 from .uncertainty import Z95, log_uncertainty
@@ -135,14 +145,15 @@ def _starts(problems: list[LeastSquares], n_params: int, opts: FitOptions) -> li
     random starts, log-uniform within a factor ``spread`` of them and inside the bounds."""
     rng = np.random.default_rng(opts.seed)
     code = np.asarray(problems[0].spec.bound_code)
+    width = np.where(linear_mask(problems[0].spec.params), 0.0, np.log(opts.spread))
     starts = []  # (dataset, z0) per batch member
     for b, pr in enumerate(problems):
         llo, lhi = np.asarray(pr.arrays["lo"]), np.asarray(pr.arrays["hi"])
         logp0 = np.asarray(log_values_np(code, pr.z0, llo, lhi))
         starts.append((b, pr.z0))
         for _ in range(opts.n_starts - 1):
-            lo_s = np.maximum(logp0 - np.log(opts.spread), np.where(np.isfinite(llo), llo, -np.inf))
-            hi_s = np.minimum(logp0 + np.log(opts.spread), np.where(np.isfinite(lhi), lhi, np.inf))
+            lo_s = np.maximum(logp0 - width, np.where(np.isfinite(llo), llo, -np.inf))
+            hi_s = np.minimum(logp0 + width, np.where(np.isfinite(lhi), lhi, np.inf))
             span = hi_s - lo_s
             logp = lo_s + span * (0.02 + 0.96 * rng.uniform(size=n_params))
             starts.append((b, z_from_log(code, logp, llo, lhi)))
@@ -228,9 +239,14 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
     else:
         ch_of_r = np.concatenate([np.tile(np.arange(n_ch), len(data.f_hz))] * 2)
     se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse)
-    stderr = value * se_log
+    linear = linear_mask(spec.params)  # their θ is the value: a standard error in metres
+    stderr = np.where(linear, se_log, value * se_log)
     with np.errstate(over="ignore", invalid="ignore"):
-        ci = np.column_stack([value * np.exp(-Z95 * se_log), value * np.exp(Z95 * se_log)])
+        ci = np.where(
+            linear[:, None],
+            np.column_stack([value - Z95 * se_log, value + Z95 * se_log]),
+            np.column_stack([value * np.exp(-Z95 * se_log), value * np.exp(Z95 * se_log)]),
+        )
     ci[lost] = np.nan
     stderr[lost] = np.inf
     warnings = []
@@ -238,8 +254,8 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
         warnings.append(
             f"not converged after {n_iter} iterations: the values are the best found, the uncertainties may be wrong"
         )
-    warnings += _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null)
-    warnings += _bound_warnings(names, value, lo, hi, why)
+    warnings += _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null, linear)
+    warnings += _bound_warnings(names, value, lo, hi, why, linear)
     warnings += _correlated_residuals_warnings(spec, data, r)
     warnings += notes
     fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
@@ -263,14 +279,16 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
 def _fitted_values(ls: LeastSquares, z, J):
     """``(value, pinned, J_theta)``: the parameters at the optimum ``z`` (in their units, within
     their bounds), which of them are pinned against a bound, and the residuals' Jacobian ``J``
-    with respect to their logarithms (zero for the pinned ones)."""
+    with respect to their θ (logarithms; linear ones' values; zero for the pinned ones)."""
     spec, p0 = ls.spec, ls.p0
     lo, hi, _ = ls.bounds
     code = np.asarray(spec.bound_code)
     llo, lhi = np.asarray(ls.arrays["lo"]), np.asarray(ls.arrays["hi"])
     with jax.enable_x64(True):
         logp = np.asarray(log_values(code, jnp.asarray(z), jnp.asarray(llo), jnp.asarray(lhi)))
-    value = np.clip(p0 * np.exp(logp - np.log(p0)), lo, hi)  # exactly the start where a parameter did not move
+    with np.errstate(divide="ignore", invalid="ignore"):  # exactly the start where a parameter did not move
+        moved = np.where(linear_mask(spec.params), logp, p0 * np.exp(logp - theta_of(spec.params, p0)))
+    value = np.clip(moved, lo, hi)
     dlog = dlog_dz(code, z, llo, lhi)
     # a parameter pressed against a bound, where the logistic map has gone flat: no statistics
     pinned = (code != 0) & (np.abs(dlog) <= 1e-9 * np.where(code == 1, lhi - llo, 1.0))
@@ -289,14 +307,19 @@ def _nrmse(spec, data, r):
     return np.sqrt(np.mean(re**2 + im**2, axis=0))
 
 
-def _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null) -> list[str]:
+def _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null, linear) -> list[str]:
     """A warning for each parameter the data do not identify (pinned ones excepted: they are
     reported with their bound)."""
     warnings = []
     for k, n in enumerate(names):
         if pinned[k]:
             continue  # reported with its bound below
-        if dead[k] and value[k] < 1e-6 * p0[k]:
+        if dead[k] and linear[k]:
+            warnings.append(
+                f"not identifiable: '{n}': no measured channel responds to it, so the data say nothing "
+                "about its value; its interval is unbounded"
+            )
+        elif dead[k] and value[k] < 1e-6 * p0[k]:
             warnings.append(
                 f"not identifiable: '{n}': the fit drove it towards 0 (from {p0[k]:.6g} to {value[k]:.3g}): "
                 "the data are matched as well or better without it; its interval is unbounded"
@@ -325,19 +348,30 @@ def _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, 
                 + "; its interval is unbounded"
             )
         elif weak[k]:
+            spread = (
+                f"standard error {1000 * se_log[k]:.0f} mm"
+                if linear[k]
+                else f"relative standard error {100 * se_log[k]:.0f} %"
+            )
             warnings.append(
-                f"not identifiable: '{n}': relative standard error {100 * se_log[k]:.0f} % (95 "
+                f"not identifiable: '{n}': {spread} (95 "
                 f"% interval [{ci[k, 0]:.4g}, {ci[k, 1]:.4g}]); the data barely constrain it"
             )
     return warnings
 
 
-def _bound_warnings(names, value, lo, hi, why) -> list[str]:
-    """A warning for each parameter that ended at one of its bounds."""
+def _bound_warnings(names, value, lo, hi, why, linear) -> list[str]:
+    """A warning for each parameter that ended at one of its bounds (within 1e-4 of it, relative;
+    a linear one's within 1e-4 of its range, or 0.1 mm)."""
     warnings = []
     for k, n in enumerate(names):
-        at_lo = lo[k] > 0 and value[k] <= lo[k] * (1 + 1e-4)
-        at_hi = np.isfinite(hi[k]) and value[k] >= hi[k] * (1 - 1e-4)
+        if linear[k]:
+            span = hi[k] - lo[k] if np.isfinite(hi[k] - lo[k]) else 1.0
+            at_lo = np.isfinite(lo[k]) and value[k] <= lo[k] + 1e-4 * span
+            at_hi = np.isfinite(hi[k]) and value[k] >= hi[k] - 1e-4 * span
+        else:
+            at_lo = lo[k] > 0 and value[k] <= lo[k] * (1 + 1e-4)
+            at_hi = np.isfinite(hi[k]) and value[k] >= hi[k] * (1 - 1e-4)
         if at_lo or at_hi:
             warnings.append(
                 f"'{n}' ended at its {'lower' if at_lo else 'upper'} bound {lo[k] if at_lo else hi[k]:g} "

@@ -1,18 +1,23 @@
 r"""The free parameters of a fit: their names, their log-parametrisation, setting them in a model.
 
 Names: ``<mount>.stiffness.<x|y|z>`` (N/m), ``<mount>.damping.<x|y|z>`` (N s/m), both along the
-mount's local axes, ``<body>.mass`` (kg) and ``<body>.inertia.<xx|yy|zz>`` (kg m², the diagonal of
-the body's inertia block). ``free`` takes shell patterns of these (``"cab_*.stiffness.z"``; a
-pattern without the last part takes every axis: ``"cab_FL.damping"``); the model file's values are
-the starting point.
+mount's local axes, ``<body>.mass`` (kg), ``<body>.inertia.<xx|yy|zz>`` (kg m², the diagonal of
+the body's inertia block), ``<body>.cg.<x|y|z>`` (m, vehicle axes: where a payload puts the
+centre of gravity; the mounts and points stay where they are) and a bump stop's clearances
+``<mount>.bump_stop.clearance.<compression|rebound>`` (m). ``free`` takes shell patterns of
+these (``"cab_*.stiffness.z"``; a pattern without the last part takes every axis:
+``"cab_FL.damping"``); the model file's values are the starting point.
 
-Parametrisation. Each free parameter :math:`p_i > 0` is fitted as :math:`\log p_i` (positive, and
-every parameter on the same relative scale), through an unconstrained coordinate :math:`z_i`: a
+Parametrisation. Each free parameter :math:`p_i > 0` is fitted as :math:`\theta_i = \log p_i`
+(positive, and every parameter on the same relative scale); a centre-of-gravity coordinate, of
+either sign, as :math:`\theta_i = p_i` in metres (a *linear* parameter: its bounds, its standard
+error and its interval are in metres). θ comes from an unconstrained coordinate :math:`z_i`: a
 logistic map where bounded on both sides, :math:`\log p = a + (b - a)\,\sigma(z)` for bounds
-:math:`[e^a, e^b]`, a softplus where bounded on one (:math:`a + \mathrm{softplus}(z)`,
-:math:`b - \mathrm{softplus}(z)`), :math:`\log p = z` where free. The bound code of a parameter is
-0 (no bound), 1 (both), 2 (lower only) or 3 (upper only). The damping of a semi-active damper is
-bounded by its ``[min, max]`` (the model file requires its passive setting there).
+:math:`[e^a, e^b]` (:math:`[a, b]` for a linear one), a softplus where bounded on one
+(:math:`a + \mathrm{softplus}(z)`, :math:`b - \mathrm{softplus}(z)`), :math:`\theta = z` where
+free. The bound code of a parameter is 0 (no bound), 1 (both), 2 (lower only) or 3 (upper only).
+The damping of a semi-active damper is bounded by its ``[min, max]`` (the model file requires its
+passive setting there).
 """
 
 from __future__ import annotations
@@ -31,7 +36,12 @@ import numpy as np
 from ..model import AXES, Model
 
 _INERTIA_AXES = ("xx", "yy", "zz")
-FITTABLE_FORMS = "<mount>.stiffness.<x|y|z>, <mount>.damping.<x|y|z>, <body>.mass, <body>.inertia.<xx|yy|zz>"
+FITTABLE_FORMS = (
+    "<mount>.stiffness.<x|y|z>, <mount>.damping.<x|y|z>, <body>.mass, <body>.inertia.<xx|yy|zz>, <body>.cg.<x|y|z>, "
+    "<mount>.bump_stop.clearance.<compression|rebound>"
+)
+BODY_LEAVES = ("mass", "inertia", "cg")
+STOP_LEAVES = ("compression", "rebound")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -43,8 +53,17 @@ class Param:
     """One fittable parameter: its name and where it lives in the params pytree."""
 
     name: str
-    leaf: str  # "mass" | "inertia" | "stiffness" | "damping"
+    leaf: str  # "mass" | "inertia" | "cg" | "stiffness" | "damping"
     index: tuple[int, ...]  # into params["body"][leaf] or params["mount"][leaf]
+
+    @property
+    def group(self) -> str:
+        return "body" if self.leaf in BODY_LEAVES else "bump_stop" if self.leaf in STOP_LEAVES else "mount"
+
+    @property
+    def linear(self) -> bool:
+        """Fitted as its value (m), not its logarithm: a position, of either sign."""
+        return self.leaf == "cg"
 
 
 def _all_params(topology) -> list[Param]:
@@ -55,7 +74,28 @@ def _all_params(topology) -> list[Param]:
     for i, b in enumerate(topology.body_names):
         out.append(Param(f"{b}.mass", "mass", (i,)))
         out += [Param(f"{b}.inertia.{ax}", "inertia", (i, j, j)) for j, ax in enumerate(_INERTIA_AXES)]
+        out += [Param(f"{b}.cg.{ax}", "cg", (i, j)) for j, ax in enumerate(AXES)]
+    for k, st in enumerate(topology.bump_stops):
+        m = topology.mount_names[st.mount]
+        out += [Param(f"{m}.bump_stop.clearance.{side}", side, (k,)) for side in STOP_LEAVES]
     return out
+
+
+def linear_mask(plist) -> np.ndarray:
+    """Which of the parameters are linear (:attr:`Param.linear`), as a bool array."""
+    return np.array([p.linear for p in plist], dtype=bool)
+
+
+def theta_of(plist, p) -> np.ndarray:
+    """θ of values ``p``: log p, or p itself for a linear parameter (NumPy)."""
+    p = np.asarray(p, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(linear_mask(plist), p, np.log(np.where(linear_mask(plist), 1.0, p)))
+
+
+def values_of(plist, theta):
+    """The values of θ: exp θ, or θ itself for a linear parameter (JAX; traced θ ok)."""
+    return jnp.where(linear_mask(plist), theta, jnp.exp(theta))
 
 
 def parameter_names(topology) -> tuple[str, ...]:
@@ -87,7 +127,7 @@ def select(model: Model, free: Sequence[str]) -> tuple[str, ...]:
             )
         chosen += [p for p in hits if p not in chosen]
     for p in chosen:
-        if not value(model.params, p) > 0:
+        if not p.linear and not value(model.params, p) > 0:
             raise ValueError(
                 f"free parameter '{p.name}': starts at {value(model.params, p):g}; the fit works "
                 "on log(value), so give it a positive starting value in the model file"
@@ -106,18 +146,17 @@ def lookup(topology, names) -> tuple[Param, ...]:
 
 def value(params, p: Param) -> float:
     """Parameter ``p``'s value in the params pytree ``params``."""
-    group = "body" if p.leaf in ("mass", "inertia") else "mount"
-    return float(np.asarray(params[group][p.leaf])[p.index])
+    return float(np.asarray(params[p.group][p.leaf])[p.index])
 
 
 def with_values(params, plist: tuple[Param, ...], values):
     """The params pytree with the listed parameters replaced by ``values`` (pure; traced values ok)."""
     params = {k: dict(v) for k, v in params.items()}
-    for leaf in ("mass", "inertia", "stiffness", "damping"):
+    for leaf in ("mass", "inertia", "cg", "stiffness", "damping", *STOP_LEAVES):
         sel = [(j, p) for j, p in enumerate(plist) if p.leaf == leaf]
         if not sel:
             continue
-        group = "body" if leaf in ("mass", "inertia") else "mount"
+        group = sel[0][1].group
         idx = tuple(np.array([p.index[d] for _, p in sel]) for d in range(len(sel[0][1].index)))
         arr = jnp.asarray(params[group][leaf])
         params[group][leaf] = arr.at[idx].set(values[np.array([j for j, _ in sel])].astype(arr.dtype))
@@ -131,14 +170,20 @@ def set_parameters(model: Model, values: dict) -> Model:
     vals = np.array([float(values[p.name]) for p in plist])
     params = jax.tree.map(np.array, model.params)
     for p, v in zip(plist, vals):
-        group = "body" if p.leaf in ("mass", "inertia") else "mount"
-        params[group][p.leaf][p.index] = v
+        params[p.group][p.leaf][p.index] = v
     doc = copy.deepcopy(model.document)
     for p, v in zip(plist, vals):
-        if p.leaf in ("mass", "inertia"):
-            entry = doc["body"][p.index[0]]
+        if p.group == "bump_stop":  # its table's clearance, one number or [compression, rebound]
+            stop = doc["mount"][model.topology.bump_stops[p.index[0]].mount]["bump_stop"]
+            both = stop["clearance"] if isinstance(stop["clearance"], list) else [stop["clearance"]] * 2
+            stop["clearance"] = [float(x) for x in both]
+            stop["clearance"][STOP_LEAVES.index(p.leaf)] = v
+        elif p.group == "body":
+            entry = doc["body"][_file_index(model, p.index[0])]
             if p.leaf == "mass":
                 entry["mass"] = v
+            elif p.leaf == "cg":
+                entry["cg"][p.index[1]] = v
             else:
                 j = p.index[1]
                 inertia = entry["inertia"]
@@ -150,6 +195,12 @@ def set_parameters(model: Model, values: dict) -> Model:
             entry = doc["mount"][p.index[0]]
             entry.setdefault(p.leaf, [0.0, 0.0, 0.0])[p.index[1]] = v
     return dataclasses.replace(model, params=params, document=doc)
+
+
+def _file_index(model: Model, body: int) -> int:
+    """The ``[[body]]`` entry of body ``body`` (the file lists a prescribed body too)."""
+    name = model.topology.body_names[body]
+    return next(i for i, b in enumerate(model.document["body"]) if b.get("name") == name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,7 +222,8 @@ def parameter_bounds(model: Model, names, bounds) -> Bounds:
     pattern that matches no free parameter, an empty range or a start outside its range."""
     topo = model.topology
     plist = lookup(topo, names)
-    lo, hi = np.zeros(len(names)), np.full(len(names), np.inf)
+    linear = linear_mask(plist)
+    lo, hi = np.where(linear, -np.inf, 0.0), np.full(len(names), np.inf)
     why = [""] * len(names)
     sa = {(s.mount, s.axis): j for j, s in enumerate(topo.semi_active)}
     for k, p in enumerate(plist):
@@ -183,10 +235,12 @@ def parameter_bounds(model: Model, names, bounds) -> Bounds:
         hits = [k for k, n in enumerate(names) if _matches(n, pattern)]
         if not hits:
             raise ValueError(f"bounds '{pattern}': matches no free parameter (free: {', '.join(names)})")
-        b_lo = 0.0 if b_lo is None else float(b_lo)
+        signed = all(linear[k] for k in hits)  # positions: bounds of either sign
+        b_lo = (-math.inf if signed else 0.0) if b_lo is None else float(b_lo)
         b_hi = math.inf if b_hi is None else float(b_hi)
-        if not (0 <= b_lo < b_hi) or math.isnan(b_hi):
-            raise ValueError(f"bounds '{pattern}': need 0 <= lo < hi, got [{b_lo:g}, {b_hi:g}]")
+        if not ((signed or 0 <= b_lo) and b_lo < b_hi) or math.isnan(b_hi):
+            need = "lo < hi" if signed else "0 <= lo < hi"
+            raise ValueError(f"bounds '{pattern}': need {need}, got [{b_lo:g}, {b_hi:g}]")
         for k in hits:
             lo[k], hi[k] = max(lo[k], b_lo), min(hi[k], b_hi)
             why[k] = "bounds" if not why[k] else why[k] + " and bounds"
@@ -201,10 +255,13 @@ def parameter_bounds(model: Model, names, bounds) -> Bounds:
     return Bounds(lo, hi, why)
 
 
-def log_bounds(lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(log lo, log hi, bound code)`` of bounds in parameter units (±inf where none)."""
-    with np.errstate(divide="ignore"):
-        llo, lhi = np.log(lo), np.log(hi)
+def log_bounds(lo, hi, linear=False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(θ lo, θ hi, bound code)`` of bounds in parameter units (±inf where none): their logs,
+    and the bounds themselves where ``linear`` (a bool per parameter)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        llo = np.where(linear, lo, np.log(np.where(linear, 1.0, lo)))
+        lhi = np.where(linear, hi, np.log(np.where(linear, 1.0, hi)))
     code = np.where(
         np.isfinite(llo) & np.isfinite(lhi), 1, np.where(np.isfinite(llo), 2, np.where(np.isfinite(lhi), 3, 0))
     )

@@ -34,12 +34,15 @@ from ..simulate import SimConfig, discretize, linear_system, output_names, outpu
 from .parameters import (
     Bounds,
     Param,
+    linear_mask,
     log_bounds,
     log_values,
     lookup,
     parameter_bounds,
     select,
+    theta_of,
     value,
+    values_of,
     with_values,
     z_from_log,
 )
@@ -155,8 +158,8 @@ def response(spec: Spec, params, data_in):
 def residuals(spec: Spec, base, data, z):
     """The normalised residuals at z (``base``: the params pytree; ``data``: the arrays of a
     :class:`LeastSquares`), flat: time (N n_ch,), FRF (2 n_f n_pairs,) real parts first."""
-    logp = log_values(spec.bound_code, z, data["lo"], data["hi"])
-    params = with_values(base, spec.params, jnp.exp(logp))
+    theta = log_values(spec.bound_code, z, data["lo"], data["hi"])
+    params = with_values(base, spec.params, values_of(spec.params, theta))
     y = response(spec, params, data["input"])
     d = (y - data["measured"]) / data["scale"]
     if spec.kind == "time":
@@ -182,10 +185,10 @@ def least_squares(model: Model, names, data, bounds) -> LeastSquares:
     loaded ``data`` within ``bounds`` ({pattern: (lo, hi)} or None). Raises ValueError when there
     are no more residuals than parameters."""
     limits = parameter_bounds(model, names, bounds)
-    llo, lhi, code = log_bounds(limits.lo, limits.hi)
+    llo, lhi, code = log_bounds(limits.lo, limits.hi, linear_mask(lookup(model.topology, names)))
     spec = make_spec(model, names, data, code)
     p0 = np.array([value(model.params, p) for p in spec.params])
-    logp0 = np.log(p0)
+    logp0 = theta_of(spec.params, p0)
     # a start on a bound would sit at z = ±inf, where the map is flat: move it 2 % inside
     span = np.where(code == 1, lhi - llo, 1.0)
     logp0 = np.where(np.isfinite(llo), np.maximum(logp0, llo + 0.02 * span), logp0)

@@ -1,6 +1,6 @@
 """What a fit reports: :class:`FitResult` (values, uncertainties, fit quality, warnings, the fitted
 model) and its per-parameter :class:`Estimate`, with the table, JSON and model-file header of
-``vehjax fit``. Values are in parameter units (N/m, N s/m, kg, kg m²); see
+``vehjax fit``. Values are in parameter units (N/m, N s/m, kg, kg m², m); see
 :mod:`vehjax.sysid.uncertainty` for what the standard errors and intervals mean."""
 
 from __future__ import annotations
@@ -63,16 +63,20 @@ class FitResult:
         place, its comments kept, each fitted value's line marked ``fitted`` (with the value it
         replaced and its interval), a new ``description`` and :meth:`comment` as the header."""
         from ..modelfile import write_model
-        from .parameters import lookup
+        from .parameters import _file_index, lookup
 
         marks: dict = {}
         for k, p in enumerate(lookup(self.model.topology, self.names)):
-            table = "body" if p.leaf in ("mass", "inertia") else "mount"
+            table, entry, field = p.group, p.index[0], p.leaf
+            if table == "body":
+                entry = _file_index(self.model, entry)
+            elif table == "bump_stop":  # on its mount's line
+                table, entry, field = "mount", self.model.topology.bump_stops[entry].mount, "bump_stop"
             part = self.names[k].split(".", 1)[1]
             ci = self.ci95[k]
             interval = f", 95 % [{ci[0]:.5g}, {ci[1]:.5g}]" if np.all(np.isfinite(ci)) else ", not identifiable"
             note = f"{part} {self.value[k]:.6g} (was {self.initial[k]:.6g}{interval})"
-            key = (table, p.index[0], p.leaf)
+            key = (table, entry, field)
             marks[key] = f"{marks[key]}; {note}" if key in marks else f"fitted: {note}"
         source = self.data.source if self.data is not None else "data"
         described = self.model.document.get("description")
@@ -114,12 +118,14 @@ class FitResult:
     def table(self) -> str:
         """The readable summary of ``vehjax fit``."""
         w = max([9] + [len(n) for n in self.names])
-        lines = [f"{'parameter':<{w}}  {'initial':>11}  {'fitted':>11}  {'change':>7}  {'std err':>9}  95 % interval"]
+        lines = [f"{'parameter':<{w}}  {'initial':>11}  {'fitted':>11}  {'change':>8}  {'std err':>9}  95 % interval"]
+        linear = [".cg." in n for n in self.names]  # positions: the change in mm
         for k, n in enumerate(self.names):
             v, p0, se = self.value[k], self.initial[k], self.stderr[k]
+            change = f"{1000 * (v - p0):+6.1f}mm" if linear[k] else f"{100 * (v / p0 - 1):+7.1f}%"
             ci = f"[{self.ci95[k, 0]:.5g}, {self.ci95[k, 1]:.5g}]" if np.all(np.isfinite(self.ci95[k])) else "unbounded"
             se_text = f"{se:9.3g}" if np.isfinite(se) else f"{'inf':>9}"
-            lines.append(f"{n:<{w}}  {p0:11.5g}  {v:11.5g}  {100 * (v / p0 - 1):+6.1f}%  {se_text}  {ci}")
+            lines.append(f"{n:<{w}}  {p0:11.5g}  {v:11.5g}  {change}  {se_text}  {ci}")
         lines.append("")
         wc = max([7] + [len(c) for c in self.nrmse])
         lines.append(f"{'channel':<{wc}}  NRMSE")
