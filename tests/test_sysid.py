@@ -170,8 +170,26 @@ def test_set_parameters_updates_params_and_document(mini, tmp_path):
     for group in ("body", "mount", "point", "semi_active", "bump_stop"):
         for leaf, arr in truck.params[group].items():
             np.testing.assert_array_equal(back.params[group][leaf], arr)
-    with pytest.raises(ValueError, match="unknown parameter 'cab.cg.x'"):
-        sysid.set_parameters(mini, {"cab.cg.x": 1.0})
+    with pytest.raises(ValueError, match="unknown parameter 'cab.cg.w'"):
+        sysid.set_parameters(mini, {"cab.cg.w": 1.0})
+    # a centre of gravity, a product of inertia (principal moments become the tensor) and a stop's
+    # clearance and scale are written back too, and parse back to the same values
+    moved = sysid.set_parameters(
+        vehjax.load_model("truck48"),
+        {
+            "cab.cg.x": -0.25,
+            "cab.inertia_product.xz": -12.5,
+            "cab_RL.bump_stop.clearance.rebound": 0.041,
+            "cab_RL.bump_stop.scale": 1.25,
+        },
+    )
+    assert moved.document["body"][0]["inertia"][0][2] == moved.document["body"][0]["inertia"][2][0] == -12.5
+    assert moved.params["body"]["inertia"][0, 2, 0] == moved.params["body"]["inertia"][0, 0, 2] == -12.5
+    again = vehjax.parse_model(vehjax.dumps_model(moved.document))
+    for group in ("body", "bump_stop"):
+        for leaf, arr in moved.params[group].items():
+            np.testing.assert_array_equal(again.params[group][leaf], arr)
+    assert again.params["body"]["cg"][0, 0] == -0.25 and again.params["bump_stop"]["rebound"][2] == 0.041
     # params changed behind the document's back are refused, not silently dropped
     stale = mini.replace_params(fitted.params)
     with pytest.raises(vehjax.ModelError, match="does not hold"):

@@ -24,7 +24,9 @@ separating pair together). The energy it stores is :math:`U = \int_0^{p} F\,dp` 
 penetrated side, piecewise quadratic in p.
 
 Everything here is pure JAX over the ``params["bump_stop"]`` group (``compression``, ``rebound``,
-``damping`` (nst,), ``curve_p``, ``curve_f`` (nst, m)), batched over the stops.
+``damping``, ``scale`` (nst,), ``curve_p``, ``curve_f`` (nst, m)), batched over the stops; a stop's
+force law is its curve's forces times its ``scale`` (1 unless the file or a fit sets it; a
+hand-made group may leave it out).
 """
 
 from __future__ import annotations
@@ -66,6 +68,11 @@ def curve_energy(curve_p, curve_f, p):
     return sum(0.5 * dslope[..., i] * jnp.maximum(p - knots[..., i], 0.0) ** 2 for i in range(knots.shape[-1]))
 
 
+def scaled_forces(stop):
+    """The curves' forces (nst, m) times each stop's ``scale``."""
+    return stop["curve_f"] * stop["scale"][..., None] if "scale" in stop else stop["curve_f"]
+
+
 def penetrations(stop, s):
     """``(p_r, p_c)``: the rebound and compression penetrations (m) of strokes s (m)."""
     return jnp.maximum(s - stop["rebound"], 0.0), jnp.maximum(-stop["compression"] - s, 0.0)
@@ -81,8 +88,8 @@ def force_and_slopes(stop, s, sdot):
     """``(h, ∂h/∂s, ∂h/∂ṡ)`` (N, N/m, N s/m) at strokes s and stroke rates sdot: :func:`force` and
     its slopes where it is (0 out of contact and where the clamp to a pushing force holds)."""
     pr, pc = penetrations(stop, s)
-    fr, kr = curve_force_and_slope(stop["curve_p"], stop["curve_f"], pr)
-    fc, kc = curve_force_and_slope(stop["curve_p"], stop["curve_f"], pc)
+    fr, kr = curve_force_and_slope(stop["curve_p"], scaled_forces(stop), pr)
+    fc, kc = curve_force_and_slope(stop["curve_p"], scaled_forces(stop), pc)
     damping = stop["damping"] * sdot
     hr, hc = fr + damping, -fc + damping
     rebound, compression = (pr > 0) & (hr > 0), (pc > 0) & (hc < 0)
@@ -95,7 +102,8 @@ def force_and_slopes(stop, s, sdot):
 def energy(stop, s):
     """The elastic energy the stops store at strokes s (J, one per stop)."""
     pr, pc = penetrations(stop, s)
-    return curve_energy(stop["curve_p"], stop["curve_f"], pr) + curve_energy(stop["curve_p"], stop["curve_f"], pc)
+    forces = scaled_forces(stop)
+    return curve_energy(stop["curve_p"], forces, pr) + curve_energy(stop["curve_p"], forces, pc)
 
 
 def in_contact(stop, s):

@@ -196,36 +196,10 @@ def _progress(done: int, total: int) -> None:
     )
 
 
-def stop_contacts(model, names: list[str], y: np.ndarray, dt: float) -> list[dict]:
-    """Per bump stop, from a run's outputs (``<mount>.stroke<axis>`` and ``<mount>.stop_force``):
-    the time in contact (s, and its fraction of the run), the largest penetration (m) and the
-    largest stop force (N, magnitude), with its clearances."""
-    topo, p = model.topology, model.params["bump_stop"]
-    out = []
-    for j, st in enumerate(topo.bump_stops):
-        mount = topo.mount_names[st.mount]
-        s = y[:, names.index(f"{mount}.stroke{'xyz'[st.axis]}")]
-        force = y[:, names.index(f"{mount}.stop_force")]
-        comp, reb = float(p["compression"][j]), float(p["rebound"][j])
-        pen = np.maximum(np.maximum(s - reb, -comp - s), 0.0)
-        out.append(
-            {
-                "mount": mount,
-                "axis": "xyz"[st.axis],
-                "clearance": [comp, reb],
-                "contact_s": float(np.count_nonzero(pen > 0) * dt),
-                "contact_fraction": float(np.mean(pen > 0)),
-                "max_penetration": float(pen.max()),
-                "peak_force": float(np.abs(force).max()),
-            }
-        )
-    return out
-
-
 def _simulate(args) -> int:
     from . import control
     from .data import write_csv
-    from .simulate import SimConfig, simulate
+    from .simulate import SimConfig, simulate, stop_contacts
 
     model = load_model(args.model)
     topo = model.topology
@@ -411,7 +385,9 @@ def _fit(args) -> int:
         tail = f", {done}/{total} starts done" if total > 1 else ""
         print(f"fit: iteration {iteration}: cost {cost:.8g}{tail}", file=sys.stderr, flush=True)
 
-    options = sysid.FitOptions(bounds=bounds or None, n_starts=args.starts, seed=args.seed, max_iter=args.max_iter)
+    options = sysid.FitOptions(
+        bounds=bounds or None, n_starts=args.starts, seed=args.seed, max_iter=args.max_iter, linear=args.linear
+    )
     result = sysid.fit(model, data, args.free, options, progress=progress)
     if args.out:
         result.write(args.out)
@@ -594,6 +570,11 @@ def _add_fit(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     p.add_argument("--max-iter", type=int, default=100, help="Levenberg-Marquardt iterations at most (default 100)")
+    p.add_argument(
+        "--linear",
+        action="store_true",
+        help="fit MODEL without its bump stops, and warn of each the fitted motion would have touched",
+    )
     p.add_argument("--out", metavar="FITTED.toml", help="write MODEL with the fitted values")
     p.add_argument(
         "--json", action="store_true", help='print {"parameters", "nrmse", "converged", "warnings", ...} as JSON'

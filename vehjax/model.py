@@ -19,7 +19,7 @@ A :class:`Model` splits into a hashable :class:`Topology` (names and connectivit
         "mount": {"at": (nm, 3), "axes": (nm, 3, 3), "stiffness": (nm, 3), "damping": (nm, 3)},
         "point": {"at": (npt, 3)},
         "semi_active": {"min": (ns,), "max": (ns,)},
-        "bump_stop": {"compression": (nst,), "rebound": (nst,), "damping": (nst,),
+        "bump_stop": {"compression": (nst,), "rebound": (nst,), "damping": (nst,), "scale": (nst,),
                       "curve_p": (nst, m), "curve_f": (nst, m)},
         "prescribed": {"cg": (3,)},     # only in a model with a prescribed body
     }

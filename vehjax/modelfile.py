@@ -363,7 +363,7 @@ class _Parser:
         field = "bump_stop"
         if not isinstance(bs, dict):
             self.fail(where, f"field '{field}': must be a table {{ axis = ..., clearance = ..., stiffness = ... }}")
-        self.keys(f"{where}: field '{field}'", bs, {"axis", "clearance"}, {"stiffness", "curve", "damping"})
+        self.keys(f"{where}: field '{field}'", bs, {"axis", "clearance"}, {"stiffness", "curve", "damping", "scale"})
         if bs["axis"] not in AXES:
             self.fail(where, f"field '{field}.axis': must be one of x, y, z, got {_show(bs['axis'])}")
         clearance = bs["clearance"]
@@ -390,7 +390,10 @@ class _Parser:
         damping = self.number(where, f"{field}.damping", bs.get("damping", 0.0))
         if damping < 0:
             self.fail(where, f"field '{field}.damping': must be >= 0 N s/m, got {damping}")
-        row = {"compression": compression, "rebound": rebound, "damping": damping, "points": points}
+        scale = self.number(where, f"{field}.scale", bs.get("scale", 1.0))
+        if scale <= 0:
+            self.fail(where, f"field '{field}.scale': must be > 0, got {scale}")
+        row = {"compression": compression, "rebound": rebound, "damping": damping, "scale": scale, "points": points}
         return AXES.index(bs["axis"]), row
 
     def curve(self, where: str, field: str, value: Any) -> np.ndarray:
@@ -460,6 +463,7 @@ def _stop_params(rows: list[dict]) -> dict:
         "compression": np.array([r["compression"] for r in rows], dtype=float),
         "rebound": np.array([r["rebound"] for r in rows], dtype=float),
         "damping": np.array([r["damping"] for r in rows], dtype=float),
+        "scale": np.array([r["scale"] for r in rows], dtype=float),
         "curve_p": curves[..., 0],
         "curve_f": curves[..., 1],
     }

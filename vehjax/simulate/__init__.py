@@ -74,15 +74,24 @@ from ._discretize import (
     system,
 )
 from ._dynamics import accelerations, damper_end_accelerations, damper_end_rows, observe, stop_forces
-from ._outputs import OutputMap, output_map, output_names, outputs, simulate, trajectory_accelerations
+from ._outputs import (
+    OutputMap,
+    output_map,
+    output_names,
+    outputs,
+    simulate,
+    stop_contacts,
+    trajectory_accelerations,
+)
 from ._rollout import Trajectory, rollout, rollout_from
 from ._step import StepMatrices, step, step_matrices
-from ._system import LinearSystem, linear_system
+from ._system import LinearSystem, linear_system, prescribed_inputs
 
 __all__ = [
     # the system and its discretisation
     "LinearSystem",
     "linear_system",
+    "prescribed_inputs",
     "Discrete",
     "discretize",
     "discretize_step",
@@ -122,4 +131,5 @@ __all__ = [
     "outputs",
     "trajectory_accelerations",
     "simulate",
+    "stop_contacts",
 ]

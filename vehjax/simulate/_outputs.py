@@ -133,6 +133,39 @@ def simulate(
         return output_names(model.topology), np.concatenate(pieces)
 
 
+def stop_contacts(model: Model, names, y: np.ndarray, dt: float, t0: float = 0.0) -> list[dict]:
+    """Per bump stop of ``model``, from a run's outputs ``y`` (columns ``names``, its
+    ``<mount>.stroke<axis>`` and, where the run had the stop, ``<mount>.stop_force``; samples
+    ``dt`` apart from ``t0``): its clearances, the time in contact (s: in all, in compression and
+    in rebound; and its fraction of the run), the first sample in contact (s, None if none), the
+    largest penetration (m) and the largest stop force (N, magnitude; None without the stop)."""
+    topo, p = model.topology, model.params["bump_stop"]
+    names = list(names)
+    out = []
+    for j, st in enumerate(topo.bump_stops):
+        mount = topo.mount_names[st.mount]
+        s = y[:, names.index(f"{mount}.stroke{AXES[st.axis]}")]
+        comp, reb = float(p["compression"][j]), float(p["rebound"][j])
+        pen_c, pen_r = np.maximum(-comp - s, 0.0), np.maximum(s - reb, 0.0)
+        touched = (pen_c > 0) | (pen_r > 0)
+        force = f"{mount}.stop_force"
+        out.append(
+            {
+                "mount": mount,
+                "axis": AXES[st.axis],
+                "clearance": [comp, reb],
+                "contact_s": float(np.count_nonzero(touched) * dt),
+                "compression_s": float(np.count_nonzero(pen_c > 0) * dt),
+                "rebound_s": float(np.count_nonzero(pen_r > 0) * dt),
+                "contact_fraction": float(np.mean(touched)),
+                "first_contact_t": float(t0 + dt * np.argmax(touched)) if touched.any() else None,
+                "max_penetration": float(np.maximum(pen_c, pen_r).max()),
+                "peak_force": float(np.abs(y[:, names.index(force)]).max()) if force in names else None,
+            }
+        )
+    return out
+
+
 _chunk_jit = jax.jit(rollout_from, static_argnums=(2, 4))
 
 _outputs_jit = jax.jit(outputs)

@@ -55,6 +55,7 @@ def _stop_params(topology: Topology, params: dict, dtype) -> dict:
         "compression": empty,
         "rebound": empty,
         "damping": empty,
+        "scale": empty,
         "curve_p": jnp.zeros((0, 2), dtype),
         "curve_f": jnp.zeros((0, 2), dtype),
     }

@@ -34,12 +34,13 @@ from .parameters import (
 )
 from .problem import LeastSquares, least_squares, load_data
 from .results import FitResult
+from .stops import fitted_contacts, linear_fit_warnings, linear_part, open_clearances
 from .uncertainty import Z95, log_uncertainty
 
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
-    """How a fit searches and what it reports; :func:`fit` and :func:`fit_batch` take it whole or
+    r"""How a fit searches and what it reports; :func:`fit` and :func:`fit_batch` take it whole or
     any field by keyword.
 
     ``bounds``: ``{pattern: (lo, hi)}`` in parameter units (None for an open side); semi-active
@@ -47,7 +48,10 @@ class FitOptions:
     log-uniform within a factor ``spread`` of the model's values (and inside the bounds), drawn with
     ``seed``, all run in one batch; the best is kept. ``max_iter``, ``xtol``, ``ftol``, ``gtol``:
     when Levenberg–Marquardt stops (:mod:`vehjax.sysid.lm`). ``max_rse``: relative standard error
-    above which a parameter is reported as not identifiable."""
+    above which a parameter is reported as not identifiable (a linear one's standard error over
+    its natural scale: 1 m for a centre of gravity, :math:`\sqrt{J_{jj} J_{kk}}` for a product of
+    inertia). ``linear``: fit the model without its bump stops, and report which of them the fitted
+    motion would have touched (:mod:`vehjax.sysid.stops`)."""
 
     bounds: dict | None = None
     n_starts: int = 1
@@ -58,6 +62,7 @@ class FitOptions:
     ftol: float = 1e-10
     gtol: float = 1e-10
     max_rse: float = 0.5
+    linear: bool = False
 
 
 def fit(
@@ -100,7 +105,13 @@ def fit_batch(
     models = _batch_models(model, datasets, opts)
     loaded = [load_data(d, m) for d, m in zip(datasets, models)]
     names = select(models[0], free)
-    problems = [least_squares(m, names, d, opts.bounds) for m, d in zip(models, loaded)]
+    posed = models
+    if opts.linear and models[0].topology.bump_stops:
+        stop_params = [n for n in names if ".bump_stop." in n]
+        if stop_params:
+            raise ValueError(f"free parameter '{stop_params[0]}': a linear fit leaves the bump stops out")
+        posed = [linear_part(m) for m in models]
+    problems = [least_squares(m, names, d, opts.bounds) for m, d in zip(posed, loaded)]
     spec = problems[0].spec
     for d, pr in zip(loaded[1:], problems[1:]):
         if pr.spec != spec or pr.arrays["measured"].shape != problems[0].arrays["measured"].shape:
@@ -114,7 +125,7 @@ def fit_batch(
     for b, (mdl, d) in enumerate(zip(models, loaded)):
         members = [k for k, (bb, _) in enumerate(starts) if bb == b]
         best, note = _best_start(st, members, d)
-        res = _finish(mdl, problems[b], d, jax.tree.map(operator.itemgetter(best), st), opts.max_rse, note)
+        res = _finish(mdl, problems[b], d, jax.tree.map(operator.itemgetter(best), st), opts, note)
         res.starts = len(members)
         results.append(res)
     return results
@@ -225,9 +236,10 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: float, notes: list) -> FitResult:
+def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOptions, notes: list) -> FitResult:
     """The :class:`FitResult` of dataset ``data`` (posed as ``ls``) at the optimum ``best`` (one
     member's final state, NumPy), its warnings ending with ``notes``."""
+    max_rse = opts.max_rse
     spec, names, p0 = ls.spec, [p.name for p in ls.spec.params], ls.p0
     lo, hi, why = ls.bounds
     z, r, J = best.z, best.r, best.J
@@ -239,7 +251,8 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
     else:
         ch_of_r = np.concatenate([np.tile(np.arange(n_ch), len(data.f_hz))] * 2)
     se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse)
-    linear = linear_mask(spec.params)  # their θ is the value: a standard error in metres
+    linear = linear_mask(spec.params)  # their θ is the value: a standard error in their unit
+    weak = ~lost & (se_log / _natural_scale(model, spec.params) > max_rse)
     stderr = np.where(linear, se_log, value * se_log)
     with np.errstate(over="ignore", invalid="ignore"):
         ci = np.where(
@@ -257,8 +270,17 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
     warnings += _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null, linear)
     warnings += _bound_warnings(names, value, lo, hi, why, linear)
     warnings += _correlated_residuals_warnings(spec, data, r)
-    warnings += notes
     fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
+    contacts = []
+    if spec.kind == "time" and model.topology.bump_stops:
+        linear_fit = ls.spec.topology != model.topology
+        contacts = fitted_contacts(fitted, linear_part(fitted) if linear_fit else fitted, data)
+        if linear_fit:
+            warnings += linear_fit_warnings(contacts)
+        for k, note in open_clearances(names, fitted, data, float(0.5 * r @ r)).items():
+            warnings = [w for w in warnings if not w.startswith(f"not identifiable: '{names[k]}'")] + [note]
+            stderr[k], ci[k] = np.inf, (value[k], np.inf)
+    warnings += notes
     return FitResult(
         names=tuple(names),
         initial=np.asarray(p0, float),
@@ -273,6 +295,7 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, max_rse: flo
         cost=float(0.5 * r @ r),
         model=fitted,
         data=data,
+        stops=contacts,
     )
 
 
@@ -294,6 +317,18 @@ def _fitted_values(ls: LeastSquares, z, J):
     pinned = (code != 0) & (np.abs(dlog) <= 1e-9 * np.where(code == 1, lhi - llo, 1.0))
     J_theta = np.where(pinned[None, :], 0.0, J / np.where(pinned, 1.0, dlog)[None, :])
     return value, pinned, J_theta
+
+
+def _natural_scale(model: Model, plist) -> np.ndarray:
+    r"""What a standard error of θ is measured against for ``max_rse``: 1 (θ = log p, a relative
+    error) for a positive parameter, 1 m for a centre of gravity's coordinate, and
+    :math:`\sqrt{J_{jj} J_{kk}}` for a product of inertia :math:`J_{jk}`."""
+    out = np.ones(len(plist))
+    for k, p in enumerate(plist):
+        if p.leaf == "inertia" and p.linear:
+            J = np.asarray(model.params["body"]["inertia"][p.index[0]])
+            out[k] = np.sqrt(J[p.index[1], p.index[1]] * J[p.index[2], p.index[2]])
+    return out
 
 
 def _nrmse(spec, data, r):
@@ -348,11 +383,12 @@ def _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, 
                 + "; its interval is unbounded"
             )
         elif weak[k]:
-            spread = (
-                f"standard error {1000 * se_log[k]:.0f} mm"
-                if linear[k]
-                else f"relative standard error {100 * se_log[k]:.0f} %"
-            )
+            if not linear[k]:
+                spread = f"relative standard error {100 * se_log[k]:.0f} %"
+            elif ".cg." in n:
+                spread = f"standard error {1000 * se_log[k]:.0f} mm"
+            else:
+                spread = f"standard error {se_log[k]:.3g} kg m^2"
             warnings.append(
                 f"not identifiable: '{n}': {spread} (95 "
                 f"% interval [{ci[k, 0]:.4g}, {ci[k, 1]:.4g}]); the data barely constrain it"

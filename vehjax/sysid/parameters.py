@@ -3,8 +3,9 @@ r"""The free parameters of a fit: their names, their log-parametrisation, settin
 Names: ``<mount>.stiffness.<x|y|z>`` (N/m), ``<mount>.damping.<x|y|z>`` (N s/m), both along the
 mount's local axes, ``<body>.mass`` (kg), ``<body>.inertia.<xx|yy|zz>`` (kg m², the diagonal of
 the body's inertia block), ``<body>.cg.<x|y|z>`` (m, vehicle axes: where a payload puts the
-centre of gravity; the mounts and points stay where they are) and a bump stop's clearances
-``<mount>.bump_stop.clearance.<compression|rebound>`` (m). ``free`` takes shell patterns of
+centre of gravity; the mounts and points stay where they are), a bump stop's clearances
+``<mount>.bump_stop.clearance.<compression|rebound>`` (m) and ``<mount>.bump_stop.scale`` (its
+force law's factor: a linear stop's stiffness, a curve's forces, times it). ``free`` takes shell patterns of
 these (``"cab_*.stiffness.z"``; a pattern without the last part takes every axis:
 ``"cab_FL.damping"``); the model file's values are the starting point.
 
@@ -36,12 +37,14 @@ import numpy as np
 from ..model import AXES, Model
 
 _INERTIA_AXES = ("xx", "yy", "zz")
+_PRODUCT_AXES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
 FITTABLE_FORMS = (
-    "<mount>.stiffness.<x|y|z>, <mount>.damping.<x|y|z>, <body>.mass, <body>.inertia.<xx|yy|zz>, <body>.cg.<x|y|z>, "
-    "<mount>.bump_stop.clearance.<compression|rebound>"
+    "<mount>.stiffness.<x|y|z>, <mount>.damping.<x|y|z>, <body>.mass, <body>.inertia.<xx|yy|zz>, "
+    "<body>.inertia_product.<xy|xz|yz>, <body>.cg.<x|y|z>, <mount>.bump_stop.clearance.<compression|rebound>, "
+    "<mount>.bump_stop.scale"
 )
 BODY_LEAVES = ("mass", "inertia", "cg")
-STOP_LEAVES = ("compression", "rebound")
+STOP_LEAVES = ("compression", "rebound", "scale")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -62,8 +65,8 @@ class Param:
 
     @property
     def linear(self) -> bool:
-        """Fitted as its value (m), not its logarithm: a position, of either sign."""
-        return self.leaf == "cg"
+        """Fitted as its value, not its logarithm: a position or a product of inertia, of either sign."""
+        return self.leaf == "cg" or (self.leaf == "inertia" and self.index[1] != self.index[2])
 
 
 def _all_params(topology) -> list[Param]:
@@ -74,10 +77,12 @@ def _all_params(topology) -> list[Param]:
     for i, b in enumerate(topology.body_names):
         out.append(Param(f"{b}.mass", "mass", (i,)))
         out += [Param(f"{b}.inertia.{ax}", "inertia", (i, j, j)) for j, ax in enumerate(_INERTIA_AXES)]
+        out += [Param(f"{b}.inertia_product.{ax}", "inertia", (i, *jk)) for ax, jk in _PRODUCT_AXES.items()]
         out += [Param(f"{b}.cg.{ax}", "cg", (i, j)) for j, ax in enumerate(AXES)]
     for k, st in enumerate(topology.bump_stops):
         m = topology.mount_names[st.mount]
-        out += [Param(f"{m}.bump_stop.clearance.{side}", side, (k,)) for side in STOP_LEAVES]
+        out += [Param(f"{m}.bump_stop.clearance.{side}", side, (k,)) for side in ("compression", "rebound")]
+        out.append(Param(f"{m}.bump_stop.scale", "scale", (k,)))
     return out
 
 
@@ -159,7 +164,11 @@ def with_values(params, plist: tuple[Param, ...], values):
         group = sel[0][1].group
         idx = tuple(np.array([p.index[d] for _, p in sel]) for d in range(len(sel[0][1].index)))
         arr = jnp.asarray(params[group][leaf])
-        params[group][leaf] = arr.at[idx].set(values[np.array([j for j, _ in sel])].astype(arr.dtype))
+        v = values[np.array([j for j, _ in sel])].astype(arr.dtype)
+        arr = arr.at[idx].set(v)
+        if leaf == "inertia":  # the tensor is symmetric: a product of inertia is set on both sides
+            arr = arr.at[idx[0], idx[2], idx[1]].set(v)
+        params[group][leaf] = arr
     return params
 
 
@@ -171,13 +180,18 @@ def set_parameters(model: Model, values: dict) -> Model:
     params = jax.tree.map(np.array, model.params)
     for p, v in zip(plist, vals):
         params[p.group][p.leaf][p.index] = v
+        if p.leaf == "inertia":
+            params["body"]["inertia"][p.index[0], p.index[2], p.index[1]] = v
     doc = copy.deepcopy(model.document)
     for p, v in zip(plist, vals):
-        if p.group == "bump_stop":  # its table's clearance, one number or [compression, rebound]
+        if p.group == "bump_stop":  # its table's scale, or clearance: one number or [compression, rebound]
             stop = doc["mount"][model.topology.bump_stops[p.index[0]].mount]["bump_stop"]
-            both = stop["clearance"] if isinstance(stop["clearance"], list) else [stop["clearance"]] * 2
-            stop["clearance"] = [float(x) for x in both]
-            stop["clearance"][STOP_LEAVES.index(p.leaf)] = v
+            if p.leaf == "scale":
+                stop["scale"] = v
+            else:
+                both = stop["clearance"] if isinstance(stop["clearance"], list) else [stop["clearance"]] * 2
+                stop["clearance"] = [float(x) for x in both]
+                stop["clearance"][STOP_LEAVES.index(p.leaf)] = v
         elif p.group == "body":
             entry = doc["body"][_file_index(model, p.index[0])]
             if p.leaf == "mass":
@@ -185,10 +199,14 @@ def set_parameters(model: Model, values: dict) -> Model:
             elif p.leaf == "cg":
                 entry["cg"][p.index[1]] = v
             else:
-                j = p.index[1]
+                j, k = p.index[1:]
                 inertia = entry["inertia"]
+                if j != k and not isinstance(inertia[0], list):  # principal moments become the tensor
+                    inertia = entry["inertia"] = [
+                        [float(inertia[a]) if a == b else 0.0 for b in range(3)] for a in range(3)
+                    ]
                 if isinstance(inertia[0], list):
-                    inertia[j][j] = v
+                    inertia[j][k] = inertia[k][j] = v
                 else:
                     inertia[j] = v
         else:

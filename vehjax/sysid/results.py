@@ -45,6 +45,7 @@ class FitResult:
     model: Model
     data: object = dataclasses.field(repr=False, default=None)
     starts: int = 1
+    stops: list = dataclasses.field(default_factory=list)  # vehjax.simulate.stop_contacts of the fitted motion
 
     @property
     def parameters(self) -> dict:
@@ -110,6 +111,7 @@ class FitResult:
             "warnings": list(self.warnings),
             "iterations": int(self.iterations),
             "correlation": {"names": list(self.names), "matrix": [[num(x) for x in row] for row in self.correlation]},
+            "bump_stops": list(self.stops),
         }
 
     def to_json(self) -> str:
@@ -119,10 +121,14 @@ class FitResult:
         """The readable summary of ``vehjax fit``."""
         w = max([9] + [len(n) for n in self.names])
         lines = [f"{'parameter':<{w}}  {'initial':>11}  {'fitted':>11}  {'change':>8}  {'std err':>9}  95 % interval"]
-        linear = [".cg." in n for n in self.names]  # positions: the change in mm
         for k, n in enumerate(self.names):
             v, p0, se = self.value[k], self.initial[k], self.stderr[k]
-            change = f"{1000 * (v - p0):+6.1f}mm" if linear[k] else f"{100 * (v / p0 - 1):+7.1f}%"
+            if ".cg." in n:  # a position: the change in mm
+                change = f"{1000 * (v - p0):+6.1f}mm"
+            elif ".inertia_product." in n:  # signed, often from 0: the change in kg m^2
+                change = f"{v - p0:+8.3g}"
+            else:
+                change = f"{100 * (v / p0 - 1):+7.1f}%"
             ci = f"[{self.ci95[k, 0]:.5g}, {self.ci95[k, 1]:.5g}]" if np.all(np.isfinite(self.ci95[k])) else "unbounded"
             se_text = f"{se:9.3g}" if np.isfinite(se) else f"{'inf':>9}"
             lines.append(f"{n:<{w}}  {p0:11.5g}  {v:11.5g}  {change}  {se_text}  {ci}")
@@ -131,6 +137,11 @@ class FitResult:
         lines.append(f"{'channel':<{wc}}  NRMSE")
         lines += [f"{c:<{wc}}  {v:6.4f}" for c, v in self.nrmse.items()]
         lines.append("")
+        if self.stops:
+            wm = max(len(st["mount"]) for st in self.stops)
+            lines.append(f"{'bump stop':<{wm}}  contact in the fitted motion: compression, rebound (s)")
+            lines += [f"{st['mount']:<{wm}}  {st['compression_s']:.3f}, {st['rebound_s']:.3f}" for st in self.stops]
+            lines.append("")
         starts = f", best of {self.starts} starts" if self.starts > 1 else ""
         lines.append(f"{'converged' if self.converged else 'NOT converged'} after {self.iterations} iterations{starts}")
         lines += [f"warning: {w_}" for w_ in self.warnings]

@@ -1,0 +1,127 @@
+"""Road-test identification (examples/roadtest_truck48, shortened): the cab mounts, the cab's payload
+and its stops from frame- and cab-side accelerations, no road; the data made by the full truck48
+with its stops at a finer time step and resampled, not by the cab-only model being fitted."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import vehjax
+from vehjax import sysid
+from vehjax.cli import main
+from vehjax.data import write_csv
+from vehjax.prescribed import substructure
+
+EXAMPLE = Path(__file__).parents[1] / "examples" / "roadtest_truck48"
+FREE = [
+    "cab_*.stiffness.z",
+    "cab_*.damping.z",
+    "cab.mass",
+    "cab.cg",
+    "cab.inertia",
+    "cab.inertia_product",
+    "cab_*.bump_stop.clearance.compression",
+]
+
+
+@pytest.fixture(scope="module")
+def example():
+    spec = importlib.util.spec_from_file_location("make_example", EXAMPLE / "make_example.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def case(example):
+    """The loaded truck, the true cab on its frame, the fit's start and 6.5 s of the example's
+    record (its stops are touched at about 6 s)."""
+    truck = example.loaded_truck()
+    return (
+        truck,
+        substructure(truck, ["cab"], "frame"),
+        example.start_model(truck),
+        example.record(example.response(truck, duration=6.5)),
+    )
+
+
+def truth_of(model, names):
+    plist = sysid.parameters.lookup(model.topology, names)
+    return np.array([sysid.parameters.value(model.params, p) for p in plist])
+
+
+def test_road_test_fit_recovers_the_mounts_the_payload_and_the_stops(case):
+    truck, true_cab, start, record = case
+    result = sysid.fit(start, record, FREE)
+    assert result.converged
+    truth = dict(zip(result.names, truth_of(true_cab, result.names)))
+    got = dict(zip(result.names, result.value))
+    for c in ("FL", "FR", "RL", "RR"):
+        assert got[f"cab_{c}.stiffness.z"] == pytest.approx(truth[f"cab_{c}.stiffness.z"], rel=0.03)
+        assert got[f"cab_{c}.damping.z"] == pytest.approx(truth[f"cab_{c}.damping.z"], rel=0.05)
+    assert got["cab.mass"] == pytest.approx(truth["cab.mass"], rel=0.02)
+    for ax in "xyz":
+        assert abs(got[f"cab.cg.{ax}"] - truth[f"cab.cg.{ax}"]) < 0.020
+    # the start was 30 % light and 30-57 mm off: the fit moved them
+    assert abs(start.params["body"]["mass"][0] / truth["cab.mass"] - 1) > 0.25
+    # each stop's contact in the fitted motion is reported; a clearance the data do not need is a
+    # lower bound, open above (FR and RR: the record's truck never touched them)
+    assert [st["mount"] for st in result.stops] == ["cab_FL", "cab_FR", "cab_RL", "cab_RR"]
+    for c in ("FR", "RR"):
+        k = result.names.index(f"cab_{c}.bump_stop.clearance.compression")
+        assert result.ci95[k, 1] == np.inf and any(f"'{result.names[k]}'" in w for w in result.warnings)
+        assert result.value[k] <= truth[result.names[k]]
+    assert max(result.nrmse.values()) < 0.04  # the record's noise is 3 % of each channel
+
+
+def test_a_linear_fit_names_the_stops_the_record_touched(case, tmp_path, capsys):
+    truck, true_cab, start, (columns, values) = case
+    write_csv(tmp_path / "roadtest.csv", columns, values)
+    vehjax.write_model(tmp_path / "cab.toml", start)
+    sysid_free = [f"--free={f}" for f in FREE if "bump_stop" not in f and "product" not in f]
+    args = ["fit", str(tmp_path / "cab.toml"), str(tmp_path / "roadtest.csv"), "--linear", "--json", *sysid_free]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    touched = [w for w in out["warnings"] if w.startswith("a linear model: the fitted motion would have touched")]
+    assert any("'cab_FL'" in w for w in touched) and any("'cab_RL'" in w for w in touched), out["warnings"]
+    assert {st["mount"] for st in out["bump_stops"] if st["compression_s"] > 0} >= {"cab_FL", "cab_RL"}
+    # and its values are near the truth still: the contacts are short
+    fitted = {n: v["value"] for n, v in out["parameters"].items()}
+    assert fitted["cab_FL.stiffness.z"] == pytest.approx(truth_of(true_cab, ["cab_FL.stiffness.z"])[0], rel=0.05)
+    # a stop's own parameters have no place in a linear fit
+    assert main([*args, "--free", "cab_FL.bump_stop.clearance.compression"]) == 2
+    assert "a linear fit leaves the bump stops out" in capsys.readouterr().err
+
+
+def test_stop_clearances_and_force_scales_are_fitted_where_the_stops_act():
+    """The cab on its frame shaken hard enough to hit every stop on both sides: clearances and
+    force-law scales from 30 % off come back (the model that made the data, at its own time
+    step: the gradients through the contacts are the subject)."""
+    from vehjax.simulate import SimConfig, simulate
+
+    cab = substructure(vehjax.load_model("truck48"), ["cab"], "frame")
+    dt, t = 2e-3, np.arange(0, 4.0, 2e-3)
+    a = np.zeros((len(t), 6))
+    a[:, 2] = 9.0 * np.sin(2 * np.pi * 1.8 * t) * np.minimum(t, 1.0)  # bounce into the stops
+    a[:, 3] = 4.0 * np.sin(2 * np.pi * 2.6 * t) * np.minimum(t, 1.0)  # and roll, side by side
+    names, y = simulate(cab, a, config=SimConfig(dt=dt, damper_lag=0.0, velocity_tau=0.0))
+    channels = [f"cab_at_{c}.az" for c in ("FL", "FR", "RL", "RR")] + ["driver_seat.az"]
+    columns = ["t", *cab.topology.input_channels, *channels]
+    values = np.column_stack([t, a, y[:, [list(names).index(c) for c in channels]]])
+    free = ["cab_FL.bump_stop.clearance", "cab_RR.bump_stop.clearance", "cab_FL.bump_stop.scale", "cab_*.stiffness.z"]
+    names_free = sysid.select(cab, free)
+    truth = truth_of(cab, names_free)
+    start = sysid.set_parameters(
+        cab, {n: v * (0.7 if k % 2 else 1.3) for k, (n, v) in enumerate(zip(names_free, truth))}
+    )
+    result = sysid.fit(start, (columns, values), free)
+    assert result.converged
+    np.testing.assert_allclose(result.value, truth, rtol=1e-4)
+    assert all(
+        st["compression_s"] > 0.1 and st["rebound_s"] > 0.1
+        for st in result.stops
+        if st["mount"] in ("cab_FL", "cab_RR")
+    )
