@@ -204,7 +204,7 @@ def record(sub, columns, values):
     return body_accelerations("rec.csv", sub, columns, np.asarray(values, float))
 
 
-def test_bad_motion_records_are_one_line_errors(sub, tmp_path):
+def test_bad_motion_records_are_one_line_errors(sub, tmp_path, capsys):
     rng = np.random.default_rng(0)
     four = [f"frame_at_{c}.a{ax}" for c in ("FL", "FR", "RL", "RR") for ax in "xyz"]
     a = record(sub, four, rng.normal(size=(20, 12)))
@@ -237,3 +237,16 @@ def test_bad_motion_records_are_one_line_errors(sub, tmp_path):
     write_csv(tmp_path / "r.csv", ["t", *four], np.column_stack([t, rng.normal(size=(20, 12))]))
     with pytest.raises(DataError, match=r"r.csv: column 't', row 11: non-uniform time step"):
         read_motion(tmp_path / "r.csv", sub)
+    # and the commands: exit status 2, one line naming the column
+    (tmp_path / "sub.toml").write_text(sub.text)
+    cab = [f"cab_at_FL.a{ax}" for ax in "xyz"]
+    write_csv(
+        tmp_path / "m.csv", ["t", *four[:-1], *cab], np.column_stack([0.01 * np.arange(20), rng.normal(size=(20, 14))])
+    )
+    for cmd in (
+        ["fit", str(tmp_path / "sub.toml"), str(tmp_path / "m.csv"), "--free", "cab_FL.stiffness.z"],
+        ["simulate", str(tmp_path / "sub.toml"), "--input", str(tmp_path / "m.csv")],
+    ):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "m.csv: header: missing column 'frame_at_RR.az'" in err[0], err

@@ -16,15 +16,6 @@ from vehjax.data import write_csv
 from vehjax.prescribed import substructure
 
 EXAMPLE = Path(__file__).parents[1] / "examples" / "roadtest_truck48"
-FREE = [
-    "cab_*.stiffness.z",
-    "cab_*.damping.z",
-    "cab.mass",
-    "cab.cg",
-    "cab.inertia",
-    "cab.inertia_product",
-    "cab_*.bump_stop.clearance.compression",
-]
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +44,9 @@ def truth_of(model, names):
     return np.array([sysid.parameters.value(model.params, p) for p in plist])
 
 
-def test_road_test_fit_recovers_the_mounts_the_payload_and_the_stops(case):
+def test_road_test_fit_recovers_the_mounts_the_payload_and_the_stops(example, case):
     truck, true_cab, start, record = case
-    result = sysid.fit(start, record, FREE)
+    result = sysid.fit(start, record, example.FREE)
     assert result.converged
     truth = dict(zip(result.names, truth_of(true_cab, result.names)))
     got = dict(zip(result.names, result.value))
@@ -77,11 +68,11 @@ def test_road_test_fit_recovers_the_mounts_the_payload_and_the_stops(case):
     assert max(result.nrmse.values()) < 0.04  # the record's noise is 3 % of each channel
 
 
-def test_a_linear_fit_names_the_stops_the_record_touched(case, tmp_path, capsys):
+def test_a_linear_fit_names_the_stops_the_record_touched(example, case, tmp_path, capsys):
     truck, true_cab, start, (columns, values) = case
     write_csv(tmp_path / "roadtest.csv", columns, values)
     vehjax.write_model(tmp_path / "cab.toml", start)
-    sysid_free = [f"--free={f}" for f in FREE if "bump_stop" not in f and "product" not in f]
+    sysid_free = [f"--free={f}" for f in example.FREE if "bump_stop" not in f and "product" not in f]
     args = ["fit", str(tmp_path / "cab.toml"), str(tmp_path / "roadtest.csv"), "--linear", "--json", *sysid_free]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)

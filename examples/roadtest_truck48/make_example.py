@@ -1,4 +1,7 @@
-"""Make the road-test example: ``python examples/roadtest_truck48/make_example.py`` (from the repo).
+"""Make the road-test example: ``python examples/roadtest_truck48/make_example.py`` (from the repo);
+``... make_example.py compare FITTED.toml`` prints a fitted model's errors against the truth;
+``... make_example.py coverage [N]`` fits N noise draws of the record (one batch; minutes) and
+prints how often each 95 % interval holds the true value.
 
 The measured truck is truck48 with its stops and a 250 kg payload in the cab (0.1 m forward,
 0.35 m left, 1.9 m up: luggage and a co-driver; ``vehjax.fleet``'s payload rule, which also moves
@@ -27,9 +30,11 @@ HERE = Path(__file__).parent
 PAYLOAD = {"body": "cab", "mass": [250.0, 250.0], "x": [0.1, 0.1], "y": [0.35, 0.35], "z": [1.9, 1.9]}
 DT, EVERY, DURATION = 5e-4, 5, 8.0
 CORNERS = ("FL", "FR", "RL", "RR")
-CHANNELS = [f"frame_at_{c}.a{ax}" for c in CORNERS for ax in "xyz"] + [
-    f"cab_at_{c}.a{ax}" for c in CORNERS for ax in "xyz"
-] + ["driver_seat.az"]
+CHANNELS = (
+    [f"frame_at_{c}.a{ax}" for c in CORNERS for ax in "xyz"]
+    + [f"cab_at_{c}.a{ax}" for c in CORNERS for ax in "xyz"]
+    + ["driver_seat.az"]
+)
 # the start: each value times its factor (30-50 % off either way)
 OFF = {"stiffness": (1.4, 0.65, 1.3, 0.6), "damping": (0.6, 1.45, 0.7, 1.35), "clearance": (0.6, 0.7, 0.65, 0.55)}
 MASS_OFF = 0.7
@@ -74,7 +79,67 @@ def start_model(truck: vehjax.Model) -> vehjax.Model:
     return sysid.set_parameters(cab, values)
 
 
+def compare(path) -> None:
+    """Each fitted value of the model file ``path`` (its ``fitted`` marks' parameters: the cab's
+    mounts, mass, centre of gravity, inertia and stop clearances) against the true one."""
+    fitted, true = vehjax.load_model(path), vehjax.load_model(HERE / "cab_on_frame_true.toml")
+    start = vehjax.load_model(HERE / "cab_on_frame.toml")
+    print(f"{'parameter':<42} {'start':>10} {'fitted':>10} {'true':>10}  error")
+    for name in sysid.parameter_names(fitted.topology):
+        (p,) = sysid.parameters.lookup(fitted.topology, [name])
+        v0, v, t = (sysid.parameters.value(m.params, p) for m in (start, fitted, true))
+        if v == v0:
+            continue
+        err = (
+            f"{1000 * (v - t):+.1f} mm"
+            if p.leaf == "cg"
+            else f"{v - t:+.3g}"
+            if p.linear
+            else f"{100 * (v / t - 1):+.2f} %"
+        )
+        print(f"{name:<42} {v0:10.5g} {v:10.5g} {t:10.5g}  {err}")
+
+
+FREE = [
+    "cab_*.stiffness.z",
+    "cab_*.damping.z",
+    "cab.mass",
+    "cab.cg",
+    "cab.inertia",
+    "cab.inertia_product",
+    "cab_*.bump_stop.clearance.compression",
+]
+
+
+def coverage(n_draws: int) -> None:
+    """The record's response with ``n_draws`` noise draws (seeds 100, 101, ...), fitted from the
+    start in one batch: each parameter's largest error and how often its interval holds the truth."""
+    truck = loaded_truck()
+    true, start = substructure(truck, ["cab"], "frame"), start_model(truck)
+    clean = response(truck)
+    results = sysid.fit_batch(start, [record(clean, noise_seed=100 + k) for k in range(n_draws)], FREE)
+    plist = sysid.parameters.lookup(start.topology, results[0].names)
+    truth = np.array([sysid.parameters.value(true.params, p) for p in plist])
+    values, ci = np.array([r.value for r in results]), np.array([r.ci95 for r in results])
+    inside = (ci[..., 0] <= truth) & (truth <= ci[..., 1])
+    print(f"{n_draws} draws, {sum(r.converged for r in results)} converged")
+    print(f"{'parameter':<42} {'largest error':>14}  interval holds the truth")
+    for k, p in enumerate(plist):
+        err = values[:, k] - truth[k] if p.linear else values[:, k] / truth[k] - 1
+        worst = err[np.argmax(np.abs(err))]
+        text = f"{1000 * worst:+.1f} mm" if p.leaf == "cg" else f"{worst:+.3g}" if p.linear else f"{100 * worst:+.2f} %"
+        print(f"{p.name:<42} {text:>14}  {int(inside[:, k].sum())} of {n_draws}")
+    mounts = [k for k, p in enumerate(plist) if p.leaf in ("stiffness", "damping")]
+    print(f"the mounts' intervals: {int(inside[:, mounts].sum())} of {inside[:, mounts].size}")
+
+
 def main() -> None:
+    import sys
+
+    if sys.argv[1:2] == ["compare"]:
+        return compare(sys.argv[2])
+    if sys.argv[1:2] == ["coverage"]:
+        return coverage(int(sys.argv[2]) if len(sys.argv) > 2 else 10)
     truck = loaded_truck()
     vehjax.write_model(HERE / "truck48_loaded.toml", truck, comment=__doc__.split("\n\n")[1])
     vehjax.write_model(HERE / "cab_on_frame_true.toml", substructure(truck, ["cab"], "frame"))
