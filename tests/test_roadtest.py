@@ -116,3 +116,29 @@ def test_stop_clearances_and_force_scales_are_fitted_where_the_stops_act():
         for st in result.stops
         if st["mount"] in ("cab_FL", "cab_RR")
     )
+
+
+def test_a_record_that_does_not_start_at_rest_is_fitted_after_it_settles(case):
+    """The record from t = 1.5 s: the cab is moving at its first sample and the model starts at
+    rest, so its first second is a start-up transient the data do not hold; ``settle`` leaves it
+    out of the residuals (2 s of it: the transient decays as the slowest mode does, 1.2 Hz at
+    13 %, to e^-2 in 2 s; what is left of it keeps the NRMSE above the noise)."""
+    truck, true_cab, start, (columns, values) = case
+    cut = values[values[:, 0] >= 1.5].copy()
+    cut[:, 0] -= cut[0, 0]
+    data = sysid.load_data((columns, cut), true_cab)
+    err = np.abs(sysid.predict(true_cab, data) - data.values) / np.sqrt(np.mean(data.values**2, axis=0))
+    n = int(round(1.0 / data.dt))
+    assert err[:n].max() > 10 * np.sqrt(np.mean(err[n:] ** 2))  # the transient, then the noise
+    free = ["cab_*.stiffness.z", "cab_*.damping.z"]
+    names = sysid.select(true_cab, free)
+    truth = truth_of(true_cab, names)
+    guess = sysid.set_parameters(
+        true_cab, {k: v * (1.3 if i % 2 else 0.7) for i, (k, v) in enumerate(zip(names, truth))}
+    )
+    result = sysid.fit(guess, data, free, settle=2.0)
+    assert result.converged
+    np.testing.assert_allclose(result.value[:4], truth[:4], rtol=0.03)  # the issue's targets
+    np.testing.assert_allclose(result.value[4:], truth[4:], rtol=0.05)
+    with pytest.raises(ValueError, match="settle 9 s: must be >= 0 and shorter than the record"):
+        sysid.fit(guess, data, free, settle=9.0)

@@ -386,7 +386,12 @@ def _fit(args) -> int:
         print(f"fit: iteration {iteration}: cost {cost:.8g}{tail}", file=sys.stderr, flush=True)
 
     options = sysid.FitOptions(
-        bounds=bounds or None, n_starts=args.starts, seed=args.seed, max_iter=args.max_iter, linear=args.linear
+        bounds=bounds or None,
+        n_starts=args.starts,
+        seed=args.seed,
+        max_iter=args.max_iter,
+        linear=args.linear,
+        settle=args.settle,
     )
     result = sysid.fit(model, data, args.free, options, progress=progress)
     if args.out:
@@ -570,6 +575,14 @@ def _add_fit(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     p.add_argument("--max-iter", type=int, default=100, help="Levenberg-Marquardt iterations at most (default 100)")
+    p.add_argument(
+        "--settle",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="leave a time record's first SECONDS out of the residuals (the model starts at rest: a record "
+        "that does not, as a road test's, has a start-up transient there; default 0)",
+    )
     p.add_argument(
         "--linear",
         action="store_true",

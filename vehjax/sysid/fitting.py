@@ -32,7 +32,7 @@ from .parameters import (
     theta_of,
     z_from_log,
 )
-from .problem import LeastSquares, least_squares, load_data
+from .problem import LeastSquares, least_squares, load_data, n_residuals
 from .results import FitResult
 from .stops import fitted_contacts, linear_fit_warnings, linear_part, open_clearances
 from .uncertainty import Z95, log_uncertainty
@@ -51,7 +51,9 @@ class FitOptions:
     above which a parameter is reported as not identifiable (a linear one's standard error over
     its natural scale: 1 m for a centre of gravity, :math:`\sqrt{J_{jj} J_{kk}}` for a product of
     inertia). ``linear``: fit the model without its bump stops, and report which of them the fitted
-    motion would have touched (:mod:`vehjax.sysid.stops`)."""
+    motion would have touched (:mod:`vehjax.sysid.stops`). ``settle``: the first seconds of a time
+    record drive the model but are left out of the residuals (a record that does not start at rest,
+    as a road test's: the model starts at rest, and its start-up transient is not in the data)."""
 
     bounds: dict | None = None
     n_starts: int = 1
@@ -63,6 +65,7 @@ class FitOptions:
     gtol: float = 1e-10
     max_rse: float = 0.5
     linear: bool = False
+    settle: float = 0.0
 
 
 def fit(
@@ -111,7 +114,7 @@ def fit_batch(
         if stop_params:
             raise ValueError(f"free parameter '{stop_params[0]}': a linear fit leaves the bump stops out")
         posed = [linear_part(m) for m in models]
-    problems = [least_squares(m, names, d, opts.bounds) for m, d in zip(posed, loaded)]
+    problems = [least_squares(m, names, d, opts.bounds, opts.settle) for m, d in zip(posed, loaded)]
     spec = problems[0].spec
     for d, pr in zip(loaded[1:], problems[1:]):
         if pr.spec != spec or pr.arrays["measured"].shape != problems[0].arrays["measured"].shape:
@@ -176,7 +179,7 @@ def _levenberg_marquardt(problems: list[LeastSquares], starts: list[tuple], opts
     sharded over ``mesh``) until all are done or ``max_iter``; the final states, gathered, NumPy,
     with a leading member axis."""
     spec = problems[0].spec
-    m = int(np.prod(problems[0].arrays["measured"].shape)) * (2 if spec.kind == "frf" else 1)
+    m = n_residuals(spec, problems[0].arrays)
     tol = lm.Tolerances(float(opts.xtol), float(opts.ftol), float(opts.gtol))
     with jax.enable_x64(True):
         single = len(starts) == 1
@@ -247,7 +250,7 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
     value, pinned, J_theta = _fitted_values(ls, z, J)
     n_ch = len(data.channels)
     if spec.kind == "time":
-        ch_of_r = np.tile(np.arange(n_ch), len(data.t))
+        ch_of_r = np.tile(np.arange(n_ch), len(data.t) - spec.skip)
     else:
         ch_of_r = np.concatenate([np.tile(np.arange(n_ch), len(data.f_hz))] * 2)
     se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse)
@@ -277,7 +280,7 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
         contacts = fitted_contacts(fitted, linear_part(fitted) if linear_fit else fitted, data)
         if linear_fit:
             warnings += linear_fit_warnings(contacts)
-        for k, note in open_clearances(names, fitted, data, float(0.5 * r @ r)).items():
+        for k, note in open_clearances(names, fitted, data, float(0.5 * r @ r), spec.skip).items():
             warnings = [w for w in warnings if not w.startswith(f"not identifiable: '{names[k]}'")] + [note]
             stderr[k], ci[k] = np.inf, (value[k], np.inf)
     warnings += notes
@@ -335,7 +338,7 @@ def _nrmse(spec, data, r):
     """Per-channel NRMSE: the residuals are already divided by each channel's measured r.m.s."""
     n_ch = len(data.channels)
     if spec.kind == "time":
-        rr = r.reshape(len(data.t), n_ch)
+        rr = r.reshape(len(data.t) - spec.skip, n_ch)
         return np.sqrt(np.mean(rr**2, axis=0))
     nf = len(data.f_hz)
     re, im = r[: nf * n_ch].reshape(nf, n_ch), r[nf * n_ch :].reshape(nf, n_ch)
@@ -422,7 +425,7 @@ def _correlated_residuals_warnings(spec, data, r) -> list[str]:
     if not (spec.kind == "time" and len(data.t) > 20):
         return []
     n_ch = len(data.channels)
-    rr = r.reshape(len(data.t), n_ch)
+    rr = r.reshape(len(data.t) - spec.skip, n_ch)
     rho1 = np.sum(rr[1:] * rr[:-1], axis=0) / np.maximum(np.sum(rr**2, axis=0), 1e-300)
     worst = int(np.argmax(rho1))
     if rho1[worst] > 0.5:

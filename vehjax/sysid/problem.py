@@ -105,10 +105,12 @@ class Spec:
     frf_outputs: tuple[str, ...] = ()
     pair_idx: tuple[tuple[int, int], ...] = ()
     bound_code: tuple[int, ...] = ()  # 0 none, 1 both, 2 lower only, 3 upper only
+    skip: int = 0  # time: the first samples, left out of the residuals (a settling start)
 
 
-def make_spec(model: Model, names, data, bound_code) -> Spec:
-    """The :class:`Spec` of fitting parameters ``names`` of ``model`` to ``data``."""
+def make_spec(model: Model, names, data, bound_code, skip: int = 0) -> Spec:
+    """The :class:`Spec` of fitting parameters ``names`` of ``model`` to ``data`` (a time record's
+    first ``skip`` samples left out of the residuals)."""
     topo = model.topology
     plist = lookup(topo, names)
     if isinstance(data, Measurements):
@@ -120,6 +122,7 @@ def make_spec(model: Model, names, data, bound_code) -> Spec:
             tuple(outs.index(c) for c in data.channels),
             float(f"{data.dt:.12g}"),
             bound_code=tuple(int(c) for c in bound_code),
+            skip=int(skip),
         )
     ins = tuple(dict.fromkeys(i for _, i in data.pairs))
     outs = tuple(dict.fromkeys(o for o, _ in data.pairs))
@@ -163,7 +166,7 @@ def residuals(spec: Spec, base, data, z):
     y = response(spec, params, data["input"])
     d = (y - data["measured"]) / data["scale"]
     if spec.kind == "time":
-        return d.ravel()
+        return d[spec.skip :].ravel()
     return jnp.concatenate([d.real.ravel(), d.imag.ravel()])
 
 
@@ -180,13 +183,23 @@ class LeastSquares(NamedTuple):
     bounds: Bounds
 
 
-def least_squares(model: Model, names, data, bounds) -> LeastSquares:
+def least_squares(model: Model, names, data, bounds, settle: float = 0.0) -> LeastSquares:
     """The problem of fitting parameters ``names`` of ``model`` (its values are the start) to the
-    loaded ``data`` within ``bounds`` ({pattern: (lo, hi)} or None). Raises ValueError when there
-    are no more residuals than parameters."""
+    loaded ``data`` within ``bounds`` ({pattern: (lo, hi)} or None), a time record's first
+    ``settle`` seconds driving the model but left out of the residuals. Raises ValueError when
+    there are no more residuals than parameters."""
     limits = parameter_bounds(model, names, bounds)
     llo, lhi, code = log_bounds(limits.lo, limits.hi, linear_mask(lookup(model.topology, names)))
-    spec = make_spec(model, names, data, code)
+    skip = 0
+    if isinstance(data, Measurements):
+        skip = int(round(float(settle) / data.dt))
+        if not 0 <= skip < len(data.t) - 1:
+            raise ValueError(
+                f"settle {settle:g} s: must be >= 0 and shorter than the record ({data.t[-1] - data.t[0]:g} s)"
+            )
+    elif settle:
+        raise ValueError("settle: a time record's, not FRF data's")
+    spec = make_spec(model, names, data, code, skip)
     p0 = np.array([value(model.params, p) for p in spec.params])
     logp0 = theta_of(spec.params, p0)
     # a start on a bound would sit at z = ±inf, where the map is flat: move it 2 % inside
@@ -197,12 +210,18 @@ def least_squares(model: Model, names, data, bounds) -> LeastSquares:
     with jax.enable_x64(True):
         base = as_jax(model.params, jnp.float64)
         arrays = _data_arrays(spec, data, llo, lhi)
-    n_res = int(np.prod(arrays["measured"].shape)) * (2 if spec.kind == "frf" else 1)
+    n_res = n_residuals(spec, arrays)
     if n_res <= len(names):
         raise ValueError(
             f"{data.source}: {n_res} residuals for {len(names)} free parameters: need more data than parameters"
         )
     return LeastSquares(spec, base, arrays, z0, p0, limits)
+
+
+def n_residuals(spec: Spec, arrays: dict) -> int:
+    """How many residuals :func:`residuals` gives."""
+    n, n_ch = arrays["measured"].shape[0], int(np.prod(arrays["measured"].shape[1:]))
+    return (n - spec.skip) * n_ch if spec.kind == "time" else 2 * n * n_ch
 
 
 def _data_arrays(spec: Spec, data, llo, lhi) -> dict:
@@ -213,7 +232,7 @@ def _data_arrays(spec: Spec, data, llo, lhi) -> dict:
                 "excited through road inputs or a prescribed body (or use FRF data)"
             )
         measured = np.asarray(data.values, float)
-        scale = np.sqrt(np.mean(measured**2, axis=0))
+        scale = np.sqrt(np.mean(measured[spec.skip :] ** 2, axis=0))
         inp = np.asarray(data.road, float)
     else:
         measured = np.asarray(data.H, complex)

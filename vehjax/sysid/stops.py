@@ -38,23 +38,24 @@ def fitted_contacts(stops: Model, fitted: Model, data) -> list[dict]:
     return stop_contacts(stops, names, y, data.dt, float(data.t[0]))
 
 
-def open_clearances(names, fitted: Model, data, cost: float) -> dict[int, str]:
+def open_clearances(names, fitted: Model, data, cost: float, skip: int = 0) -> dict[int, str]:
     """``{k: warning}`` for each free clearance ``names[k]`` whose stop's contact on that side the
     data do not need: moved out of reach (:data:`OUT_OF_REACH`), the fit's cost rises by less than
     a 95 % likelihood-ratio test's threshold (:math:`\tfrac12\\chi^2_{1,0.95}\\,s^2`, with
     :math:`s^2 = 2\\,\\mathrm{cost}/(m - p)` the residuals' variance). The data then say only that
-    the clearance is at least where the fitted motion reaches."""
+    the clearance is at least where the fitted motion reaches. ``skip``: the samples the fit's
+    residuals leave out."""
     from .parameters import set_parameters
     from .problem import predict
 
-    measured = np.asarray(data.values)
+    measured = np.asarray(data.values)[skip:]
     scale = np.sqrt(np.mean(measured**2, axis=0))
     s2 = 2 * cost / max(measured.size - len(names), 1)
     out = {}
     for k, n in enumerate(names):
         if ".bump_stop.clearance." not in n:
             continue
-        away = predict(set_parameters(fitted, {n: OUT_OF_REACH}), data)
+        away = predict(set_parameters(fitted, {n: OUT_OF_REACH}), data)[skip:]
         rise = 0.5 * float(np.sum(((away - measured) / scale) ** 2)) - cost
         if rise < 0.5 * CHI2_1_95 * s2:
             out[k] = (
