@@ -248,12 +248,15 @@ def _simulation_road(args, model):
 
     from . import road as road_mod
     from .data import read_road_input
+    from .prescribed import read_motion
 
     topo = model.topology
-    if args.input and topo.prescribed is not None:  # the measured motion of its prescribed body
-        from .prescribed import read_motion
-
-        t, u = read_motion(args.input, model)
+    if args.input:  # a road, or the measured motion of a prescribed body
+        t, u = (
+            read_road_input(args.input, topo.road_channels)
+            if topo.prescribed is None
+            else read_motion(args.input, model)
+        )
         dt = float((t[-1] - t[0]) / (len(t) - 1))
         return t, u, dt, args.input
     if topo.prescribed is not None:
@@ -261,10 +264,6 @@ def _simulation_road(args, model):
             f"{model.source}: body '{topo.prescribed}' is prescribed: give its measured motion with --input "
             "(a road does not drive it)"
         )
-    if args.input:
-        t, u = read_road_input(args.input, topo.road_channels)
-        dt = float((t[-1] - t[0]) / (len(t) - 1))
-        return t, u, dt, args.input
     if not topo.road_channels:
         raise ValueError(
             f"{model.source}: the model has no road channels (no mount with 'road'); use --input or add tyres"

@@ -90,14 +90,7 @@ def compare(path) -> None:
         v0, v, t = (sysid.parameters.value(m.params, p) for m in (start, fitted, true))
         if v == v0:
             continue
-        err = (
-            f"{1000 * (v - t):+.1f} mm"
-            if p.leaf == "cg"
-            else f"{v - t:+.3g}"
-            if p.linear
-            else f"{100 * (v / t - 1):+.2f} %"
-        )
-        print(f"{name:<42} {v0:10.5g} {v:10.5g} {t:10.5g}  {err}")
+        print(f"{name:<42} {v0:10.5g} {v:10.5g} {t:10.5g}  {sysid.parameters.change_text(p, v, t)}")
 
 
 FREE = [
@@ -126,8 +119,7 @@ def coverage(n_draws: int) -> None:
     print(f"{'parameter':<42} {'largest error':>14}  interval holds the truth")
     for k, p in enumerate(plist):
         err = values[:, k] - truth[k] if p.linear else values[:, k] / truth[k] - 1
-        worst = err[np.argmax(np.abs(err))]
-        text = f"{1000 * worst:+.1f} mm" if p.leaf == "cg" else f"{worst:+.3g}" if p.linear else f"{100 * worst:+.2f} %"
+        text = sysid.parameters.change_text(p, values[np.argmax(np.abs(err)), k], truth[k])
         print(f"{p.name:<42} {text:>14}  {int(inside[:, k].sum())} of {n_draws}")
     mounts = [k for k, p in enumerate(plist) if p.leaf in ("stiffness", "damping")]
     print(f"the mounts' intervals: {int(inside[:, mounts].sum())} of {inside[:, mounts].size}")

@@ -253,9 +253,9 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
         ch_of_r = np.tile(np.arange(n_ch), len(data.t) - spec.skip)
     else:
         ch_of_r = np.concatenate([np.tile(np.arange(n_ch), len(data.f_hz))] * 2)
-    se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse)
+    scale = _natural_scale(model, spec.params)
+    se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse, scale)
     linear = linear_mask(spec.params)  # their θ is the value: a standard error in their unit
-    weak = ~lost & (se_log / _natural_scale(model, spec.params) > max_rse)
     stderr = np.where(linear, se_log, value * se_log)
     with np.errstate(over="ignore", invalid="ignore"):
         ci = np.where(
@@ -276,9 +276,8 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
     fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
     contacts = []
     if spec.kind == "time" and model.topology.bump_stops:
-        linear_fit = ls.spec.topology != model.topology
-        contacts = fitted_contacts(fitted, linear_part(fitted) if linear_fit else fitted, data)
-        if linear_fit:
+        contacts = fitted_contacts(fitted, linear_part(fitted) if opts.linear else fitted, data)
+        if opts.linear:
             warnings += linear_fit_warnings(contacts)
         for k, note in open_clearances(names, fitted, data, float(0.5 * r @ r), spec.skip).items():
             warnings = [w for w in warnings if not w.startswith(f"not identifiable: '{names[k]}'")] + [note]

@@ -10,10 +10,10 @@ these (``"cab_*.stiffness.z"``; a pattern without the last part takes every axis
 ``"cab_FL.damping"``); the model file's values are the starting point.
 
 Parametrisation. Each free parameter :math:`p_i > 0` is fitted as :math:`\theta_i = \log p_i`
-(positive, and every parameter on the same relative scale); a centre-of-gravity coordinate, of
-either sign, as :math:`\theta_i = p_i` in metres (a *linear* parameter: its bounds, its standard
-error and its interval are in metres). θ comes from an unconstrained coordinate :math:`z_i`: a
-logistic map where bounded on both sides, :math:`\log p = a + (b - a)\,\sigma(z)` for bounds
+(positive, and every parameter on the same relative scale); a centre-of-gravity coordinate or a
+product of inertia, of either sign, as :math:`\theta_i = p_i` (a *linear* parameter: its bounds,
+its standard error and its interval are in its unit, m or kg m²). θ comes from an unconstrained
+coordinate :math:`z_i`: a logistic map where bounded on both sides, :math:`\log p = a + (b - a)\,\sigma(z)` for bounds
 :math:`[e^a, e^b]` (:math:`[a, b]` for a linear one), a softplus where bounded on one
 (:math:`a + \mathrm{softplus}(z)`, :math:`b - \mathrm{softplus}(z)`), :math:`\theta = z` where
 free. The bound code of a parameter is 0 (no bound), 1 (both), 2 (lower only) or 3 (upper only).
@@ -84,6 +84,16 @@ def _all_params(topology) -> list[Param]:
         out += [Param(f"{m}.bump_stop.clearance.{side}", side, (k,)) for side in ("compression", "rebound")]
         out.append(Param(f"{m}.bump_stop.scale", "scale", (k,)))
     return out
+
+
+def change_text(p: Param, value: float, reference: float) -> str:
+    """``value`` against ``reference`` in ``p``'s terms: mm for a centre of gravity, kg m² for a
+    product of inertia (signed, often from 0), per cent for every other (positive) parameter."""
+    if p.leaf == "cg":
+        return f"{1000 * (value - reference):+.1f} mm"
+    if p.linear:
+        return f"{value - reference:+.3g}"
+    return f"{100 * (value / reference - 1):+.2f} %"
 
 
 def linear_mask(plist) -> np.ndarray:

@@ -119,13 +119,16 @@ class FitResult:
 
     def table(self) -> str:
         """The readable summary of ``vehjax fit``."""
+        from .parameters import lookup
+
         w = max([9] + [len(n) for n in self.names])
         lines = [f"{'parameter':<{w}}  {'initial':>11}  {'fitted':>11}  {'change':>8}  {'std err':>9}  95 % interval"]
+        param = lookup(self.model.topology, self.names)
         for k, n in enumerate(self.names):
             v, p0, se = self.value[k], self.initial[k], self.stderr[k]
-            if ".cg." in n:  # a position: the change in mm
+            if param[k].leaf == "cg":  # a position: the change in mm
                 change = f"{1000 * (v - p0):+6.1f}mm"
-            elif ".inertia_product." in n:  # signed, often from 0: the change in kg m^2
+            elif param[k].linear:  # a product of inertia, signed, often from 0: the change in kg m^2
                 change = f"{v - p0:+8.3g}"
             else:
                 change = f"{100 * (v / p0 - 1):+7.1f}%"

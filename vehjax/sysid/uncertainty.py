@@ -44,10 +44,11 @@ class Uncertainty(NamedTuple):
     null: np.ndarray
 
 
-def log_uncertainty(J_theta, r, channels_of_residual, n_channels, max_rse) -> Uncertainty:
+def log_uncertainty(J_theta, r, channels_of_residual, n_channels, max_rse, natural_scale=1.0) -> Uncertainty:
     """The :class:`Uncertainty` of θ = log p from the Jacobian ``J_theta`` (m, p) and residuals
     ``r`` (m,) at the optimum; ``channels_of_residual`` (m,) is the measured channel (0 …
-    ``n_channels`` − 1) of each residual."""
+    ``n_channels`` − 1) of each residual. ``weak`` compares se with ``max_rse`` times
+    ``natural_scale`` (per parameter: 1 for θ = log p, a linear parameter's own scale)."""
     m, p = J_theta.shape
     norms = np.linalg.norm(J_theta, axis=0)
     top = norms.max() if norms.size else 0.0
@@ -74,5 +75,5 @@ def log_uncertainty(J_theta, r, channels_of_residual, n_channels, max_rse) -> Un
     corr[lost, :] = np.nan
     corr[:, lost] = np.nan
     np.fill_diagonal(corr, np.where(lost, np.nan, 1.0))
-    weak = ~lost & (se > max_rse)
+    weak = ~lost & (se > max_rse * np.asarray(natural_scale))
     return Uncertainty(se, corr, lost, dead, weak, null)
