@@ -139,13 +139,17 @@ class Measurements(NamedTuple):
     """A time-domain record: ``t`` (N,) uniform, road displacements ``road`` (N, n_road) in the
     model's channel order (starting at rest; a prescribed body's six accelerations, (N, 6), in a
     model with one), measured ``channels`` (names as
-    :func:`vehjax.simulate.output_names`) with ``values`` (N, n_channels)."""
+    :func:`vehjax.simulate.output_names`) with ``values`` (N, n_channels). ``input_noise``: the
+    covariance (n_in, n_in) of the inputs' measurement noise at each sample, where the record shows
+    it (a prescribed body's motion from redundant accelerometers,
+    :func:`vehjax.prescribed.motion_noise`); None where the inputs are taken as exact."""
 
     t: np.ndarray
     road: np.ndarray
     channels: tuple[str, ...]
     values: np.ndarray
     source: str = "<data>"
+    input_noise: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -210,9 +214,9 @@ def time_measurements(
     """Validate a time-domain table: ``t``, one ``road.<channel>`` per road channel of the model
     (starting at 0), and at least one measured channel among ``outputs``. ``path`` names the data
     in errors (:class:`DataError`, one line naming the column and row). For a model with a
-    prescribed body, ``motion = (columns, inputs)``: the names of its motion columns and
-    ``inputs(columns, values)``, its accelerations (N, 6) (:mod:`vehjax.prescribed`), the
-    record's inputs in place of a road."""
+    prescribed body, ``motion = (columns, inputs, noise)``: the names of its motion columns,
+    ``inputs(columns, values)``, its accelerations (N, 6), the record's inputs in place of a road,
+    and ``noise(columns, values)``, their noise's covariance or None (:mod:`vehjax.prescribed`)."""
     columns = [str(c) for c in columns]
     values = np.asarray(values, dtype=float).reshape(len(values), len(columns))
     wanted = [f"road.{c}" for c in road_channels]
@@ -253,8 +257,9 @@ def time_measurements(
     _check_finite(path, columns, values)
     t = values[:, columns.index("t")]
     uniform_time_step(path, t, min_samples)
+    noise = None
     if motion is not None:
-        road = motion[1](columns, values)
+        road, noise = motion[1](columns, values), motion[2](columns, values)
     else:
         road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
     for j, name in enumerate(wanted):
@@ -267,7 +272,7 @@ def time_measurements(
     for j, name in enumerate(measured):
         if not np.any(y[:, j] != 0.0):
             raise DataError(f"{path}: column '{name}': all zero (a channel is scaled by its r.m.s.; drop it)")
-    return Measurements(t=t, road=road, channels=tuple(measured), values=y, source=str(path))
+    return Measurements(t=t, road=road, channels=tuple(measured), values=y, source=str(path), input_noise=noise)
 
 
 def frf_measurements(

@@ -51,6 +51,39 @@ def body_accelerations(path, model: Model, columns, values) -> np.ndarray:
     docstring's two forms). Raises :class:`vehjax.data.DataError`, one line naming the column,
     for a missing axis, too few or collinear points, a mix of the two forms or a value that is
     not finite."""
+    A, y = _motion_equations(path, model, columns, values)
+    return y if A is None else np.linalg.lstsq(A, y.T, rcond=None)[0].T
+
+
+def motion_noise(path, model: Model, columns, values) -> np.ndarray | None:
+    r"""The covariance (6, 6) of the noise in :func:`body_accelerations`' estimate at each sample,
+    from the accelerometers' redundancy, or None where the record gives the six accelerations
+    themselves (their noise cannot be seen). With :math:`A` the stacked kinematics (3 per point)
+    and :math:`A^+` its pseudo-inverse, :math:`\mathrm{Cov}(\hat a_p) = A^+ D A^{+T}`; :math:`D`
+    holds each channel's noise variance, white and independent between channels, from the
+    least-squares residuals :math:`e_k` over the record as :math:`\overline{e_k^2}/(1 - h_{kk})`
+    (:math:`h` the hat matrix :math:`A A^+`: unbiased where the channels share one noise level, close
+    where their levels differ). A channel the
+    fit reproduces exactly (:math:`h_{kk} = 1`) shows nothing of its noise and takes the largest of
+    the others'."""
+    A, y = _motion_equations(path, model, columns, values)
+    if A is None:
+        return None
+    pinv = np.linalg.pinv(A)
+    e = y - y @ (A @ pinv).T
+    free = 1.0 - np.diag(A @ pinv)
+    seen = free > 1e-6
+    if not seen.any():
+        return None
+    var = np.mean(e**2, axis=0) / np.where(seen, free, 1.0)
+    var = np.where(seen, var, var[seen].max())
+    return pinv @ (var[:, None] * pinv.T)
+
+
+def _motion_equations(path, model: Model, columns, values) -> tuple[np.ndarray | None, np.ndarray]:
+    """``(A, y)``: the accelerometers' stacked kinematics (3 n_points, 6) and their columns
+    (N, 3 n_points), :math:`y^T = A a_p^T`; or ``(None, a_p)`` where the record gives the six
+    accelerations. The errors of :func:`body_accelerations`."""
     topo = model.topology
     columns = [str(c) for c in columns]
     values = np.asarray(values, dtype=float).reshape(len(values), len(columns))
@@ -69,7 +102,7 @@ def body_accelerations(path, model: Model, columns, values) -> np.ndarray:
                 raise DataError(f"{path}: header: missing column '{c}' (the six accelerations {', '.join(body)})")
         picked = values[:, [columns.index(c) for c in body]]
         _check_finite(path, list(body), picked)
-        return picked
+        return None, picked
     if not used:
         names = ", ".join(points) or "none: add [[point]] entries on it"
         raise DataError(
@@ -99,7 +132,7 @@ def body_accelerations(path, model: Model, columns, values) -> np.ndarray:
         )
     y = values[:, [columns.index(c) for c in cols]]
     _check_finite(path, cols, y)
-    return np.linalg.lstsq(A, y.T, rcond=None)[0].T
+    return A, y
 
 
 def _flat(used: dict) -> list[str]:

@@ -32,7 +32,7 @@ from .parameters import (
     theta_of,
     z_from_log,
 )
-from .problem import LeastSquares, least_squares, load_data, n_residuals
+from .problem import LeastSquares, input_noise_terms, least_squares, load_data, n_residuals
 from .results import FitResult
 from .stops import fitted_contacts, linear_fit_warnings, linear_part, open_clearances
 from .uncertainty import Z95, log_uncertainty
@@ -254,7 +254,10 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
     else:
         ch_of_r = np.concatenate([np.tile(np.arange(n_ch), len(data.f_hz))] * 2)
     scale = _natural_scale(model, spec.params)
-    se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse, scale)
+    noise = None
+    if spec.kind == "time" and data.input_noise is not None:
+        noise = input_noise_terms(ls, z, J_theta, data.input_noise)
+    se_log, corr, lost, dead, weak, null = log_uncertainty(J_theta, r, ch_of_r, n_ch, max_rse, scale, noise)
     linear = linear_mask(spec.params)  # their θ is the value: a standard error in their unit
     stderr = np.where(linear, se_log, value * se_log)
     with np.errstate(over="ignore", invalid="ignore"):

@@ -10,6 +10,15 @@ parameter units are :math:`p\,\mathrm{se}(\theta)` (delta method); the 95 % inte
 measurement noise and a model that can reproduce the data: residuals correlated in time give a
 warning (:mod:`vehjax.sysid.fitting`).
 
+Noisy inputs (a prescribed body's motion from accelerometers,
+:func:`vehjax.prescribed.motion_noise`): the residuals carry the model's response :math:`-G n_u`
+to the input noise, correlated in time and across channels, which the per-channel variance misses
+(its intervals are far too narrow where the inputs are about as noisy as the outputs). With the
+two terms of :func:`vehjax.sysid.problem.input_noise_terms`, the middle of the sandwich becomes
+:math:`J^T \hat\Sigma_y J + \sum_t K_t \Sigma_u K_t^T`, where :math:`\hat\Sigma_y` is each
+channel's residual variance less its input-noise part and :math:`K = G^T J`: the first-order
+covariance of the errors-in-variables estimate.
+
 Identifiability. With the columns of :math:`J_\theta` scaled to unit norm, singular values below
 :data:`RCOND` (``1e-7``) of the largest are directions the data do not see: a parameter whose
 column is below :data:`DEAD_SENSITIVITY` (``1e-8``) of the largest (no channel responds to it), or
@@ -44,11 +53,15 @@ class Uncertainty(NamedTuple):
     null: np.ndarray
 
 
-def log_uncertainty(J_theta, r, channels_of_residual, n_channels, max_rse, natural_scale=1.0) -> Uncertainty:
+def log_uncertainty(
+    J_theta, r, channels_of_residual, n_channels, max_rse, natural_scale=1.0, input_noise=None
+) -> Uncertainty:
     """The :class:`Uncertainty` of θ = log p from the Jacobian ``J_theta`` (m, p) and residuals
     ``r`` (m,) at the optimum; ``channels_of_residual`` (m,) is the measured channel (0 …
     ``n_channels`` − 1) of each residual. ``weak`` compares se with ``max_rse`` times
-    ``natural_scale`` (per parameter: 1 for θ = log p, a linear parameter's own scale)."""
+    ``natural_scale`` (per parameter: 1 for θ = log p, a linear parameter's own scale).
+    ``input_noise``: ``(omega, var)`` of :func:`vehjax.sysid.problem.input_noise_terms` where the
+    inputs are noisy (the module docstring), None where they are exact."""
     m, p = J_theta.shape
     norms = np.linalg.norm(J_theta, axis=0)
     top = norms.max() if norms.size else 0.0
@@ -64,9 +77,14 @@ def log_uncertainty(J_theta, r, channels_of_residual, n_channels, max_rse, natur
     A = Vt.T * Sinv  # (p, k): (Jn^T Jn)^+ Jn^T = A @ U.T
     dof_scale = m / max(m - p, 1)
     var_c = np.array([np.mean(r[channels_of_residual == c] ** 2) for c in range(n_channels)]) * dof_scale
+    scale = np.where(dead, 1.0, norms)
+    if input_noise is not None:
+        var_c = np.maximum(var_c - input_noise[1], 0.0)
     W = U * np.sqrt(var_c[channels_of_residual])[:, None]  # Σ^{1/2} U
     B = A @ (W.T @ W) @ A.T  # V S^-1 U^T Σ U S^-1 V^T
-    scale = np.where(dead, 1.0, norms)
+    if input_noise is not None:
+        pinv = A @ A.T  # (Jn^T Jn)^+
+        B = B + pinv @ (input_noise[0] / np.outer(scale, scale)) @ pinv
     cov = B / np.outer(scale, scale)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     se[lost] = np.inf
