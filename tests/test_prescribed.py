@@ -18,7 +18,7 @@ from vehjax.assembly import as_jax, mount_jacobians, point_jacobians
 from vehjax.cli import main
 from vehjax.data import DataError, read_csv, write_csv
 from vehjax.model import ModelError
-from vehjax.prescribed import body_accelerations, read_motion, substructure
+from vehjax.prescribed import body_accelerations, motion_noise, read_motion, substructure
 from vehjax.simulate import SimConfig, simulate
 
 DOF = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -202,6 +202,28 @@ def test_model_file_errors_are_one_line(sub):
 
 def record(sub, columns, values):
     return body_accelerations("rec.csv", sub, columns, np.asarray(values, float))
+
+
+def test_motion_noise_is_the_scatter_of_the_estimated_motion(sub):
+    """Accelerometers at the four cab-mount bases with white noise of one level: the covariance
+    motion_noise reads from the record's redundancy is the scatter of body_accelerations'
+    estimate about the true motion (the points' readings made here by the rigid-body rule
+    a + α × (p − c), not by the library's kinematics). (Levels that differ between channels are
+    not all seen by the redundancy: there the covariance is approximate, as its docstring says.)"""
+    rng = np.random.default_rng(1)
+    corners = [f"frame_at_{c}" for c in ("FL", "FR", "RL", "RR")]
+    columns = [f"{p}.a{ax}" for p in corners for ax in "xyz"]
+    at = np.asarray(sub.params["point"]["at"])[[sub.topology.point_names.index(p) for p in corners]]
+    lever = at - np.asarray(sub.params["prescribed"]["cg"])
+    n = 40_000
+    a = rng.normal(size=(n, 6)) * [1.0, 1.0, 2.0, 0.5, 0.5, 0.3]
+    clean = np.concatenate([a[:, :3] + np.cross(a[:, 3:], r) for r in lever], axis=1)
+    estimate = body_accelerations("rec.csv", sub, columns, clean + rng.normal(size=clean.shape) * 0.05)
+    scatter = np.cov((estimate - a).T)
+    got = motion_noise("rec.csv", sub, columns, clean + rng.normal(size=clean.shape) * 0.05)
+    np.testing.assert_allclose(got, scatter, atol=0.03 * np.abs(scatter).max())  # 40,000 samples: ~1 %
+    # the six accelerations given as they are: nothing shows their noise
+    assert motion_noise("rec.csv", sub, [f"frame.a{d}" for d in DOF], a) is None
 
 
 def test_bad_motion_records_are_one_line_errors(sub, tmp_path, capsys):

@@ -62,8 +62,9 @@ def motion_noise(path, model: Model, columns, values) -> np.ndarray | None:
     and :math:`A^+` its pseudo-inverse, :math:`\mathrm{Cov}(\hat a_p) = A^+ D A^{+T}`; :math:`D`
     holds each channel's noise variance, white and independent between channels, from the
     least-squares residuals :math:`e_k` over the record as :math:`\overline{e_k^2}/(1 - h_{kk})`
-    (:math:`h` the hat matrix :math:`A A^+`: unbiased where the channels share one noise level, close
-    where their levels differ). A channel the
+    (:math:`h` the hat matrix :math:`A A^+`): unbiased where the channels share one noise level;
+    where their levels differ, the redundancy does not show them all (four triaxial points: 9
+    combinations of 12), and the covariance is approximate. A channel the
     fit reproduces exactly (:math:`h_{kk} = 1`) shows nothing of its noise and takes the largest of
     the others'."""
     A, y = _motion_equations(path, model, columns, values)

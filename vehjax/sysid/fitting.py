@@ -275,7 +275,7 @@ def _finish(model: Model, ls: LeastSquares, data, best: lm.LMState, opts: FitOpt
         )
     warnings += _identifiability_warnings(names, p0, value, pinned, se_log, ci, lost, dead, weak, null, linear)
     warnings += _bound_warnings(names, value, lo, hi, why, linear)
-    warnings += _correlated_residuals_warnings(spec, data, r)
+    warnings += _correlated_residuals_warnings(spec, data, r, noise)
     fitted = set_parameters(model, {n: float(v) for n, v in zip(names, value)})
     contacts = []
     if spec.kind == "time" and model.topology.bump_stops:
@@ -421,14 +421,20 @@ def _bound_warnings(names, value, lo, hi, why, linear) -> list[str]:
     return warnings
 
 
-def _correlated_residuals_warnings(spec, data, r) -> list[str]:
+def _correlated_residuals_warnings(spec, data, r, noise) -> list[str]:
     """A warning where a time-domain fit's residuals are correlated in time (lag-1
-    autocorrelation above 0.5 in a channel): the model does not reach the noise level."""
+    autocorrelation above 0.5 in a channel): the model does not reach the noise level. Where the
+    inputs are noisy (``noise``, an :class:`~vehjax.sysid.problem.InputNoise`), the lag-1
+    autocovariance their noise explains is taken out first (it is in the intervals), and what is
+    left is measured against the channel's whole variance."""
     if not (spec.kind == "time" and len(data.t) > 20):
         return []
     n_ch = len(data.channels)
     rr = r.reshape(len(data.t) - spec.skip, n_ch)
-    rho1 = np.sum(rr[1:] * rr[:-1], axis=0) / np.maximum(np.sum(rr**2, axis=0), 1e-300)
+    c0, c1 = np.mean(rr**2, axis=0), np.mean(rr[1:] * rr[:-1], axis=0)
+    if noise is not None:
+        c1 = c1 - noise.lag1
+    rho1 = c1 / np.maximum(c0, 1e-300)
     worst = int(np.argmax(rho1))
     if rho1[worst] > 0.5:
         return [

@@ -251,23 +251,32 @@ def _data_arrays(spec: Spec, data, llo, lhi) -> dict:
     }
 
 
-def input_noise_terms(ls: LeastSquares, z, J_theta, input_noise, n_draws: int = 16):
-    r"""What the inputs' measurement noise adds to the residuals at ``z``, in the normalised
-    residuals' units: ``(omega, var)``. With :math:`n_u` white input noise of covariance
-    ``input_noise`` (:math:`\Sigma_u`, per sample) and :math:`G = \partial r/\partial u` the
-    residuals' response to the input, the residuals carry :math:`-G n_u` beside the outputs' own
-    noise. ``omega`` (p, p) is :math:`\sum_t K_t \Sigma_u K_t^T` with :math:`K = G^T J_\theta`
-    (one adjoint simulation per parameter): the covariance of :math:`J_\theta^T G n_u`, which the
-    parameters' covariance needs (:func:`vehjax.sysid.uncertainty.log_uncertainty`). ``var``
-    (n_channels,) is each channel's mean variance of :math:`G n_u`, from ``n_draws`` draws of
-    :math:`n_u` (a fixed key; tangent simulations), to tell the outputs' own noise from it."""
+class InputNoise(NamedTuple):
+    """What the inputs' measurement noise adds to a fit's normalised residuals
+    (:func:`input_noise_terms`): ``omega`` (p, p), the covariance of :math:`J_\theta^T G n_u`;
+    ``var`` and ``lag1`` (n_channels,), each channel's mean variance and lag-1 autocovariance of
+    :math:`G n_u`."""
+
+    omega: np.ndarray
+    var: np.ndarray
+    lag1: np.ndarray
+
+
+def input_noise_terms(ls: LeastSquares, z, J_theta, input_noise, n_draws: int = 16) -> InputNoise:
+    r"""The :class:`InputNoise` of problem ``ls`` at ``z``. With :math:`n_u` white input noise of
+    covariance ``input_noise`` (:math:`\Sigma_u`, per sample) and :math:`G = \partial r/\partial u`
+    the residuals' response to the input, the residuals carry :math:`-G n_u` beside the outputs'
+    own noise. ``omega`` is :math:`\sum_t K_t \Sigma_u K_t^T` with :math:`K = G^T J_\theta` (one
+    adjoint simulation per parameter), which the parameters' covariance needs
+    (:func:`vehjax.sysid.uncertainty.log_uncertainty`); ``var`` and ``lag1`` come from ``n_draws``
+    draws of :math:`n_u` (a fixed key; tangent simulations), to tell the outputs' own noise from
+    the input's."""
     with jax.enable_x64(True):
         w, Q = np.linalg.eigh(np.asarray(input_noise, float))
         root = jnp.asarray(Q * np.sqrt(np.maximum(w, 0.0)))  # root @ root.T = Σ_u
-        omega, var = _noise_terms_jit(
-            ls.spec, ls.base, ls.arrays, jnp.asarray(z, jnp.float64), jnp.asarray(J_theta), root, n_draws
-        )
-        return np.asarray(omega), np.asarray(var)
+        z, J_theta = jnp.asarray(z, jnp.float64), jnp.asarray(J_theta)
+        terms = _noise_terms_jit(ls.spec, ls.base, ls.arrays, z, J_theta, root, n_draws)
+        return InputNoise(*(np.asarray(x) for x in terms))
 
 
 @partial(jax.jit, static_argnums=(0, 6))
@@ -277,13 +286,12 @@ def _noise_terms_jit(spec, base, arrays, z, J_theta, root, n_draws):
 
     u0 = arrays["input"]
     _, vjp = jax.vjp(of_input, u0)
-    K = jax.lax.map(lambda c: vjp(c)[0], J_theta.T)  # (p, N, n_in)
-    KL = K @ root
+    KL = jax.lax.map(lambda c: vjp(c)[0], J_theta.T) @ root  # (p, N, n_in)
     omega = jnp.einsum("ptj,qtj->pq", KL, KL)
     draws = jax.random.normal(jax.random.PRNGKey(0), (n_draws, *u0.shape), u0.dtype) @ root.T
-    Gn = jax.lax.map(lambda e: jax.jvp(of_input, (u0,), (e,))[1], draws)
     n_ch = arrays["measured"].shape[1]
-    return omega, jnp.mean(Gn.reshape(n_draws, -1, n_ch) ** 2, axis=(0, 1))
+    Gn = jax.lax.map(lambda e: jax.jvp(of_input, (u0,), (e,))[1], draws).reshape(n_draws, -1, n_ch)
+    return omega, jnp.mean(Gn**2, axis=(0, 1)), jnp.mean(Gn[:, 1:] * Gn[:, :-1], axis=(0, 1))
 
 
 class Problem:

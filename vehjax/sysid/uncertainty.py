@@ -60,8 +60,8 @@ def log_uncertainty(
     ``r`` (m,) at the optimum; ``channels_of_residual`` (m,) is the measured channel (0 …
     ``n_channels`` − 1) of each residual. ``weak`` compares se with ``max_rse`` times
     ``natural_scale`` (per parameter: 1 for θ = log p, a linear parameter's own scale).
-    ``input_noise``: ``(omega, var)`` of :func:`vehjax.sysid.problem.input_noise_terms` where the
-    inputs are noisy (the module docstring), None where they are exact."""
+    ``input_noise``: the :class:`vehjax.sysid.problem.InputNoise` where the inputs are noisy (the
+    module docstring), None where they are exact."""
     m, p = J_theta.shape
     norms = np.linalg.norm(J_theta, axis=0)
     top = norms.max() if norms.size else 0.0
@@ -79,12 +79,12 @@ def log_uncertainty(
     var_c = np.array([np.mean(r[channels_of_residual == c] ** 2) for c in range(n_channels)]) * dof_scale
     scale = np.where(dead, 1.0, norms)
     if input_noise is not None:
-        var_c = np.maximum(var_c - input_noise[1], 0.0)
+        var_c = np.maximum(var_c - input_noise.var, 0.0)
     W = U * np.sqrt(var_c[channels_of_residual])[:, None]  # Σ^{1/2} U
     B = A @ (W.T @ W) @ A.T  # V S^-1 U^T Σ U S^-1 V^T
     if input_noise is not None:
         pinv = A @ A.T  # (Jn^T Jn)^+
-        B = B + pinv @ (input_noise[0] / np.outer(scale, scale)) @ pinv
+        B = B + pinv @ (input_noise.omega / np.outer(scale, scale)) @ pinv
     cov = B / np.outer(scale, scale)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     se[lost] = np.inf
