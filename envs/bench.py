@@ -3,9 +3,10 @@ beside the library's (:mod:`bench.library`, whose timing and table it uses: :mod
 
 - ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
   the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments;
-  the vector env's step on each variant (``env/make_vec-<variant>``) and its reset
-  (``env/reset``, ``env/reset-fleet``: every sub-env's truck drawn and its arrays rebuilt), each
-  against CabRide-v0's.
+  the vector env's step on each variant (``env/make_vec-<variant>``; the fleet's with its default
+  ``trucks_per_batch`` and again with a truck per sub-env, ``env/make_vec-fleet-per-env``) and
+  its reset (``env/reset``, ``env/reset-fleet``, ``env/reset-fleet-per-env``: the trucks drawn
+  and their arrays rebuilt), each against CabRide-v0's.
 - ``compile/env-*``: the first environment's construction and the first reset and step.
 - ``start/*``: a new Python process's ``gym.make("CabRide-v0")``, reset and first step, from
   the interpreter's start: with an empty compilation cache (``start/cold``) and again with the
@@ -133,29 +134,40 @@ def _variant_rows(s: Settings, N: int, env, actions, key: str, timed_steps) -> l
 
     rows = []
     variants = {name: gym.make_vec(name, num_envs=N) for name in VARIANTS if name != "CabRide-v0"}
+    variants["CabRideFleet-per-env"] = gym.make_vec("CabRideFleet-v0", num_envs=N, trucks_per_batch=N)
     for v in variants.values():
         v.reset(seed=0)
         v.step(actions[0])
     steps = {name: timed_steps(v.step, actions, s.env_steps) for name, v in variants.items()}
     t = measure(steps, s.repeats, 0.0)
+    fleet, per_env = variants["CabRideFleet-v0"], variants["CabRideFleet-per-env"]
     for name in variants:
         short = name.removeprefix("CabRide").removesuffix("-v0").lower()
         note = f"gym.make_vec('{name}').step; seconds per vector step"
+        if name == "CabRideFleet-v0":
+            note += f" ({fleet.unwrapped.trucks_per_batch} trucks, the default trucks_per_batch)"
+        if name == "CabRideFleet-per-env":
+            note = "gym.make_vec('CabRideFleet-v0', trucks_per_batch=N).step: a truck per sub-env"
         rows.append(Row(f"env/make_vec-{short}", N, t[name] / s.env_steps, N, vs=key, note=note))
-    fleet = variants["CabRideFleet-v0"]
-    resets = {"plain": lambda: env.reset(seed=1), "fleet": lambda: fleet.reset(seed=1)}
+    resets = {
+        "plain": lambda: env.reset(seed=1),
+        "fleet": lambda: fleet.reset(seed=1),
+        "per-env": lambda: per_env.reset(seed=1),
+    }
     t = measure(resets, s.repeats, 0.0)
     rows.append(Row("env/reset", N, t["plain"], N, note="gym.make_vec('CabRide-v0').reset: N roads"))
-    rows.append(
-        Row(
-            "env/reset-fleet",
-            N,
-            t["fleet"],
-            N,
-            vs=f"env/reset@{N}",
-            note="CabRideFleet-v0 reset: N roads and N trucks drawn, their systems discretised (jitted, vmapped)",
+    what = "N roads and {} trucks drawn, their systems discretised (jitted, vmapped)"
+    for name, trucks in (("fleet", fleet.unwrapped.trucks_per_batch), ("per-env", N)):
+        rows.append(
+            Row(
+                "env/reset-fleet" + ("" if name == "fleet" else "-per-env"),
+                N,
+                t[name],
+                N,
+                vs=f"env/reset@{N}",
+                note=f"CabRideFleet-v0 reset: {what.format(trucks)}",
+            )
         )
-    )
     for v in variants.values():
         v.close()
     return rows
@@ -206,6 +218,25 @@ def targets(result: dict) -> list[dict]:
             None,
         )
     )
+    n = max((r["n"] for r in result["rows"] if r["name"] == "env/make_vec-fleet"), default=None)
+    if n is not None and n >= 4096:
+        checks.append(
+            (
+                f"N = {n}: CabRideFleet-v0's vector step (the default trucks_per_batch) <= 2x CabRide-v0's",
+                slower(f"env/make_vec-fleet@{n}", f"env/make_vec@{n}"),
+                lambda x: x <= 2.0,
+                2.0,
+            )
+        )
+        episode = slower(f"env/reset-fleet@{n}", f"env/make_vec-fleet@{n}")
+        checks.append(
+            (
+                f"N = {n}: CabRideFleet-v0's reset < 5 % of a 1000-step episode (its share)",
+                None if episode is None else episode / 1000,
+                lambda x: x < 0.05,
+                0.05,
+            )
+        )
     return target_rows(checks)
 
 

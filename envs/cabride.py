@@ -13,13 +13,16 @@ the vector env also takes Gymnasium's ``"reset_mask"`` (reset only those sub-env
 What callers read, by public name: ``config`` (the :class:`~envs.core.CabRideConfig`), ``model``,
 ``core_spec`` and ``params`` (the :mod:`envs.core` spec and arrays of the model, for its pure
 functions), ``truck_params`` (the arrays of the current episode's truck: ``params`` without a
-fleet; in the vector env with a leading sub-env axis) and ``state`` (the current
+fleet; in the vector env with a leading truck axis, :class:`CabRideVectorEnv`) and ``state`` (the current
 :class:`~envs.core.EnvState`, batched in the vector env).
 
 Fleet (``fleet="default"`` or a fleet file, :mod:`vehjax.fleet`): each episode draws a truck, its
 arrays rebuilt from the drawn parameters in one jitted (and in the vector env vmapped) float32
 call (:func:`envs.core.draw_truck`); the reset's ``info["vehicle"]`` gives the drawn values by
 name (in the vector env an array over the sub-envs per name) and ``info["truck_seed"]`` the seed.
+The vector env drives ``trucks_per_batch`` trucks at once, each shared by ``num_envs /
+trucks_per_batch`` consecutive sub-envs (a truck's sub-envs step as one matrix product; see
+:class:`CabRideVectorEnv`).
 
 Random episodes draw their road and truck seeds at or above :data:`envs.core.RESERVED_ROAD_SEEDS`:
 the seeds below it are left to named sets (``train.common``: evaluation, tuning, fitting), which
@@ -193,6 +196,44 @@ _vobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, None, 0)), sta
 _freset = jax.jit(jax.vmap(core.reset, in_axes=(None, core.FLEET_AXES, 0, 0, 0)), static_argnums=0)
 _fstep = jax.jit(jax.vmap(core.step, in_axes=(None, core.FLEET_AXES, 0, 0)), static_argnums=0, donate_argnums=2)
 _fobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, core.FLEET_AXES, 0)), static_argnums=0)
+_grouped: dict = {}  # envs per truck -> (reset, step, observation), jitted, shared by every instance
+
+
+def _by_truck(envs_per_truck: int):
+    """The fleet's jitted reset, step and observation for trucks shared by ``envs_per_truck``
+    consecutive sub-envs (:func:`envs.core.by_truck`); one truck per sub-env: ``_freset``, …"""
+    if envs_per_truck == 1:
+        return _freset, _fstep, _fobservation
+    if envs_per_truck not in _grouped:
+        _grouped[envs_per_truck] = (
+            jax.jit(core.by_truck(core.reset, envs_per_truck), static_argnums=0),
+            jax.jit(core.by_truck(core.step, envs_per_truck), static_argnums=0, donate_argnums=2),
+            jax.jit(core.by_truck(core.observation, envs_per_truck), static_argnums=0),
+        )
+    return _grouped[envs_per_truck]
+
+
+MAX_DEFAULT_TRUCKS = 256  # the default trucks_per_batch: at most this many distinct trucks a batch
+
+
+def trucks_per_batch_of(num_envs: int, trucks_per_batch: int | None) -> int:
+    """The number of distinct trucks in a fleet vector env of ``num_envs`` sub-envs:
+    ``trucks_per_batch`` where given (a divisor of ``num_envs``), else the largest divisor of
+    ``num_envs`` not above :data:`MAX_DEFAULT_TRUCKS` (a truck per sub-env up to 256 sub-envs; 256
+    trucks of 16 sub-envs each at 4096, where the step costs about what one shared truck's does:
+    docs/performance.md)."""
+    if trucks_per_batch is None:
+        return max(k for k in range(1, min(num_envs, MAX_DEFAULT_TRUCKS) + 1) if num_envs % k == 0)
+    if isinstance(trucks_per_batch, bool) or not isinstance(trucks_per_batch, (int, np.integer)):
+        raise ValueError(f"trucks_per_batch must be an integer, got {trucks_per_batch!r}")
+    if not (1 <= trucks_per_batch <= num_envs and num_envs % trucks_per_batch == 0):
+        raise ValueError(
+            f"trucks_per_batch must divide num_envs = {num_envs} (each truck drives as many sub-envs), "
+            f"got {trucks_per_batch}"
+        )
+    return int(trucks_per_batch)
+
+
 _truck = jax.jit(core.draw_truck, static_argnums=0)
 _vtruck = jax.jit(jax.vmap(core.draw_truck, in_axes=(None, None, 0)), static_argnums=0)
 
@@ -330,12 +371,24 @@ class CabRideVectorEnv(VectorEnv):
     returns the new episode's first observation, the last one in ``info["final_obs"]`` (rows
     flagged by ``info["_final_obs"]``). ``reset(seed=s)`` seeds sub-env i with s + i, so each
     sub-env reproduces ``CabRideEnv`` reset with that seed; a list seeds each (None: keep its
-    generator). Observations are writable float32 NumPy arrays."""
+    generator). Observations are writable float32 NumPy arrays.
+
+    On a fleet, ``trucks_per_batch`` (K, a divisor of ``num_envs``; default
+    :func:`trucks_per_batch_of`) trucks drive the N sub-envs, sub-env i on truck i // (N / K): a
+    truck's sub-envs share its arrays and step as one matrix product. A reset of all of a truck's
+    sub-envs draws it anew, its seed the first of them's ``truck_seed``; a sub-env reset alone
+    keeps its truck, and its ``info["truck_seed"]`` and ``info["vehicle"]`` are that truck's. With K
+    = N every sub-env draws its own, as the single environment with its seed does."""
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(
-        self, num_envs: int = 1, render_mode: str | None = None, autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs
+        self,
+        num_envs: int = 1,
+        render_mode: str | None = None,
+        autoreset_mode=AutoresetMode.NEXT_STEP,
+        trucks_per_batch: int | None = None,
+        **kwargs,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -345,6 +398,12 @@ class CabRideVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
         self.num_envs = num_envs
         _build(self, kwargs)
+        if trucks_per_batch is not None and not self.config.fleet:
+            raise ValueError("trucks_per_batch needs a fleet (fleet='default' or a fleet file)")
+        self.trucks_per_batch = trucks_per_batch_of(num_envs, trucks_per_batch) if self.config.fleet else None
+        if self.config.fleet:
+            self._fleet_fns = _by_truck(num_envs // self.trucks_per_batch)
+            self._truck_seeds = np.zeros(self.trucks_per_batch, np.int64)  # each truck's, since its draw
         self.single_observation_space, self.single_action_space = spaces_of(self.core_spec)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -361,7 +420,7 @@ class CabRideVectorEnv(VectorEnv):
 
     @property
     def _observe(self):
-        return _vobservation if self._trucks is None else _fobservation
+        return _vobservation if self._trucks is None else self._fleet_fns[2]
 
     def _draw(self, which, options=None):
         """Episode draws for the sub-envs in ``which`` (from their own generators only); the other
@@ -387,10 +446,15 @@ class CabRideVectorEnv(VectorEnv):
         if self._trucks is None:
             new_obs, state = _vreset(self.core_spec, self.params, keys, gd0, speed)
         else:
+            per = self.num_envs // self.trucks_per_batch
             seeds = np.zeros(self.num_envs, np.int64)
             seeds[which] = [d["truck_seed"] for d in draws]
-            values, trucks = self._trucks.batch(seeds)
-            new_obs, state = _freset(self.core_spec, trucks, keys, gd0, speed)
+            renewed = mask.reshape(-1, per).all(axis=1)  # trucks whose every sub-env resets: drawn anew
+            self._truck_seeds = np.where(renewed, seeds[::per], self._truck_seeds)
+            for i, d in zip(which, draws):
+                d["truck_seed"] = int(self._truck_seeds[i // per])
+            values, trucks = self._trucks.batch(self._truck_seeds)
+            new_obs, state = self._fleet_fns[0](self.core_spec, trucks, keys, gd0, speed)
         whole = self._state is None or mask.all()
         if whole:
             self._state, obs = state, np.array(new_obs)
@@ -407,10 +471,10 @@ class CabRideVectorEnv(VectorEnv):
         if self._trucks is not None:
             if not whole:
                 trucks = trucks._replace(
-                    **_vselect_trucks(jnp.asarray(mask), _fields(trucks), _fields(self.truck_params))
+                    **_vselect_trucks(jnp.asarray(renewed), _fields(trucks), _fields(self.truck_params))
                 )
             self.truck_params = trucks
-            columns = np.where(mask[:, None], values, 0.0)
+            columns = np.where(mask[:, None], np.repeat(values, per, axis=0), 0.0)
             infos["vehicle"] = dict(zip(self.core_spec.fleet.names, columns.T))
             infos["_vehicle"] = mask.copy()
         return obs, infos
@@ -460,7 +524,7 @@ class CabRideVectorEnv(VectorEnv):
         """Step every sub-env with checked actions, then autoreset by the mode: ``(obs, reward,
         truncated, info, final_obs)`` (NumPy but ``info``, the step's :class:`~envs.core.StepInfo`;
         ``final_obs`` the ended episodes' last observations under SAME_STEP, else None)."""
-        step = _vstep if self._trucks is None else _fstep
+        step = _vstep if self._trucks is None else self._fleet_fns[1]
         obs, self._state, reward, truncated, info = step(
             self.core_spec, self.truck_params, self._state, jnp.asarray(actions)
         )

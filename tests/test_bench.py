@@ -120,6 +120,24 @@ def test_unknown_group_is_an_error():
     assert proc.returncode == 2 and "valid: assembly, sim, stops, grad, f64" in proc.stderr
 
 
+def test_fleet_targets_at_4096():
+    """The fleet's two targets, read off made-up rows: the step's slowdown against CabRide-v0's
+    and the reset's share of a 1000-step episode (reset seconds over 1000 step seconds)."""
+
+    def row(name, rate):
+        return {"name": name, "n": 4096, "seconds": 1.0, "steps_per_s": rate, "ratio": None, "vs": None, "note": ""}
+
+    rows = [row("env/make_vec", 100.0), row("env/make_vec-fleet", 60.0), row("env/reset-fleet", 2.0)]
+    got = {t["target"]: (t["measured"], t["pass"]) for t in env_bench.targets({"machine": {}, "rows": rows})}
+    step = "N = 4096: CabRideFleet-v0's vector step (the default trucks_per_batch) <= 2x CabRide-v0's"
+    assert got[step] == (pytest.approx(100 / 60), True)
+    share = "N = 4096: CabRideFleet-v0's reset < 5 % of a 1000-step episode (its share)"
+    assert got[share] == (pytest.approx(60 / 2 / 1000), True)
+    rows[2] = row("env/reset-fleet", 1.0)  # a reset of 60 steps' time: 6 % of an episode
+    got = {t["target"]: (t["measured"], t["pass"]) for t in env_bench.targets({"machine": {}, "rows": rows})}
+    assert got[share] == (pytest.approx(0.06), False)
+
+
 def test_targets_read_the_ratios_off_the_rows():
     def row(name, n, rate):
         return {"name": name, "n": n, "seconds": 1.0, "steps_per_s": rate, "ratio": None, "vs": None, "note": ""}

@@ -275,3 +275,38 @@ def test_sb3_adapter_reports_each_trucks_values(fleet_vec):
     for i in range(N_TRUCKS):
         assert sb3.reset_infos[i]["vehicle"]["payload.mass"] == info["vehicle"]["payload.mass"][i]
         assert sb3.reset_infos[i]["truck_seed"] == info["truck_seed"][i]
+
+
+def test_trucks_shared_by_groups_of_sub_envs():
+    """trucks_per_batch = 2 over 6 sub-envs: sub-envs 0-2 share one truck and 3-5 another, the
+    two trucks differ, the same seed draws the same trucks, a reset of all of a truck's sub-envs
+    draws it anew and one sub-env reset alone keeps its truck; the shared truck's sub-envs step as
+    the single environment does on that truck (its truck_seed) and its sub-env's road."""
+    env = cabride.CabRideVectorEnv(num_envs=6, fleet="default", duration=0.2, trucks_per_batch=2)
+    _, info = env.reset(seed=11)
+    payload, seeds = info["vehicle"]["payload.mass"], info["truck_seed"]
+    assert len(set(payload[:3])) == 1 and len(set(payload[3:])) == 1 and payload[0] != payload[3]
+    assert len(set(seeds[:3])) == 1 and seeds[0] != seeds[3]
+    assert len(set(info["road_seed"])) == 6  # the roads stay each sub-env's own
+    _, again = env.reset(seed=11)
+    np.testing.assert_array_equal(again["vehicle"]["payload.mass"], payload)
+    _, other = env.reset(seed=12)
+    assert other["vehicle"]["payload.mass"][0] != payload[0]
+    # one sub-env reset alone: its truck stays, and its info says which
+    _, alone = env.reset(seed=[None] * 5 + [99], options={"reset_mask": np.arange(6) == 5})
+    assert alone["truck_seed"][5] == other["truck_seed"][3]
+    assert alone["vehicle"]["payload.mass"][5] == other["vehicle"]["payload.mass"][3]
+    # sub-env 4 against the single environment with its road and its truck
+    _, info = env.reset(seed=30)
+    actions = np.random.default_rng(0).uniform(-1, 1, (10, 6, 4)).astype(np.float32)
+    vec = np.array([env.step(a)[0][4] for a in actions])
+    single = cabride.CabRideEnv(fleet="default", duration=0.2)
+    options = {k: info[k][4] for k in ("road_class", "road_seed", "truck_seed")}
+    single.reset(options={**options, "speed": float(info["speed_kmh"][4])})
+    ref = np.array([single.step(a[4])[0] for a in actions])
+    np.testing.assert_allclose(vec, ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="trucks_per_batch must divide num_envs = 6"):
+        cabride.CabRideVectorEnv(num_envs=6, fleet="default", trucks_per_batch=4)
+    with pytest.raises(ValueError, match="trucks_per_batch needs a fleet"):
+        cabride.CabRideVectorEnv(num_envs=6, trucks_per_batch=2)
+    assert [cabride.trucks_per_batch_of(n, None) for n in (3, 256, 1000, 4096)] == [3, 256, 250, 256]

@@ -178,6 +178,7 @@ from ._dynamics import (
 from ._fleet import (
     FLEET_AXES,
     TRUCK_FIELDS,
+    by_truck,
     draw_truck,
     truck_arrays,
     truck_key,
@@ -277,6 +278,7 @@ __all__ = [
     "SensorNoise",
     "StepInfo",
     "TRUCK_FIELDS",
+    "by_truck",
     "VARIANT_FIELDS",
     "VEL_SCALE",
     "action_to_damping",

@@ -38,3 +38,19 @@ def draw_truck(spec: EnvSpec, nominal: fleet_mod.Nominal, key) -> tuple[jnp.ndar
     """Pure: ``(values, arrays)`` of the fleet truck of PRNG ``key`` (:func:`truck_arrays`)."""
     values = fleet_mod.draw(spec.fleet, key)
     return values, truck_arrays(spec, nominal, values)
+
+
+def by_truck(fn, envs_per_truck: int):
+    """``fn(spec, params, *xs)`` of one environment, vmapped over a batch whose trucks are shared:
+    ``params`` with a leading truck axis (K, :data:`FLEET_AXES`), each of ``xs`` (pytrees) with a
+    leading environment axis of K × ``envs_per_truck``, environment i on truck i //
+    ``envs_per_truck``. Within a truck the environments share its arrays, so a step is one matrix
+    product per truck rather than one per environment. Pure; the outputs keep the environment axis."""
+
+    def grouped(spec, params, *xs):
+        per_env = jax.vmap(fn, in_axes=(None, None) + (0,) * len(xs))
+        per_truck = jax.vmap(per_env, in_axes=(None, FLEET_AXES) + (0,) * len(xs))
+        split = jax.tree.map(lambda x: x.reshape(x.shape[0] // envs_per_truck, envs_per_truck, *x.shape[1:]), xs)
+        return jax.tree.map(lambda y: y.reshape(y.shape[0] * y.shape[1], *y.shape[2:]), per_truck(spec, params, *split))
+
+    return grouped
