@@ -213,27 +213,6 @@ def _by_truck(envs_per_truck: int):
     return _grouped[envs_per_truck]
 
 
-MAX_DEFAULT_TRUCKS = 256  # the default trucks_per_batch: at most this many distinct trucks a batch
-
-
-def trucks_per_batch_of(num_envs: int, trucks_per_batch: int | None) -> int:
-    """The number of distinct trucks in a fleet vector env of ``num_envs`` sub-envs:
-    ``trucks_per_batch`` where given (a divisor of ``num_envs``), else the largest divisor of
-    ``num_envs`` not above :data:`MAX_DEFAULT_TRUCKS` (a truck per sub-env up to 256 sub-envs; 256
-    trucks of 16 sub-envs each at 4096, where the step costs about what one shared truck's does:
-    docs/performance.md)."""
-    if trucks_per_batch is None:
-        return max(k for k in range(1, min(num_envs, MAX_DEFAULT_TRUCKS) + 1) if num_envs % k == 0)
-    if isinstance(trucks_per_batch, bool) or not isinstance(trucks_per_batch, (int, np.integer)):
-        raise ValueError(f"trucks_per_batch must be an integer, got {trucks_per_batch!r}")
-    if not (1 <= trucks_per_batch <= num_envs and num_envs % trucks_per_batch == 0):
-        raise ValueError(
-            f"trucks_per_batch must divide num_envs = {num_envs} (each truck drives as many sub-envs), "
-            f"got {trucks_per_batch}"
-        )
-    return int(trucks_per_batch)
-
-
 _truck = jax.jit(core.draw_truck, static_argnums=0)
 _vtruck = jax.jit(jax.vmap(core.draw_truck, in_axes=(None, None, 0)), static_argnums=0)
 
@@ -374,7 +353,7 @@ class CabRideVectorEnv(VectorEnv):
     generator). Observations are writable float32 NumPy arrays.
 
     On a fleet, ``trucks_per_batch`` (K, a divisor of ``num_envs``; default
-    :func:`trucks_per_batch_of`) trucks drive the N sub-envs, sub-env i on truck i // (N / K): a
+    :func:`envs.core.trucks_per_batch_of`) trucks drive the N sub-envs, sub-env i on truck i // (N / K): a
     truck's sub-envs share its arrays and step as one matrix product. A reset of all of a truck's
     sub-envs draws it anew, its seed the first of them's ``truck_seed``; a sub-env reset alone
     keeps its truck, and its ``info["truck_seed"]`` and ``info["vehicle"]`` are that truck's. With K
@@ -400,7 +379,7 @@ class CabRideVectorEnv(VectorEnv):
         _build(self, kwargs)
         if trucks_per_batch is not None and not self.config.fleet:
             raise ValueError("trucks_per_batch needs a fleet (fleet='default' or a fleet file)")
-        self.trucks_per_batch = trucks_per_batch_of(num_envs, trucks_per_batch) if self.config.fleet else None
+        self.trucks_per_batch = core.trucks_per_batch_of(num_envs, trucks_per_batch) if self.config.fleet else None
         if self.config.fleet:
             self._fleet_fns = _by_truck(num_envs // self.trucks_per_batch)
             self._truck_seeds = np.zeros(self.trucks_per_batch, np.int64)  # each truck's, since its draw

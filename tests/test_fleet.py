@@ -309,4 +309,4 @@ def test_trucks_shared_by_groups_of_sub_envs():
         cabride.CabRideVectorEnv(num_envs=6, fleet="default", trucks_per_batch=4)
     with pytest.raises(ValueError, match="trucks_per_batch needs a fleet"):
         cabride.CabRideVectorEnv(num_envs=6, trucks_per_batch=2)
-    assert [cabride.trucks_per_batch_of(n, None) for n in (3, 256, 1000, 4096)] == [3, 256, 250, 256]
+    assert [core.trucks_per_batch_of(n, None) for n in (3, 256, 1000, 4096)] == [3, 256, 250, 256]

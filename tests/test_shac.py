@@ -4,12 +4,15 @@ a hand computation, the saved SB3 policy against the JAX one, and resume bit for
 import csv
 import json
 import pickle
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import vehjax
+from envs import core
 from envs.cabride import make_config
 from train import networks, shac
 
@@ -53,6 +56,37 @@ def test_the_reset_and_the_critic_draw_from_independent_streams():
         key = keys.next
         used.append(tuple(np.asarray(key)))
     assert len(set(used)) == len(used)
+
+
+def test_a_fleets_trucks_are_shared_by_groups_of_environments(config):
+    """trucks_per_batch = 2 over four environments: the reset draws trucks a, a, b, b (a != b),
+    two trucks' arrays, the same again from the same seed; the grouped window's rewards are those
+    of the four environments each given its truck's arrays (the per-environment vmap)."""
+    fleet = Path(vehjax.__file__).parent / "presets" / "fleets" / "truck48.toml"  # (the stop-free truck's)
+    cfg = make_config(**config, fleet=str(fleet))
+    grouped = shac.Trainer(cfg, SETTINGS.replace(num_envs=4, trucks_per_batch=2))
+    ts, stats = grouped.init(0)
+    seeds = np.asarray(ts.truck_seeds)
+    assert seeds[0] == seeds[1] != seeds[2] == seeds[3]
+    assert {x.shape[0] for x in jax.tree_util.tree_leaves(ts.trucks)} == {2}
+    np.testing.assert_array_equal(grouped.init(0)[0].truck_seeds, seeds)
+    rewards = grouped._window(grouped.params, ts.actor, stats, ts, 10)[2]
+    # the initial actor's residual is zero: the same steps, each environment given its truck's arrays
+    repeated = grouped.params._replace(**jax.tree_util.tree_map(lambda x: jnp.repeat(x, 2, axis=0), ts.trucks))
+    step = jax.vmap(core.step, in_axes=(None, core.FLEET_AXES, 0, 0))
+    zero = jnp.zeros((4, grouped.spec.n_dampers))
+
+    def body(env, _):
+        _, env, r, _, _ = step(grouped.spec, repeated, env, zero)
+        return env, r * (1.0 - grouped.settings.gamma) / ts.scale
+
+    reference = jax.lax.scan(body, ts.env, None, length=10)[1]
+    np.testing.assert_allclose(rewards, reference, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(rewards[:, 0], rewards[:, 2])  # (the two trucks ride differently)
+    with pytest.raises(ValueError, match="trucks_per_batch must divide num_envs = 4"):
+        shac.Trainer(cfg, SETTINGS.replace(num_envs=4, trucks_per_batch=3))
+    with pytest.raises(ValueError, match="--trucks-per-batch needs a fleet"):
+        shac.Trainer(make_config(**config), SETTINGS.replace(trucks_per_batch=1))
 
 
 def test_td_lambda_by_hand():

@@ -151,7 +151,8 @@ def make_env(profile: PpoSettings | Mapping, seed: int, norm_path: Path | None =
     from envs.sb3 import CabRideVecEnv
 
     profile = PpoSettings.of(profile)
-    venv = VecMonitor(CabRideVecEnv(num_envs=profile.num_envs, **profile.env))
+    trucks = {} if profile.trucks_per_batch is None else {"trucks_per_batch": profile.trucks_per_batch}
+    venv = VecMonitor(CabRideVecEnv(num_envs=profile.num_envs, **profile.env, **trucks))
     if profile.reward_scale == "road":
         venv = _road_scaled_reward_class()(venv)
     venv.seed(seed)
@@ -374,6 +375,13 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timesteps", type=int, default=None, help="override the profile's total environment steps")
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
+    parser.add_argument(
+        "--trucks-per-batch",
+        type=int,
+        default=None,
+        help="on a fleet, the distinct trucks among the environments (a divisor of --num-envs; default the largest "
+        "up to 256)",
+    )
     _environment_options(parser)
     parser.add_argument("--gamma", type=float, default=None, help="override the profile's discount factor")
     parser.add_argument(
@@ -491,7 +499,7 @@ def resolved(args: argparse.Namespace) -> Run:
         seed=args.seed,
         env_id=args.env,
         env_options=given(ENV_OPTIONS),
-        options=given(("timesteps", "num_envs", "gamma", "reward_scale")),
+        options=given(("timesteps", "num_envs", "gamma", "reward_scale", "trucks_per_batch")),
         baselines=args.baselines,
     )
 

@@ -118,6 +118,7 @@ class PpoSettings(Settings):
     imitate_episodes: int
     reward_scale: str  # "road" (train.ppo.make_env) or "none"
     env: dict = dataclasses.field(default_factory=dict)
+    trucks_per_batch: int | None = None  # a fleet's distinct trucks (envs.core.trucks_per_batch_of; None: its default)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -144,8 +145,9 @@ class ShacSettings(Settings):
     init_from: str | None = None  # a run folder whose policy starts the actor
     trust_pickle: bool = False  # init_from's pickled files where it has no data-only ones
     critic_warmup: int = 0  # windows at the start in which only the critic learns
+    trucks_per_batch: int | None = None  # a fleet's distinct trucks (envs.core.trucks_per_batch_of; None: its default)
 
-    OPTIONAL = {"init_from": None, "trust_pickle": False, "critic_warmup": 0}  # (not fields: no annotation)
+    OPTIONAL = {"init_from": None, "trust_pickle": False, "critic_warmup": 0, "trucks_per_batch": None}  # (not fields)
 
     def record(self) -> dict:
         """run.json's ``settings``: less ``env`` (its ``settings_env``) and the options not taken."""

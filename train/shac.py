@@ -207,7 +207,7 @@ class TrainState(NamedTuple):
     env: core.EnvState | None = None  # batched (N, …)
     scale: jnp.ndarray | None = None  # (N,) each episode's episode_road_scale
     truck_seeds: jnp.ndarray | None = None  # (N,) int32, each env's truck seed (0 without a fleet)
-    trucks: dict | None = None  # (N, …) each env's TRUCK_FIELDS on a fleet, else None
+    trucks: dict | None = None  # (K, …) each truck's TRUCK_FIELDS on a fleet (Trainer.build_trucks), else None
     key: jnp.ndarray | None = None
     iteration: jnp.ndarray | None = None  # () int32, iterations done
     critic_stats: ObsStats | None = None  # the critic's input statistics (the observation's, unless privileged)
@@ -236,6 +236,9 @@ class Trainer:
         self.horizon, self.n = h, int(settings.num_envs)
         self.windows_per_episode = config.n_steps // h
         self.nominal = fleet_mod.nominal(self.model, jnp.float32) if config.fleet else None
+        if settings.trucks_per_batch is not None and not config.fleet:
+            raise ValueError("--trucks-per-batch needs a fleet (--env CabRideFleet-v0 or fleet=...)")
+        self.envs_per_truck = self.n // core.trucks_per_batch_of(self.n, settings.trucks_per_batch)
         self.gd0 = jnp.asarray([road_mod.iso8608_gd0(c) for c in config.road_classes], jnp.float32)
         iters = int(settings.iterations)
         end = float(settings.lr_end)
@@ -273,15 +276,21 @@ class Trainer:
     def _params(params, trucks):
         return params if trucks is None else params._replace(**trucks)
 
-    def _axes(self, trucks):
-        return None if trucks is None else core.FLEET_AXES
+    def _over_envs(self, fn, trucks, n_batched: int):
+        """``fn(spec, params, *xs)`` vmapped over the environments (``n_batched`` batched
+        arguments): the params shared, or on a fleet each truck's shared by its environments
+        (:func:`envs.core.by_truck`)."""
+        if trucks is None:
+            return jax.vmap(fn, in_axes=(None, None) + (0,) * n_batched)
+        return core.by_truck(fn, self.envs_per_truck)
 
     def build_trucks(self, seeds):
-        """The TRUCK_FIELDS (N, …) of truck seeds (N,) (None without a fleet)."""
+        """The TRUCK_FIELDS (K, …) of the environments' truck seeds (N,), a truck for each
+        ``envs_per_truck`` of them (its first's seed; None without a fleet)."""
         if self.nominal is None:
             return None
         draw = jax.vmap(core.draw_truck, in_axes=(None, None, 0))
-        return draw(self.spec, self.nominal, jax.vmap(core.truck_key)(seeds))[1]
+        return draw(self.spec, self.nominal, jax.vmap(core.truck_key)(seeds[:: self.envs_per_truck]))[1]
 
     def reset(self, params: core.EnvParams, ts: TrainState, key) -> TrainState:
         """Every environment on a new random road (and truck), by the environments' one draw rule
@@ -290,9 +299,10 @@ class Trainer:
         draws = core.draw_episodes(cfg, key, self.n)
         gd0 = self.gd0[draws.road_class]
         speed = draws.speed_kmh * core.KMH
-        seeds, truck_seeds = draws.road_seed, draws.truck_seed
+        seeds = draws.road_seed
+        truck_seeds = jnp.repeat(draws.truck_seed[:: self.envs_per_truck], self.envs_per_truck)  # each env's truck
         trucks = self.build_trucks(truck_seeds)
-        reset = jax.vmap(core.reset, in_axes=(None, self._axes(trucks), 0, 0, 0))
+        reset = self._over_envs(core.reset, trucks, 3)
         obs, env = reset(self.spec, self._params(params, trucks), jax.vmap(jax.random.PRNGKey)(seeds), gd0, speed)
         scale = core.episode_road_scale(env.road, cfg.n_steps, cfg.dt)
         return ts._replace(obs=obs, env=env, scale=scale, truck_seeds=truck_seeds, trucks=trucks)
@@ -303,14 +313,14 @@ class Trainer:
         used in training only, so it may read what the policy cannot: an asymmetric critic)."""
         if self.critic_spec is None:
             return obs
-        encode = jax.vmap(core.observation, in_axes=(None, self._axes(trucks), 0))
+        encode = self._over_envs(core.observation, trucks, 1)
         return encode(self.critic_spec, self._params(params, trucks), env)
 
     def window(self, params: core.EnvParams, actor, stats, ts: TrainState, n_steps: int):
         """``n_steps`` steps of every environment under the actor: (last obs, last env state, scaled
         rewards (T, N), observations after each step (T, N, obs_size), the critic's inputs after
         each step (T, N, …): the observations again unless the critic is privileged)."""
-        step = jax.vmap(core.step, in_axes=(None, self._axes(ts.trucks), 0, 0))
+        step = self._over_envs(core.step, ts.trucks, 2)
         policy = jax.vmap(lambda o: act((stats, actor), o, (), None)[0])
         gamma = self.settings.gamma
         env_params = self._params(params, ts.trucks)
@@ -577,6 +587,13 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--num-envs", type=int, default=None, help="override the profile's number of environments")
     parser.add_argument("--horizon", type=int, default=None, help="the window's steps (divides the episode's)")
     parser.add_argument(
+        "--trucks-per-batch",
+        type=int,
+        default=None,
+        help="on a fleet, the distinct trucks among the N environments (a divisor of N; default the largest "
+        "up to 256): each drives N / K of them, one matrix product per truck",
+    )
+    parser.add_argument(
         "--critic-obs",
         choices=("observation", "privileged"),
         default=None,
@@ -635,7 +652,7 @@ def parse(argv=None) -> argparse.Namespace:
 def _options(args: argparse.Namespace) -> tuple[dict, dict]:
     """``(env options, settings)`` the arguments give (none of what they leave out); ValueError for a bad one."""
     options = {}
-    for key in ("num_envs", "horizon", "iterations"):
+    for key in ("num_envs", "horizon", "iterations", "trucks_per_batch"):
         given = getattr(args, key)
         if given is not None:
             if given < 1:

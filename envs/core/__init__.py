@@ -177,11 +177,13 @@ from ._dynamics import (
 )
 from ._fleet import (
     FLEET_AXES,
+    MAX_DEFAULT_TRUCKS,
     TRUCK_FIELDS,
     by_truck,
     draw_truck,
     truck_arrays,
     truck_key,
+    trucks_per_batch_of,
 )
 from ._kinds import (
     ACTIONS,
@@ -243,6 +245,7 @@ from ._spec import (
 
 __all__ = [
     "DEFAULT_ROAD",
+    "MAX_DEFAULT_TRUCKS",
     "MAX_SEED",
     "RESERVED_ROAD_SEEDS",
     "EpisodeDraws",
@@ -279,6 +282,7 @@ __all__ = [
     "StepInfo",
     "TRUCK_FIELDS",
     "by_truck",
+    "trucks_per_batch_of",
     "VARIANT_FIELDS",
     "VEL_SCALE",
     "action_to_damping",
