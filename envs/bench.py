@@ -4,7 +4,8 @@ beside the library's (:mod:`bench.library`, whose timing and table it uses: :mod
 - ``env/*``: CabRide steps per second: ``gym.make_vec`` (the natively batched vector env) and
   the SB3 adapter at n environments, vs Gymnasium's ``SyncVectorEnv`` of single environments;
   the vector env's step on each variant (``env/make_vec-<variant>``; the fleet's with its default
-  ``trucks_per_batch`` and again with a truck per sub-env, ``env/make_vec-fleet-per-env``) and
+  ``trucks_per_batch``, again with a truck per sub-env, ``env/make_vec-fleet-per-env``, and with
+  one truck for all, ``env/make_vec-fleet-one-truck``: the variant's sensor noise alone) and
   its reset (``env/reset``, ``env/reset-fleet``, ``env/reset-fleet-per-env``: the trucks drawn
   and their arrays rebuilt), each against CabRide-v0's.
 - ``compile/env-*``: the first environment's construction and the first reset and step.
@@ -135,6 +136,7 @@ def _variant_rows(s: Settings, N: int, env, actions, key: str, timed_steps) -> l
     rows = []
     variants = {name: gym.make_vec(name, num_envs=N) for name in VARIANTS if name != "CabRide-v0"}
     variants["CabRideFleet-per-env"] = gym.make_vec("CabRideFleet-v0", num_envs=N, trucks_per_batch=N)
+    variants["CabRideFleet-one-truck"] = gym.make_vec("CabRideFleet-v0", num_envs=N, trucks_per_batch=1)
     for v in variants.values():
         v.reset(seed=0)
         v.step(actions[0])
@@ -148,6 +150,8 @@ def _variant_rows(s: Settings, N: int, env, actions, key: str, timed_steps) -> l
             note += f" ({fleet.unwrapped.trucks_per_batch} trucks, the default trucks_per_batch)"
         if name == "CabRideFleet-per-env":
             note = "gym.make_vec('CabRideFleet-v0', trucks_per_batch=N).step: a truck per sub-env"
+        if name == "CabRideFleet-one-truck":
+            note = "gym.make_vec('CabRideFleet-v0', trucks_per_batch=1).step: one truck (the variant's floor)"
         rows.append(Row(f"env/make_vec-{short}", N, t[name] / s.env_steps, N, vs=key, note=note))
     resets = {
         "plain": lambda: env.reset(seed=1),
@@ -225,7 +229,7 @@ def targets(result: dict) -> list[dict]:
                 f"N = {n}: CabRideFleet-v0's vector step (the default trucks_per_batch) <= 2x CabRide-v0's",
                 slower(f"env/make_vec-fleet@{n}", f"env/make_vec@{n}"),
                 lambda x: x <= 2.0,
-                2.0,
+                slower(f"env/make_vec-fleet-one-truck@{n}", f"env/make_vec@{n}"),  # its sensors' noise, one truck
             )
         )
         episode = slower(f"env/reset-fleet@{n}", f"env/make_vec-fleet@{n}")
