@@ -356,8 +356,10 @@ class CabRideVectorEnv(VectorEnv):
     :func:`envs.core.trucks_per_batch_of`) trucks drive the N sub-envs, sub-env i on truck i // (N / K): a
     truck's sub-envs share its arrays and step as one matrix product. A reset of all of a truck's
     sub-envs draws it anew, its seed the first of them's ``truck_seed``; a sub-env reset alone
-    keeps its truck, and its ``info["truck_seed"]`` and ``info["vehicle"]`` are that truck's. With K
-    = N every sub-env draws its own, as the single environment with its seed does."""
+    keeps its truck, and its ``info["truck_seed"]`` and ``info["vehicle"]`` are that truck's. (The
+    autoresets keep a truck's sub-envs in step, as their episodes are of one length; after a
+    ``reset_mask`` that splits them, the truck is drawn anew when they next reset together.) With
+    K = N every sub-env draws its own, as the single environment with its seed does."""
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
