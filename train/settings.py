@@ -87,9 +87,11 @@ class Settings:
     def as_dict(self) -> dict:
         return {name: getattr(self, name) for name in self.names()}
 
+    OPTIONAL: dict = {}  # settings run.json leaves out at these values (a run of before them reads the same)
+
     def record(self) -> dict:
-        """What run.json keeps (``settings``)."""
-        return self.as_dict()
+        """What run.json keeps (``settings``): less the :attr:`OPTIONAL` ones not taken."""
+        return {k: v for k, v in self.as_dict().items() if not (k in self.OPTIONAL and v == self.OPTIONAL[k])}
 
     def keys(self):
         return self.names()
@@ -119,6 +121,8 @@ class PpoSettings(Settings):
     reward_scale: str  # "road" (train.ppo.make_env) or "none"
     env: dict = dataclasses.field(default_factory=dict)
     trucks_per_batch: int | None = None  # a fleet's distinct trucks (envs.core.trucks_per_batch_of; None: its default)
+
+    OPTIONAL = {"trucks_per_batch": None}  # (not a field: no annotation)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -151,9 +155,7 @@ class ShacSettings(Settings):
 
     def record(self) -> dict:
         """run.json's ``settings``: less ``env`` (its ``settings_env``) and the options not taken."""
-        return {
-            k: v for k, v in self.as_dict().items() if k != "env" and not (k in self.OPTIONAL and v == self.OPTIONAL[k])
-        }
+        return {k: v for k, v in super().record().items() if k != "env"}
 
 
 @dataclasses.dataclass(frozen=True)
