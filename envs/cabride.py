@@ -192,18 +192,12 @@ _vstep = jax.jit(jax.vmap(core.step, in_axes=(None, None, 0, 0)), static_argnums
 _vselect = jax.jit(_select, donate_argnums=2)
 _vselect_trucks = jax.jit(_select)
 _vobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, None, 0)), static_argnums=0)
-# a fleet: every sub-env its own truck's params
-_freset = jax.jit(jax.vmap(core.reset, in_axes=(None, core.FLEET_AXES, 0, 0, 0)), static_argnums=0)
-_fstep = jax.jit(jax.vmap(core.step, in_axes=(None, core.FLEET_AXES, 0, 0)), static_argnums=0, donate_argnums=2)
-_fobservation = jax.jit(jax.vmap(core.observation, in_axes=(None, core.FLEET_AXES, 0)), static_argnums=0)
 _grouped: dict = {}  # envs per truck -> (reset, step, observation), jitted, shared by every instance
 
 
 def _by_truck(envs_per_truck: int):
     """The fleet's jitted reset, step and observation for trucks shared by ``envs_per_truck``
-    consecutive sub-envs (:func:`envs.core.by_truck`); one truck per sub-env: ``_freset``, …"""
-    if envs_per_truck == 1:
-        return _freset, _fstep, _fobservation
+    consecutive sub-envs (:func:`envs.core.by_truck`; 1: a truck per sub-env)."""
     if envs_per_truck not in _grouped:
         _grouped[envs_per_truck] = (
             jax.jit(core.by_truck(core.reset, envs_per_truck), static_argnums=0),

@@ -214,9 +214,9 @@ def time_measurements(
     """Validate a time-domain table: ``t``, one ``road.<channel>`` per road channel of the model
     (starting at 0), and at least one measured channel among ``outputs``. ``path`` names the data
     in errors (:class:`DataError`, one line naming the column and row). For a model with a
-    prescribed body, ``motion = (columns, inputs, noise)``: the names of its motion columns,
-    ``inputs(columns, values)``, its accelerations (N, 6), the record's inputs in place of a road,
-    and ``noise(columns, values)``, their noise's covariance or None (:mod:`vehjax.prescribed`)."""
+    prescribed body, ``motion = (columns, inputs)``: the names of its motion columns and
+    ``inputs(columns, values)``, ``(its accelerations (N, 6), their noise's covariance or None)``
+    (:func:`vehjax.prescribed.body_motion`), the record's inputs in place of a road."""
     columns = [str(c) for c in columns]
     values = np.asarray(values, dtype=float).reshape(len(values), len(columns))
     wanted = [f"road.{c}" for c in road_channels]
@@ -259,7 +259,7 @@ def time_measurements(
     uniform_time_step(path, t, min_samples)
     noise = None
     if motion is not None:
-        road, noise = motion[1](columns, values), motion[2](columns, values)
+        road, noise = motion[1](columns, values)
     else:
         road = values[:, [columns.index(n) for n in wanted]].reshape(len(t), len(wanted))
     for j, name in enumerate(wanted):

@@ -55,6 +55,15 @@ def body_accelerations(path, model: Model, columns, values) -> np.ndarray:
     return y if A is None else np.linalg.lstsq(A, y.T, rcond=None)[0].T
 
 
+def body_motion(path, model: Model, columns, values) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(accelerations, noise)``: :func:`body_accelerations` and :func:`motion_noise` of one
+    record, its columns read and checked once."""
+    A, y = _motion_equations(path, model, columns, values)
+    if A is None:
+        return y, None
+    return np.linalg.lstsq(A, y.T, rcond=None)[0].T, _noise_of(A, y)
+
+
 def motion_noise(path, model: Model, columns, values) -> np.ndarray | None:
     r"""The covariance (6, 6) of the noise in :func:`body_accelerations`' estimate at each sample,
     from the accelerometers' redundancy, or None where the record gives the six accelerations
@@ -68,11 +77,15 @@ def motion_noise(path, model: Model, columns, values) -> np.ndarray | None:
     fit reproduces exactly (:math:`h_{kk} = 1`) shows nothing of its noise and takes the largest of
     the others'."""
     A, y = _motion_equations(path, model, columns, values)
-    if A is None:
-        return None
+    return None if A is None else _noise_of(A, y)
+
+
+def _noise_of(A: np.ndarray, y: np.ndarray) -> np.ndarray | None:
+    """:func:`motion_noise` of the stacked kinematics ``A`` and readings ``y``."""
     pinv = np.linalg.pinv(A)
-    e = y - y @ (A @ pinv).T
-    free = 1.0 - np.diag(A @ pinv)
+    hat = A @ pinv
+    e = y - y @ hat.T
+    free = 1.0 - np.diag(hat)
     seen = free > 1e-6
     if not seen.any():
         return None

@@ -89,11 +89,7 @@ def _motion(model: Model, where, columns):
         return None
     from .. import prescribed
 
-    return (
-        prescribed.motion_columns(model, columns),
-        partial(prescribed.body_accelerations, where, model),
-        partial(prescribed.motion_noise, where, model),
-    )
+    return prescribed.motion_columns(model, columns), partial(prescribed.body_motion, where, model)
 
 
 @dataclasses.dataclass(frozen=True)
